@@ -1,0 +1,1 @@
+"""`make bench`: each ``bench_*.py`` module measures a target against a baseline in the same run."""

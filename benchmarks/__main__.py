@@ -1,0 +1,42 @@
+"""Run every benchmark module (``python -m benchmarks [NAME ...]``).
+
+Each ``benchmarks/bench_<name>.py`` defines ``main() -> None`` that prints its figures,
+always as a ratio to a baseline measured in the same run (never a timed assertion).
+"""
+
+from __future__ import annotations
+
+import importlib
+import platform
+import sys
+import time
+from pathlib import Path
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def main(argv: list[str]) -> int:
+    here = Path(__file__).parent
+    names = argv or sorted(p.stem[len("bench_") :] for p in here.glob("bench_*.py"))
+    print(f"# bpicert benchmarks — {_machine()} — {time.strftime('%Y-%m-%d %H:%M')}")
+    for name in names:
+        print(f"\n## {name}", flush=True)
+        module = importlib.import_module(f"benchmarks.bench_{name}")
+        module.main()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,1 @@
+"""LMI stability certificates of the attitude loops (SPEC §7)."""

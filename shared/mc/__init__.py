@@ -1,0 +1,1 @@
+"""Monte Carlo certification: job specs, envelopes, units of work, verdicts, certificates."""

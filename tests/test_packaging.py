@@ -1,0 +1,59 @@
+"""The distribution installs exactly the packages it declares, under bpicert.* only."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _declared() -> tuple[list[str], dict[str, str]]:
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    return cfg["packages"], cfg["package-dir"]
+
+
+def test_every_package_directory_is_listed() -> None:
+    packages, package_dir = _declared()
+    found = set()
+    for prefix, top in package_dir.items():
+        for init in (ROOT / top).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / top)
+            found.add(".".join([prefix, *rel.parts]))
+    assert found == set(packages)
+
+
+def test_no_generic_top_level_module_is_importable() -> None:
+    code = "import importlib.util as u; print(u.find_spec('shared'), u.find_spec('services'))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/", check=True)
+    assert out.stdout.strip() == "None None"
+
+
+def test_shared_never_imports_zenoh_or_services() -> None:
+    for path in (ROOT / "shared").rglob("*.py"):
+        text = path.read_text()
+        for line in text.splitlines():
+            words = line.split()
+            if words[:1] in (["import"], ["from"]) and len(words) > 1:
+                assert not words[1].startswith(("zenoh", "bpicert.services")), (path, line)
+
+
+def test_cli_help_is_quick() -> None:
+    exe = Path(sys.executable).with_name("bpicert")
+    start = time.perf_counter()
+    out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, check=True)
+    elapsed = time.perf_counter() - start
+    assert "simulate" in out.stdout
+    # a generous bound on a noisy shared machine; the budget is "well under a second"
+    assert elapsed < 3.0, elapsed
+    code = (
+        "import sys, bpicert.services.cli as c;"
+        "[c.cli.get_command(None, n) for n in c.COMMANDS];"
+        "heavy = [m for m in ('cvxpy', 'scipy', 'pandas', 'matplotlib', 'zenoh') if m in sys.modules];"
+        "print(heavy)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
