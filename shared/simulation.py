@@ -158,7 +158,8 @@ class Actuator:
 class SimOptions:
     """Options shared by the whole batch.
 
-    horizon and dt_out in minutes; outputs at t = 0, dt_out, …, horizon.
+    horizon and dt_out in minutes; outputs at t = 0, dt_out, …, horizon. A sample whose
+    θ_inc leaves (min_inclination, π − min_inclination) during the run is SINGULAR.
     """
 
     controller: Controller = "bpi"
@@ -169,6 +170,9 @@ class SimOptions:
     dt_out: float = 1.0
     actuator: Actuator = field(default_factory=Actuator)
     min_inclination: float = MIN_INCLINATION_RAD
+    #: |error| (rad) beyond which a sample is DIVERGED: it stops being integrated and its
+    #: remaining outputs are NaN
+    divergence_bound: float = 1.0
 
     def __post_init__(self) -> None:
         if self.controller not in ("bpi", "pi"):
