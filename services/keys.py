@@ -12,9 +12,11 @@ coord/status          queryable    JSON {job_id?}                         operat
 coord/lease           queryable    JSON {worker_id, max_units}            worker
 coord/renew           queryable    JSON {worker_id, leases}               worker
 coord/done            queryable    JSON {job_id, unit_id, ...}            service (aggregator)
+coord/release         queryable    JSON {lease_id, error?} hand back      worker
 agg/result            queryable    Arrow IPC + JSON header                worker
 events/<job_id>       pub/sub      JSON progress events                   operator (sub)
 workers/<worker_id>   liveliness   —                                      worker (declare)
+alive/<role>/<id>     liveliness   — (coordinator, aggregator presence)   service (declare)
 ====================  ===========  =====================================  ================
 """
 
@@ -67,6 +69,10 @@ class Keys:
         return f"{self.prefix}/coord/done"
 
     @property
+    def release(self) -> str:
+        return f"{self.prefix}/coord/release"
+
+    @property
     def result(self) -> str:
         return f"{self.prefix}/agg/result"
 
@@ -75,3 +81,6 @@ class Keys:
 
     def worker_token(self, worker_id: str = "*") -> str:
         return f"{self.prefix}/workers/{worker_id}"
+
+    def service_token(self, role: str = "*", ident: str = "*") -> str:
+        return f"{self.prefix}/alive/{role}/{ident}"

@@ -1,0 +1,501 @@
+"""Wire messages: frozen, versioned JSON control messages and Arrow IPC result tables.
+
+Every control message is a JSON object ``{"v": 1, "type": "<kind>", ...}``. On receipt it
+is checked field by field (types, ranges, id formats, no unknown fields) and against size
+limits *before* anything else looks at it; a bad one raises :class:`MessageError`, which a
+daemon turns into an error reply ``{"v": 1, "type": "error", "error": "<field>: <what>"}``
+and one log line — never a crash. Results are Arrow IPC streams with a small JSON header
+sent as the Zenoh attachment. Nothing is ever pickled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
+
+from bpicert.shared.errors import TransportError
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+__all__ = [
+    "VERSION",
+    "MAX_CONTROL_BYTES",
+    "MAX_SPEC_BYTES",
+    "MAX_RESULT_BYTES",
+    "MAX_HEADER_BYTES",
+    "MessageError",
+    "Message",
+    "Submit",
+    "SubmitReply",
+    "StatusRequest",
+    "StatusReply",
+    "Cancel",
+    "CancelReply",
+    "Lease",
+    "LeaseReply",
+    "Renew",
+    "RenewReply",
+    "Release",
+    "UnitDone",
+    "JobDone",
+    "DoneReply",
+    "Ack",
+    "ErrorReply",
+    "ResultHeader",
+    "Progress",
+    "decode",
+    "decode_any",
+    "decode_reply",
+    "error_bytes",
+    "encode_table",
+    "decode_table",
+    "make_job_id",
+    "JOB_ID_RE",
+]
+
+VERSION = 1
+MAX_CONTROL_BYTES = 1 << 20  # 1 MiB: any JSON control message
+MAX_SPEC_BYTES = 256 << 10  # a job spec's TOML text
+MAX_RESULT_BYTES = 64 << 20  # one unit's Arrow IPC table
+MAX_HEADER_BYTES = 4 << 10  # the JSON header attached to a result
+MAX_ERROR_CHARS = 8 << 10  # an exception text reported by a worker
+MAX_LIST = 1024
+
+JOB_ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,47}-[0-9a-f]{8}-[0-9a-f]{6}$")
+UNIT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:=+-]{0,127}$")
+WORKER_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+LEASE_ID_RE = re.compile(r"^[0-9a-f]{16}$")
+_STATES = {"running", "merging", "done", "failed", "canceled"}
+
+
+class MessageError(TransportError):
+    """A message that failed validation: which field, and what was wrong with it."""
+
+    def __init__(self, field_name: str, what: str) -> None:
+        self.field = field_name
+        self.what = what
+        super().__init__(f"{field_name}: {what}")
+
+
+Check = Callable[[str, Any], Any]
+
+
+def _fail(name: str, what: str) -> None:
+    raise MessageError(name, what)
+
+
+def _str(max_len: int, pattern: re.Pattern[str] | None = None, what: str = "") -> Check:
+    def check(name: str, value: Any) -> str:
+        if not isinstance(value, str):
+            _fail(name, f"expected a string, got {type(value).__name__}")
+        if len(value) > max_len:
+            _fail(name, f"longer than {max_len} characters")
+        if pattern is not None and not pattern.match(value):
+            _fail(name, f"{value[:80]!r} is not {what or 'well formed'}")
+        return value
+
+    return check
+
+
+def _int(lo: int, hi: int) -> Check:
+    def check(name: str, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            _fail(name, f"expected an integer, got {type(value).__name__}")
+        if not lo <= value <= hi:
+            _fail(name, f"{value} outside [{lo}, {hi}]")
+        return value
+
+    return check
+
+
+def _float(lo: float, hi: float) -> Check:
+    def check(name: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            _fail(name, f"expected a number, got {type(value).__name__}")
+        if not math.isfinite(value) or not lo <= value <= hi:
+            _fail(name, f"{value} outside [{lo}, {hi}]")
+        return float(value)
+
+    return check
+
+
+def _bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        _fail(name, f"expected true/false, got {type(value).__name__}")
+    return value
+
+
+def _opt(inner: Check) -> Check:
+    def check(name: str, value: Any) -> Any:
+        return None if value is None else inner(name, value)
+
+    return check
+
+
+def _list(inner: Check, max_items: int = MAX_LIST) -> Check:
+    def check(name: str, value: Any) -> tuple[Any, ...]:
+        if not isinstance(value, list | tuple):
+            _fail(name, f"expected a list, got {type(value).__name__}")
+        if len(value) > max_items:
+            _fail(name, f"more than {max_items} items")
+        return tuple(inner(f"{name}[{i}]", v) for i, v in enumerate(value))
+
+    return check
+
+
+def _record(cls: type[Message]) -> Check:
+    def check(name: str, value: Any) -> Any:
+        return _from_obj(cls, value, prefix=f"{name}.")
+
+    return check
+
+
+def _mapping(key: Check, val: Check, max_items: int = 64) -> Check:
+    def check(name: str, value: Any) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            _fail(name, f"expected an object, got {type(value).__name__}")
+        if len(value) > max_items:
+            _fail(name, f"more than {max_items} entries")
+        return {key(f"{name} key", k): val(f"{name}[{k}]", v) for k, v in value.items()}
+
+    return check
+
+
+job_id = _str(64, JOB_ID_RE, "a job id (<name>-<8 hex>-<6 hex>)")
+unit_id = _str(128, UNIT_ID_RE, "a unit id")
+worker_id = _str(64, WORKER_ID_RE, "a worker id")
+lease_id = _str(16, LEASE_ID_RE, "a lease id (16 hex digits)")
+state = _str(16, re.compile("^(" + "|".join(sorted(_STATES)) + ")$"), "a job state")
+count = _int(0, 1 << 53)
+
+
+def _f(check: Check, default: Any = dataclasses.MISSING) -> Any:
+    return field(default=default, metadata={"check": check})
+
+
+T = TypeVar("T", bound="Message")
+
+
+@dataclass(frozen=True)
+class Message:
+    """Base of every control message; subclasses set ``TYPE`` and annotate checked fields."""
+
+    TYPE: ClassVar[str] = ""
+
+    def to_obj(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"v": VERSION, "type": self.TYPE}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = _plain(value)
+        return out
+
+    def to_bytes(self) -> bytes:
+        data = json.dumps(self.to_obj(), separators=(",", ":"), allow_nan=False).encode()
+        return data
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Message):
+        obj = value.to_obj()
+        del obj["v"], obj["type"]
+        return obj
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+@dataclass(frozen=True)
+class Submit(Message):
+    TYPE: ClassVar[str] = "submit"
+    spec: str = _f(_str(MAX_SPEC_BYTES))
+    source: str = _f(_str(256), "<spec>")
+
+
+@dataclass(frozen=True)
+class SubmitReply(Message):
+    TYPE: ClassVar[str] = "submitted"
+    job_id: str = _f(job_id)
+    name: str = _f(_str(256))
+    n_units: int = _f(count)
+    n_samples: int = _f(count)
+
+
+@dataclass(frozen=True)
+class StatusRequest(Message):
+    TYPE: ClassVar[str] = "status"
+    job_id: str | None = _f(_opt(job_id), None)
+
+
+@dataclass(frozen=True)
+class JobStatus(Message):
+    TYPE: ClassVar[str] = "job"
+    job_id: str = _f(job_id)
+    name: str = _f(_str(256))
+    state: str = _f(state)
+    reason: str | None = _f(_opt(_str(MAX_ERROR_CHARS)), None)
+    units_total: int = _f(count, 0)
+    units_done: int = _f(count, 0)
+    samples_total: int = _f(count, 0)
+    samples_done: int = _f(count, 0)
+    leased: int = _f(count, 0)
+    created: float = _f(_float(0, 1e12), 0.0)
+    certificate: str | None = _f(_opt(_str(4096)), None)
+
+
+@dataclass(frozen=True)
+class StatusReply(Message):
+    TYPE: ClassVar[str] = "status-reply"
+    jobs: tuple[JobStatus, ...] = _f(_list(_record(JobStatus), 10_000), ())
+
+
+@dataclass(frozen=True)
+class Cancel(Message):
+    TYPE: ClassVar[str] = "cancel"
+    job_id: str = _f(job_id)
+
+
+@dataclass(frozen=True)
+class CancelReply(Message):
+    TYPE: ClassVar[str] = "canceled"
+    job_id: str = _f(job_id)
+    state: str = _f(state)
+
+
+@dataclass(frozen=True)
+class Lease(Message):
+    TYPE: ClassVar[str] = "lease"
+    worker_id: str = _f(worker_id)
+    max_units: int = _f(_int(1, 256), 1)
+    have: tuple[str, ...] = _f(_list(job_id, 64), ())
+
+
+@dataclass(frozen=True)
+class Grant(Message):
+    TYPE: ClassVar[str] = "grant"
+    lease_id: str = _f(lease_id)
+    job_id: str = _f(job_id)
+    unit_id: str = _f(unit_id)
+    n_samples: int = _f(count, 0)
+
+
+@dataclass(frozen=True)
+class LeaseReply(Message):
+    TYPE: ClassVar[str] = "leased"
+    leases: tuple[Grant, ...] = _f(_list(_record(Grant), 256), ())
+    specs: dict[str, str] = field(
+        default_factory=dict, metadata={"check": _mapping(job_id, _str(MAX_SPEC_BYTES), 64)}
+    )
+    lease_seconds: float = _f(_float(0.01, 86400.0), 30.0)
+
+
+@dataclass(frozen=True)
+class Renew(Message):
+    TYPE: ClassVar[str] = "renew"
+    worker_id: str = _f(worker_id)
+    lease_ids: tuple[str, ...] = _f(_list(lease_id, 256), ())
+
+
+@dataclass(frozen=True)
+class RenewReply(Message):
+    TYPE: ClassVar[str] = "renewed"
+    valid: tuple[str, ...] = _f(_list(lease_id, 256), ())
+    revoked: tuple[str, ...] = _f(_list(lease_id, 256), ())
+
+
+@dataclass(frozen=True)
+class Release(Message):
+    """A worker hands a unit back: ``error`` set means the computation raised."""
+
+    TYPE: ClassVar[str] = "release"
+    worker_id: str = _f(worker_id)
+    lease_id: str = _f(lease_id)
+    job_id: str = _f(job_id)
+    unit_id: str = _f(unit_id)
+    error: str | None = _f(_opt(_str(MAX_ERROR_CHARS)), None)
+
+
+@dataclass(frozen=True)
+class UnitDone(Message):
+    TYPE: ClassVar[str] = "unit-done"
+    job_id: str = _f(job_id)
+    unit_id: str = _f(unit_id)
+    rows: int = _f(count, 0)
+    lease_id: str | None = _f(_opt(lease_id), None)
+    worker_id: str | None = _f(_opt(worker_id), None)
+
+
+@dataclass(frozen=True)
+class JobDone(Message):
+    TYPE: ClassVar[str] = "job-done"
+    job_id: str = _f(job_id)
+    certificate: str = _f(_str(4096))
+
+
+@dataclass(frozen=True)
+class DoneReply(Message):
+    """Coordinator's answer to unit-done / job-done; ``spec`` comes with ``complete``."""
+
+    TYPE: ClassVar[str] = "done-reply"
+    job_id: str = _f(job_id)
+    state: str = _f(state)
+    duplicate: bool = _f(_bool, False)
+    complete: bool = _f(_bool, False)
+    spec: str | None = _f(_opt(_str(MAX_SPEC_BYTES)), None)
+
+
+@dataclass(frozen=True)
+class Ack(Message):
+    TYPE: ClassVar[str] = "ack"
+    duplicate: bool = _f(_bool, False)
+
+
+@dataclass(frozen=True)
+class ErrorReply(Message):
+    TYPE: ClassVar[str] = "error"
+    error: str = _f(_str(MAX_ERROR_CHARS))
+
+
+@dataclass(frozen=True)
+class ResultHeader(Message):
+    TYPE: ClassVar[str] = "result"
+    job_id: str = _f(job_id)
+    unit_id: str = _f(unit_id)
+    lease_id: str = _f(lease_id)
+    worker_id: str = _f(worker_id)
+
+
+@dataclass(frozen=True)
+class Progress(Message):
+    TYPE: ClassVar[str] = "progress"
+    job_id: str = _f(job_id)
+    state: str = _f(state)
+    units_done: int = _f(count, 0)
+    units_total: int = _f(count, 0)
+    samples_done: int = _f(count, 0)
+    samples_total: int = _f(count, 0)
+    reason: str | None = _f(_opt(_str(MAX_ERROR_CHARS)), None)
+
+
+def _from_obj(cls: type[T], obj: Any, prefix: str = "") -> T:
+    if not isinstance(obj, dict):
+        _fail(prefix.rstrip(".") or "message", f"expected a JSON object, got {type(obj).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    envelope = set() if prefix else {"v", "type"}
+    unknown = sorted(set(obj) - set(fields) - envelope)
+    if unknown:
+        _fail(prefix + unknown[0], f"unknown field (allowed: {', '.join(fields) or 'none'})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        if name not in obj:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                _fail(prefix + name, "missing")
+            continue
+        kwargs[name] = f.metadata["check"](prefix + name, obj[name])
+    return cls(**kwargs)
+
+
+def _reject_constant(token: str) -> Any:
+    raise ValueError(f"{token} is not valid JSON")
+
+
+def _load(data: bytes | bytearray | memoryview, max_bytes: int) -> dict[str, Any]:
+    if len(data) > max_bytes:
+        _fail("message", f"{len(data)} bytes exceeds the limit of {max_bytes}")
+    try:
+        obj = json.loads(bytes(data).decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        _fail("message", f"not JSON ({str(exc)[:80]})")
+    if not isinstance(obj, dict):
+        _fail("message", f"expected a JSON object, got {type(obj).__name__}")
+    v = obj.get("v")
+    if isinstance(v, bool) or not isinstance(v, int):
+        _fail("v", f"missing or not an integer (this daemon speaks version {VERSION})")
+    if v != VERSION:
+        _fail("v", f"unsupported version {v} (this daemon speaks version {VERSION})")
+    if not isinstance(obj.get("type"), str):
+        _fail("type", "missing or not a string")
+    return obj
+
+
+def decode(
+    data: bytes | bytearray | memoryview, cls: type[T], *, max_bytes: int = MAX_CONTROL_BYTES
+) -> T:
+    """Parse and validate one message of a known kind; raises :class:`MessageError`."""
+    return decode_any(data, (cls,), max_bytes=max_bytes)  # type: ignore[return-value]
+
+
+def decode_any(
+    data: bytes | bytearray | memoryview,
+    classes: tuple[type[Message], ...],
+    *,
+    max_bytes: int = MAX_CONTROL_BYTES,
+) -> Message:
+    """Parse a message that may be any of ``classes`` (chosen by its ``type``)."""
+    obj = _load(data, max_bytes)
+    by_type = {c.TYPE: c for c in classes}
+    cls = by_type.get(obj["type"])
+    if cls is None:
+        _fail("type", f"{obj['type'][:40]!r} not accepted here (expected {', '.join(by_type)})")
+    return _from_obj(cls, obj)
+
+
+def decode_reply(data: bytes, cls: type[T]) -> T:
+    """Parse a reply; an error reply from the peer becomes a :class:`MessageError`."""
+    obj = _load(data, MAX_CONTROL_BYTES)
+    if obj["type"] == ErrorReply.TYPE:
+        err = _from_obj(ErrorReply, obj)
+        raise TransportError(f"peer rejected the request: {err.error}")
+    return decode(data, cls)
+
+
+def error_bytes(exc: BaseException | str) -> bytes:
+    """The error reply for a rejected message (text capped to the wire limit)."""
+    text = str(exc)
+    return ErrorReply(error=text[:MAX_ERROR_CHARS]).to_bytes()
+
+
+def encode_table(table: pa.Table) -> bytes:
+    """Serialise a result table as one Arrow IPC stream."""
+    import pyarrow as pa
+
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def decode_table(data: bytes | memoryview, *, max_bytes: int = MAX_RESULT_BYTES) -> pa.Table:
+    """Read an Arrow IPC stream back; anything else raises :class:`MessageError`."""
+    import pyarrow as pa
+
+    if len(data) > max_bytes:
+        _fail("result", f"{len(data)} bytes exceeds the limit of {max_bytes}")
+    try:
+        with pa.ipc.open_stream(pa.py_buffer(data)) as reader:
+            return reader.read_all()
+    except (pa.ArrowInvalid, pa.ArrowException, OSError) as exc:
+        _fail("result", f"not an Arrow IPC stream ({str(exc)[:80]})")
+    raise AssertionError("unreachable")
+
+
+_SLUG = re.compile(r"[^a-z0-9_-]+")
+
+
+def make_job_id(name: str, sha256: str, rand_hex: str) -> str:
+    """``<slug of name>-<8 hex of spec sha256>-<6 random hex>``."""
+    slug = _SLUG.sub("-", name.lower()).strip("-_")[:47] or "job"
+    if not slug[0].isalnum():
+        slug = "j" + slug[:46]
+    return f"{slug}-{sha256[:8]}-{rand_hex[:6]}"
+
+
+def as_mapping(msg: Message) -> Mapping[str, Any]:
+    return msg.to_obj()
