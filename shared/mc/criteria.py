@@ -1,0 +1,60 @@
+"""Pass/fail of each trajectory against the job's criteria (SPEC §9).
+
+Criteria are checked in a fixed order and the first one that fails is recorded:
+
+1. ``diverged``       the simulator's status is not OK (diverged beyond ``max_abs_err``,
+                      left the inclination domain, or produced NaN);
+2. ``max_abs_err``    the largest attitude error exceeds the bound;
+3. ``settle_within``  an attitude did not settle into the band by the time limit
+                      (a trajectory that never settles has a non-finite settle time);
+4. ``max_overshoot``  overshoot (fraction of the step) above the limit;
+5. ``max_saturated``  D saturated for longer than allowed.
+
+The *severity* of a trajectory orders counterexamples: ``inf`` for a non-OK status,
+else max_abs_err_rad / max_abs_err (> 1 means beyond the divergence bound), so the
+worst counterexample is the failed sample that strays furthest from its reference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from bpicert.shared.mc.spec import Criteria
+from numpy.typing import NDArray
+
+__all__ = ["CRITERIA", "evaluate"]
+
+CRITERIA = ("diverged", "max_abs_err", "settle_within", "max_overshoot", "max_saturated")
+
+
+def evaluate(
+    metrics: Mapping[str, NDArray], criteria: Criteria
+) -> tuple[NDArray[np.bool_], list[str | None], NDArray[np.float64]]:
+    """(passed (n,), first failed criterion per sample or None, severity (n,)).
+
+    ``metrics`` needs ``status``, ``max_abs_err_rad``, ``settle_min``, ``overshoot`` and
+    ``saturated_min``, each of shape ``(n,)``.
+    """
+    status = np.asarray(metrics["status"])
+    err = np.asarray(metrics["max_abs_err_rad"], float)
+    settle = np.asarray(metrics["settle_min"], float)
+    over = np.asarray(metrics["overshoot"], float)
+    sat = np.asarray(metrics["saturated_min"], float)
+    with np.errstate(invalid="ignore"):
+        fails = [
+            status != 0,
+            ~(err <= criteria.max_abs_err),
+            ~(settle <= criteria.settle_within),
+            ~(over <= criteria.max_overshoot),
+            ~(sat <= criteria.max_saturated),
+        ]
+        severity = np.where(status != 0, np.inf, err / criteria.max_abs_err)
+    severity = np.where(np.isnan(severity), np.inf, severity)
+    first: list[str | None] = [None] * status.shape[0]
+    for name, mask in zip(CRITERIA, fails, strict=True):
+        for i in np.flatnonzero(mask):
+            if first[i] is None:
+                first[i] = name
+    passed = np.array([f is None for f in first], dtype=bool)
+    return passed, first, severity.astype(float)

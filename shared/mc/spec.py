@@ -1,0 +1,583 @@
+"""The job spec: TOML in field units → a frozen, validated :class:`JobSpec` in m, rad, min.
+
+Layout (ARCHITECTURE.md, "Job spec")::
+
+    name, seed, fidelity, controller          top level
+    [tool]      rop, kdls, drop, turn, sensor_offset, delay      (quantity strings)
+    [gains]     kpi, kii, kpa, kia, gain_scale (numbers), compensator_terms, saturate, init
+    [scenario]  inc0, azi0, step_inc, step_azi, horizon, dt_out, min_inclination
+    [envelope]  param = { uniform = [lo, hi] } | { normal = { mean, sd, lo, hi } }
+                      | { log_uniform = [lo, hi] } | { fixed = v }
+    [regions]   axis = number of cells     (an axis must have a range in [envelope])
+    [criteria]  settle_band, settle_within, max_overshoot, max_abs_err, max_saturated
+    [certify]   epsilon, delta, samples_per_cell, chunk
+    [lmi]       notions, tol, batch
+
+Nominal values not given default to the paper's Table 3 (LFM scenario). The delay is
+``sensor_offset / rop`` per sample unless ``delay`` is given in [tool] or [envelope].
+
+Every problem is collected and raised at once as :class:`SpecErrors`, each one a
+:class:`SpecError` naming the dotted field, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from bpicert.shared.errors import SpecError, SpecErrors
+from bpicert.shared.mc.envelope import PARAMETERS, Distribution
+from bpicert.shared.mc.verdict import required_samples
+from bpicert.shared.simulation import DEG_PER_100FT, FT, MIN_INCLINATION_RAD
+from bpicert.shared.units import parse_quantity
+
+__all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "parse_spec", "load_spec"]
+
+FIDELITIES = ("lfm", "hfm")
+CONTROLLERS = ("bpi", "pi")
+#: relative cost of one output step per fidelity (the HFM resolves the drilling cycle)
+FIDELITY_COST = {"lfm": 1.0, "hfm": 20.0}
+
+#: paper Table 3 nominal values, internal units
+NOMINAL: Mapping[str, float] = MappingProxyType(
+    {
+        "rop": 200.0 * FT / 60.0,
+        "kdls": 8.0 * DEG_PER_100FT,
+        "drop": 1.0 * DEG_PER_100FT,
+        "turn": 0.5 * DEG_PER_100FT,
+        "sensor_offset": 14.997 * FT,
+        "inc0": math.pi / 6,
+        "azi0": math.pi / 6,
+        "step_inc": 0.015,
+        "step_azi": 0.015,
+        "kpi": 0.15,
+        "kii": 0.01,
+        "kpa": 0.13,
+        "kia": 0.01,
+        "gain_scale": 1.0,
+    }
+)
+
+_TOP = {
+    "name",
+    "seed",
+    "fidelity",
+    "controller",
+    "tool",
+    "gains",
+    "scenario",
+    "envelope",
+    "regions",
+    "criteria",
+    "certify",
+    "lmi",
+}
+_TOOL_EXTRA: set[str] = set()
+_GAINS_EXTRA = {"compensator_terms", "saturate", "init"}
+_SCENARIO_EXTRA = {"horizon", "dt_out", "min_inclination"}
+_CRITERIA = {"settle_band", "settle_within", "max_overshoot", "max_abs_err", "max_saturated"}
+_CERTIFY = {"epsilon", "delta", "samples_per_cell", "chunk"}
+_LMI = {"notions", "tol", "batch"}
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+@dataclass(frozen=True, slots=True)
+class Criteria:
+    """Pass/fail criteria per trajectory (SPEC §9), internal units.
+
+    settle_band : fraction of the step; settle_within : min; max_overshoot : fraction of
+    the step (``inf`` = no limit); max_abs_err : rad (also the simulators' divergence
+    bound); max_saturated : min with D saturated (``inf`` = no limit).
+    """
+
+    settle_band: float
+    settle_within: float
+    max_overshoot: float
+    max_abs_err: float
+    max_saturated: float
+
+
+@dataclass(frozen=True, slots=True)
+class Certify:
+    """ε, δ, the samples per cell (derived from ε, δ_cell unless overridden), chunk size."""
+
+    epsilon: float
+    delta: float
+    samples_per_cell: int | None
+    chunk: int
+
+
+@dataclass(frozen=True, slots=True)
+class LmiConfig:
+    """LMI notions run per cell, their bisection tolerance (rad), problems per unit."""
+
+    notions: tuple[str, ...]
+    tol: float
+    batch: int
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """A validated job, internal units. ``text`` is the exact TOML, ``sha256`` its hash.
+
+    nominal : parameter → value for every parameter of
+    :data:`~bpicert.shared.mc.envelope.PARAMETERS` except ``delay`` (present only when
+    given); envelope : the sampled parameters → :class:`Distribution` (canonical order);
+    regions : (axis, number of cells) in the order given.
+    """
+
+    name: str
+    seed: int
+    fidelity: tuple[str, ...]
+    controller: tuple[str, ...]
+    nominal: Mapping[str, float]
+    envelope: Mapping[str, Distribution]
+    regions: tuple[tuple[str, int], ...]
+    compensator_terms: int
+    saturate: bool
+    init: str
+    horizon: float
+    dt_out: float
+    min_inclination: float
+    criteria: Criteria
+    certify: Certify
+    lmi: LmiConfig
+    text: str
+    sha256: str
+    source: str = "<spec>"
+
+    @property
+    def n_cells(self) -> int:
+        return math.prod(n for _, n in self.regions)
+
+    @property
+    def delta_cell(self) -> float:
+        """δ spread over the cells by a union bound."""
+        return self.certify.delta / self.n_cells
+
+    @property
+    def n_required(self) -> int:
+        """Samples per cell that certify ε at δ_cell with zero failures."""
+        return required_samples(self.certify.epsilon, self.delta_cell)
+
+    @property
+    def samples_per_cell(self) -> int:
+        if self.certify.samples_per_cell is not None:
+            return self.certify.samples_per_cell
+        return self.n_required
+
+    @property
+    def delay_sampled(self) -> bool:
+        """True when delay is given (nominal or distribution), False when derived."""
+        return "delay" in self.envelope or "delay" in self.nominal
+
+    def distribution(self, name: str) -> Distribution:
+        """The parameter's distribution (a fixed one at its nominal value if not sampled)."""
+        if name in self.envelope:
+            return self.envelope[name]
+        return Distribution.fixed(self.nominal[name])
+
+    def work(self) -> float:
+        """Total relative work: samples × output steps × fidelity cost, summed."""
+        steps = self.horizon / self.dt_out
+        per = sum(FIDELITY_COST[f] for f in self.fidelity) * len(self.controller)
+        return self.n_cells * self.samples_per_cell * steps * per
+
+
+# -- parsing helpers: each returns a value or records a SpecError and returns None ---------
+
+
+class _Collector:
+    def __init__(self) -> None:
+        self.errors: list[SpecError] = []
+
+    def add(self, field: str, value: Any, allowed: str) -> None:
+        self.errors.append(SpecError(field, value, allowed))
+
+    def run(self, fn: Any, *args: Any, **kw: Any) -> Any:
+        try:
+            return fn(*args, **kw)
+        except SpecError as exc:
+            self.errors.append(exc)
+            return None
+
+    def table(self, doc: Mapping[str, Any], key: str, allowed: set[str]) -> dict[str, Any]:
+        value = doc.get(key, {})
+        if not isinstance(value, dict):
+            self.add(key, value, "expected a table [" + key + "]")
+            return {}
+        for k in value:
+            if k not in allowed:
+                self.add(
+                    f"{key}.{k}", value[k], f"unknown key; allowed: {', '.join(sorted(allowed))}"
+                )
+        return value
+
+
+def _number(
+    c: _Collector,
+    field: str,
+    value: Any,
+    *,
+    lo: float = -math.inf,
+    lo_open: bool = False,
+    hi: float = math.inf,
+    hi_open: bool = False,
+) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        c.add(field, value, "expected a plain number")
+        return None
+    v = float(value)
+    if not math.isfinite(v):
+        c.add(field, value, "expected a finite number")
+        return None
+    if v < lo or (lo_open and v == lo) or v > hi or (hi_open and v == hi):
+        lb = "(" if lo_open else "["
+        rb = ")" if hi_open else "]"
+        c.add(field, value, f"expected a number in {lb}{lo:g}, {hi:g}{rb}")
+        return None
+    return v
+
+
+def _integer(c: _Collector, field: str, value: Any, lo: int, hi: int) -> int | None:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        c.add(field, value, f"expected an integer in {lo}..{hi}")
+        return None
+    return value
+
+
+def _scalar(c: _Collector, field: str, name: str, value: Any) -> float | None:
+    """A parameter's value: a quantity string with its dimension, or a plain number."""
+    dim = PARAMETERS[name].dimension
+    if dim is None:
+        return _number(c, field, value)
+    return c.run(parse_quantity, value, dim, field=field)
+
+
+def _names(c: _Collector, field: str, value: Any, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    items = [value] if isinstance(value, str) else value
+    if not isinstance(items, list) or not items or not all(isinstance(v, str) for v in items):
+        c.add(field, value, f"expected a name or a non-empty list of names from {list(allowed)}")
+        return ()
+    bad = [v for v in items if v not in allowed]
+    if bad:
+        c.add(field, bad[0], f"allowed: {list(allowed)}")
+        return ()
+    if len(set(items)) != len(items):
+        c.add(field, value, "each name at most once")
+        return ()
+    return tuple(items)
+
+
+def _distribution(c: _Collector, name: str, value: Any) -> Distribution | None:
+    field = f"envelope.{name}"
+    kinds = (
+        "{ uniform = [lo, hi] }, { normal = { mean, sd, lo, hi } }, "
+        "{ log_uniform = [lo, hi] } or { fixed = v }"
+    )
+    if not isinstance(value, dict) or len(value) != 1:
+        c.add(field, value, f"expected exactly one of {kinds}")
+        return None
+    ((kind, arg),) = value.items()
+    sub = f"{field}.{kind}"
+    if kind == "fixed":
+        v = _scalar(c, sub, name, arg)
+        return None if v is None else Distribution.fixed(v)
+    if kind in ("uniform", "log_uniform"):
+        if not isinstance(arg, list) or len(arg) != 2:
+            c.add(sub, arg, "expected a list [lo, hi]")
+            return None
+        lo, hi = (_scalar(c, f"{sub}[{i}]", name, a) for i, a in enumerate(arg))
+        if lo is None or hi is None:
+            return None
+        if hi < lo:
+            c.add(field, arg, "an empty range: expected lo ≤ hi")
+            return None
+        if kind == "log_uniform" and lo <= 0:
+            c.add(sub, arg, "log_uniform needs 0 < lo ≤ hi")
+            return None
+        return Distribution(kind, lo, hi)
+    if kind == "normal":
+        keys = {"mean", "sd", "lo", "hi"}
+        if not isinstance(arg, dict) or set(arg) != keys:
+            c.add(sub, arg, "expected { mean = …, sd = …, lo = …, hi = … } (truncated normal)")
+            return None
+        vals = {k: _scalar(c, f"{sub}.{k}", name, arg[k]) for k in sorted(keys)}
+        if any(v is None for v in vals.values()):
+            return None
+        mean, sd, lo, hi = (float(vals[k]) for k in ("mean", "sd", "lo", "hi"))  # type: ignore[arg-type]
+        if not sd > 0:
+            c.add(f"{sub}.sd", arg["sd"], "expected a positive standard deviation")
+            return None
+        if not lo < hi:
+            c.add(field, arg, "an empty range: expected lo < hi")
+            return None
+        if (lo - mean) / sd > 30 or (mean - hi) / sd > 30:
+            c.add(field, arg, "the range [lo, hi] must not lie 30 sd away from the mean")
+            return None
+        return Distribution("normal", lo, hi, mean, sd)
+    c.add(field, value, f"unknown distribution {kind!r}; expected one of {kinds}")
+    return None
+
+
+def _range_checks(c: _Collector, name: str, field: str, dist: Distribution, shown: Any) -> None:
+    p = PARAMETERS[name]
+    if p.positive and dist.lo <= 0:
+        c.add(field, shown, f"{name} must be positive (> 0) everywhere")
+    if p.nonneg and dist.lo < 0:
+        c.add(field, shown, f"{name} must be ≥ 0 everywhere")
+
+
+def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = None) -> JobSpec:
+    """Parse and validate a job spec.
+
+    Parameters
+    ----------
+    text : str
+        The TOML text.
+    source : str
+        Where it came from (shown in messages about the file as a whole).
+    max_work : float, optional
+        Refuse jobs whose :meth:`JobSpec.work` (samples × output steps × fidelity cost)
+        exceeds this.
+
+    Raises
+    ------
+    SpecErrors
+        Every problem found, each naming its dotted field.
+    """
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecErrors([SpecError("spec", source, f"not valid TOML: {exc}")]) from None
+    c = _Collector()
+    for k in doc:
+        if k not in _TOP:
+            c.add(k, doc[k], f"unknown key; allowed: {', '.join(sorted(_TOP))}")
+
+    name = doc.get("name")
+    if not isinstance(name, str) or not _NAME.match(name):
+        c.add("name", name, "expected a name of letters, digits, '_', '.', '-' (≤ 64 chars)")
+    seed = _integer(c, "seed", doc.get("seed"), 0, 2**63 - 1)
+    fidelity = _names(c, "fidelity", doc.get("fidelity", "lfm"), FIDELITIES)
+    controller = _names(c, "controller", doc.get("controller", ["bpi", "pi"]), CONTROLLERS)
+
+    tool_keys = {n for n, p in PARAMETERS.items() if p.section == "tool"} | _TOOL_EXTRA
+    gain_keys = {n for n, p in PARAMETERS.items() if p.section == "gains"} | _GAINS_EXTRA
+    scen_keys = {n for n, p in PARAMETERS.items() if p.section == "scenario"} | _SCENARIO_EXTRA
+    tool = c.table(doc, "tool", tool_keys)
+    gains = c.table(doc, "gains", gain_keys)
+    scenario = c.table(doc, "scenario", scen_keys)
+
+    nominal: dict[str, float] = dict(NOMINAL)
+    for section, table in (("tool", tool), ("gains", gains), ("scenario", scenario)):
+        for key, value in table.items():
+            if key not in PARAMETERS or PARAMETERS[key].section != section:
+                continue
+            field = f"{section}.{key}"
+            v = _scalar(c, field, key, value)
+            if v is not None:
+                _range_checks(c, key, field, Distribution.fixed(v), value)
+                nominal[key] = v
+
+    nc = _integer(c, "gains.compensator_terms", gains.get("compensator_terms", 3), 1, 30)
+    saturate = gains.get("saturate", True)
+    if not isinstance(saturate, bool):
+        c.add("gains.saturate", saturate, "expected true or false")
+    init = gains.get("init", "equilibrium")
+    if init not in ("equilibrium", "zero"):
+        c.add("gains.init", init, "allowed: 'equilibrium', 'zero'")
+
+    def _time(
+        table: dict[str, Any], field: str, key: str, default: float, positive: bool = True
+    ) -> float | None:
+        if key not in table:
+            return default
+        v = c.run(parse_quantity, table[key], "time", field=field)
+        if v is not None and (v <= 0 if positive else v < 0):
+            c.add(
+                field, table[key], "expected a positive time" if positive else "expected a time ≥ 0"
+            )
+            return None
+        return v
+
+    horizon = _time(scenario, "scenario.horizon", "horizon", 400.0)
+    dt_out = _time(scenario, "scenario.dt_out", "dt_out", 1.0)
+    if horizon is not None and dt_out is not None and dt_out > horizon:
+        c.add("scenario.dt_out", scenario.get("dt_out"), "expected an output step ≤ the horizon")
+    min_inc = MIN_INCLINATION_RAD
+    if "min_inclination" in scenario:
+        v = c.run(
+            parse_quantity, scenario["min_inclination"], "angle", field="scenario.min_inclination"
+        )
+        if v is not None and not 0 < v < math.pi / 4:
+            c.add(
+                "scenario.min_inclination",
+                scenario["min_inclination"],
+                "expected an angle in (0, 45 deg)",
+            )
+        elif v is not None:
+            min_inc = v
+
+    env_raw = c.table(doc, "envelope", set(PARAMETERS))
+    envelope: dict[str, Distribution] = {}
+    for key in PARAMETERS:  # canonical order, whatever the file's order
+        if key in env_raw:
+            d = _distribution(c, key, env_raw[key])
+            if d is not None:
+                _range_checks(c, key, f"envelope.{key}", d, env_raw[key])
+                envelope[key] = d
+
+    # the kinematic model is singular at θ_inc → 0 and π: the whole envelope must stay clear
+    inc0 = envelope.get("inc0", Distribution.fixed(nominal["inc0"]))
+    step = envelope.get("step_inc", Distribution.fixed(nominal["step_inc"]))
+    inc_field = "envelope.inc0" if "inc0" in envelope else "scenario.inc0"
+    inc_lo = min(inc0.lo, inc0.lo + step.lo)
+    inc_hi = max(inc0.hi, inc0.hi + step.hi)
+    if inc_lo < min_inc:
+        c.add(
+            inc_field,
+            f"{math.degrees(inc_lo):.4g} deg (inc0 + step_inc at its lowest)",
+            f"the inclination must stay ≥ {math.degrees(min_inc):.4g} deg (model singular at 0)",
+        )
+    if inc_hi > math.pi - min_inc:
+        c.add(
+            inc_field,
+            f"{math.degrees(inc_hi):.4g} deg (inc0 + step_inc at its highest)",
+            f"the inclination must stay ≤ {180 - math.degrees(min_inc):.4g} deg",
+        )
+    regions_raw = c.table(doc, "regions", set(PARAMETERS))
+    regions: list[tuple[str, int]] = []
+    for key, value in regions_raw.items():
+        field = f"regions.{key}"
+        n = _integer(c, field, value, 1, 1000)
+        if n is None:
+            continue
+        d = envelope.get(key)
+        if d is None:
+            if key not in env_raw:
+                c.add(
+                    field,
+                    key,
+                    f"a region axis must be sampled in [envelope]; sampled: "
+                    f"{sorted(envelope) or 'none'}",
+                )
+            continue
+        if d.kind == "fixed" or d.width <= 0:
+            c.add(field, key, f"a region axis needs a range in [envelope], not {d.describe()}")
+            continue
+        regions.append((key, n))
+
+    crit = c.table(doc, "criteria", _CRITERIA)
+    settle_band = _number(
+        c, "criteria.settle_band", crit.get("settle_band", 0.1), lo=0, lo_open=True, hi=1
+    )
+    settle_within = _time(crit, "criteria.settle_within", "settle_within", horizon or 400.0)
+    if settle_within is not None and horizon is not None and settle_within > horizon:
+        c.add(
+            "criteria.settle_within",
+            crit.get("settle_within"),
+            "expected a time ≤ scenario.horizon",
+        )
+    max_overshoot = math.inf
+    if "max_overshoot" in crit:
+        max_overshoot = _number(c, "criteria.max_overshoot", crit["max_overshoot"], lo=0) or 0.0
+    max_abs_err = 0.5
+    if "max_abs_err" in crit:
+        v = c.run(parse_quantity, crit["max_abs_err"], "angle", field="criteria.max_abs_err")
+        if v is not None and v <= 0:
+            c.add("criteria.max_abs_err", crit["max_abs_err"], "expected a positive angle")
+        elif v is not None:
+            max_abs_err = v
+    max_sat = _time(crit, "criteria.max_saturated", "max_saturated", math.inf, positive=False)
+
+    cert = c.table(doc, "certify", _CERTIFY)
+    eps = _number(
+        c, "certify.epsilon", cert.get("epsilon", 0.05), lo=0, lo_open=True, hi=1, hi_open=True
+    )
+    delta = _number(
+        c, "certify.delta", cert.get("delta", 1e-2), lo=0, lo_open=True, hi=1, hi_open=True
+    )
+    spc = None
+    if "samples_per_cell" in cert:
+        spc = _integer(c, "certify.samples_per_cell", cert["samples_per_cell"], 1, 10**7)
+    chunk = _integer(c, "certify.chunk", cert.get("chunk", 256), 1, 10**7)
+
+    lmi_raw = c.table(doc, "lmi", _LMI)
+    from bpicert.shared.lmi.result import NOTIONS
+
+    notions: tuple[str, ...] = ()
+    if "notions" in lmi_raw:
+        raw = lmi_raw["notions"]
+        notions = () if raw == [] else _names(c, "lmi.notions", raw, tuple(NOTIONS))
+    tol = _number(c, "lmi.tol", lmi_raw.get("tol", 1e-4), lo=1e-8, hi=0.1)
+    batch = _integer(c, "lmi.batch", lmi_raw.get("batch", 4), 1, 1000)
+
+    if c.errors:
+        raise SpecErrors(c.errors)
+
+    spec = JobSpec(
+        name=str(name),
+        seed=int(seed),  # type: ignore[arg-type]
+        fidelity=fidelity,
+        controller=controller,
+        nominal=MappingProxyType(nominal),
+        envelope=MappingProxyType(envelope),
+        regions=tuple(regions),
+        compensator_terms=int(nc),  # type: ignore[arg-type]
+        saturate=bool(saturate),
+        init=str(init),
+        horizon=float(horizon),  # type: ignore[arg-type]
+        dt_out=float(dt_out),  # type: ignore[arg-type]
+        min_inclination=min_inc,
+        criteria=Criteria(
+            float(settle_band),
+            float(settle_within),
+            float(max_overshoot),  # type: ignore[arg-type]
+            max_abs_err,
+            float(max_sat),
+        ),  # type: ignore[arg-type]
+        certify=Certify(float(eps), float(delta), spc, int(chunk)),  # type: ignore[arg-type]
+        lmi=LmiConfig(notions, float(tol), int(batch)),  # type: ignore[arg-type]
+        text=text,
+        sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
+        source=source,
+    )
+    if max_work is not None and spec.work() > max_work:
+        driver = "certify.samples_per_cell" if spc is not None else "certify.epsilon"
+        raise SpecErrors(
+            [
+                SpecError(
+                    driver,
+                    f"{spec.work():.3g} units of work ({spec.n_cells} cells × "
+                    f"{spec.samples_per_cell} samples × {spec.horizon / spec.dt_out:g} steps × "
+                    f"{len(spec.fidelity)} fidelities × {len(spec.controller)} controllers)",
+                    f"at most {max_work:.3g}: fewer samples or cells, a shorter horizon "
+                    "or a larger dt_out",
+                )
+            ]
+        )
+    return spec
+
+
+def load_spec(path: str | Path, *, max_work: float | None = None) -> JobSpec:
+    """Read and parse a job spec file; an unreadable file is a SpecError on ``spec``."""
+    p = Path(path)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecErrors(
+            [
+                SpecError(
+                    "spec", str(p), f"a readable UTF-8 TOML file ({exc.__class__.__name__}: {exc})"
+                )
+            ]
+        ) from None
+    return parse_spec(text, source=str(p), max_work=max_work)
