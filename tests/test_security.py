@@ -1,0 +1,522 @@
+"""The production router config (deploy/zenoh/router-secure.json5) on loopback, for real.
+
+A throwaway CA and role certificates are made with trustme; the committed configs are loaded
+with zenoh, only their certificate paths, endpoints and passwords substituted, and a router
+process is started from the result. Router-level tests use plain Zenoh sessions on the bpicert
+keys; the daemon-level tests run the real ``bpicert`` daemons against the same router.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+trustme = pytest.importorskip("trustme")
+
+from bpicert.services.keys import Keys  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+ZDIR = ROOT / "deploy" / "zenoh"
+ROLES = ("worker", "operator", "service", "router")
+KEYS = Keys("sec")
+
+pytestmark = [pytest.mark.zenoh]
+
+
+# ---------------------------------------------------------------------------------------------
+# PKI and config materialisation
+
+
+@dataclass
+class Pki:
+    dir: Path
+    passwords: dict[str, str]
+
+
+def _issue(ca: Any, cn: str, out: Path, name: str) -> None:
+    cert = ca.issue_cert("localhost", "127.0.0.1", common_name=cn)
+    cert.private_key_pem.write_to_path(str(out / f"{name}.key"))
+    cert.cert_chain_pems[0].write_to_path(str(out / f"{name}.pem"))
+
+
+def make_pki(out: Path) -> Pki:
+    """A CA, one certificate per role (CN bpicert-<role>), a rogue CA's worker cert, users file."""
+    out.mkdir(parents=True, exist_ok=True)
+    ca = trustme.CA()
+    ca.cert_pem.write_to_path(str(out / "ca.pem"))
+    for role in ROLES:
+        _issue(ca, f"bpicert-{role}", out, role)
+    _issue(trustme.CA(), "bpicert-worker", out, "rogue-worker")
+    passwords = {role: f"{role}-{os.urandom(6).hex()}" for role in ROLES}
+    (out / "zenoh-users.txt").write_text("".join(f"{r}:{p}\n" for r, p in passwords.items()))
+    return Pki(out, passwords)
+
+
+def committed(name: str) -> dict[str, Any]:
+    """The committed config as zenoh parsed it (every key, defaults filled in)."""
+    return json.loads(str(zenoh.Config.from_file(str(ZDIR / name))))
+
+
+# values zenoh may hold either as a list or as a per-mode dict: compared whole
+_LEAVES = {"listen/endpoints", "connect/endpoints"}
+
+
+def flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict) and prefix not in _LEAVES:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(flatten(v, f"{prefix}/{k}" if prefix else k))
+        return out
+    return {prefix: d}
+
+
+def _set(d: dict[str, Any], path: str, value: Any) -> None:
+    *parents, last = path.split("/")
+    for p in parents:
+        d = d[p]
+    d[last] = value
+
+
+TLS_PATHS = [
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+]
+
+
+def materialize(
+    name: str, pki: Pki, *, listen: list[str] | None = None, connect: list[str] | None = None,
+    password: str | None = None, edits: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], set[str]]:
+    """Load ``name``, point it at ``pki`` and loopback; return the config and the keys changed."""
+    conf = committed(name)
+    flat = flatten(conf)
+    changed: set[str] = set()
+    for path in TLS_PATHS:
+        value = flat.get(path)
+        if isinstance(value, str):
+            assert value.startswith("/etc/bpicert/tls/"), (name, path, value)
+            _set(conf, path, str(pki.dir / Path(value).name))
+            changed.add(path)
+    dict_path = "transport/auth/usrpwd/dictionary_file"
+    if isinstance(flat.get(dict_path), str):
+        _set(conf, dict_path, str(pki.dir / "zenoh-users.txt"))
+        changed.add(dict_path)
+    user = flat.get("transport/auth/usrpwd/user")
+    if isinstance(user, str):
+        _set(conf, "transport/auth/usrpwd/password", password or pki.passwords[user])
+        changed.add("transport/auth/usrpwd/password")
+    if listen is not None:
+        _set(conf, "listen/endpoints", listen)
+        changed.add("listen/endpoints")
+    if connect is not None:
+        _set(conf, "connect/endpoints", connect)
+        changed.add("connect/endpoints")
+    for path, value in (edits or {}).items():
+        _set(conf, path, value)
+        changed.add(path)
+    return conf, changed
+
+
+def write_config(conf: dict[str, Any], path: Path) -> Path:
+    path.write_text(json.dumps(conf, indent=1))
+    zenoh.Config.from_file(str(path))  # still a valid config after substitution
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ---------------------------------------------------------------------------------------------
+# processes and sessions
+
+_ROUTER_SCRIPT = """
+import signal, sys, zenoh
+stop = {signal.SIGTERM, signal.SIGINT}
+signal.pthread_sigmask(signal.SIG_BLOCK, stop)
+zenoh.init_log_from_env_or("error")
+with zenoh.open(zenoh.Config.from_file(sys.argv[1])):
+    signal.sigwait(stop)
+"""
+
+
+def _has_cli(name: str) -> bool:
+    import importlib.util
+
+    from bpicert.services.cli import COMMANDS
+
+    module = COMMANDS[name][0].split(":")[0]
+    return importlib.util.find_spec(module) is not None
+
+
+def bpicert_exe() -> str:
+    return str(Path(sys.executable).with_name("bpicert"))
+
+
+def start_router(config: Path) -> subprocess.Popen[str]:
+    """``bpicert router --config`` once it exists on main; a plain zenoh router until then."""
+    if _has_cli("router"):
+        cmd = [bpicert_exe(), "router", "--config", str(config)]
+    else:
+        cmd = [sys.executable, "-c", _ROUTER_SCRIPT, str(config)]
+    with open(config.with_suffix(".log"), "w") as log:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc: subprocess.Popen[str], timeout: float = 15.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def open_client(conf: dict[str, Any], deadline: float = 20.0) -> Any:
+    """Open a client session, retrying while the router is still starting."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+        except zenoh.ZError:
+            if time.monotonic() - t0 > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def refused(conf: dict[str, Any]) -> str:
+    """Assert zenoh.open fails with this config; return the error text."""
+    with pytest.raises(zenoh.ZError) as info:
+        session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+        session.close()
+    return str(info.value)
+
+
+def get_until(session: Any, key: str, payload: bytes = b"{}", deadline: float = 10.0) -> list[bytes]:
+    """Query until a reply arrives (right after connect a get may see no queryable yet)."""
+    t0 = time.monotonic()
+    while True:
+        replies = [r.ok.payload.to_bytes() for r in session.get(key, payload=payload, timeout=2.0)
+                   if r.ok is not None]
+        if replies or time.monotonic() - t0 > deadline:
+            return replies
+        time.sleep(0.1)
+
+
+def get_once(session: Any, key: str, timeout: float = 1.5) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(key, payload=b"{}", timeout=timeout)
+            if r.ok is not None]
+
+
+def wait_for(pred: Callable[[], bool], deadline: float = 10.0) -> bool:
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+@dataclass
+class Secure:
+    pki: Pki
+    port: int
+    router: subprocess.Popen[str]
+
+    @property
+    def endpoint(self) -> str:
+        return f"tls/localhost:{self.port}"
+
+    def client(self, role: str, **kw: Any) -> dict[str, Any]:
+        conf, _ = materialize(f"client-{role}.json5", self.pki, connect=[self.endpoint], **kw)
+        return conf
+
+    def client_file(self, role: str, path: Path, **kw: Any) -> Path:
+        return write_config(self.client(role, **kw), path)
+
+
+@pytest.fixture(scope="module")
+def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Secure]:
+    tmp = tmp_path_factory.mktemp("secure")
+    pki = make_pki(tmp / "pki")
+    port = free_port()
+    conf, _ = materialize("router-secure.json5", pki, listen=[f"tls/localhost:{port}"])
+    router = start_router(write_config(conf, tmp / "router.json5"))
+    env = Secure(pki, port, router)
+    try:
+        # the router is up once a valid client gets in
+        open_client(env.client("service")).close()
+        yield env
+    finally:
+        stop(router)
+
+
+class Service:
+    """A stand-in coordinator/aggregator on the service credentials: answers every queryable."""
+
+    def __init__(self, conf: dict[str, Any], keys: Keys = KEYS) -> None:
+        self.session = open_client(conf)
+        self.seen: list[str] = []
+        self.tokens: list[tuple[str, str]] = []
+        self._lock = threading.Lock()
+        self._decl = [
+            self.session.declare_queryable(k, self._answer)
+            for k in (keys.submit, keys.cancel, keys.status, keys.lease, keys.renew, keys.release,
+                      keys.done, keys.result)
+        ]
+        self._decl.append(self.session.liveliness().declare_subscriber(
+            keys.worker_token("**"), self._token))
+
+    def _answer(self, query: Any) -> None:
+        with self._lock:
+            self.seen.append(str(query.key_expr))
+        query.reply(query.key_expr, b"ok")
+
+    def _token(self, sample: Any) -> None:
+        with self._lock:
+            self.tokens.append((str(sample.key_expr), str(sample.kind)))
+
+    def close(self) -> None:
+        for d in self._decl:
+            d.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def service(secure: Secure) -> Iterator[Service]:
+    svc = Service(secure.client("service"))
+    try:
+        yield svc
+    finally:
+        svc.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the committed files and their substitution
+
+
+def test_substitution_changes_only_paths_endpoints_and_passwords(tmp_path: Path) -> None:
+    pki = make_pki(tmp_path / "pki")
+    for name in sorted(p.name for p in ZDIR.glob("*.json5")):
+        original = flatten(committed(name))
+        conf, changed = materialize(name, pki, listen=["tls/localhost:1"], connect=["tls/localhost:2"])
+        after = flatten(json.loads(str(zenoh.Config.from_file(str(write_config(conf, tmp_path / name))))))
+        differ = {k for k in original.keys() | after.keys() if original.get(k) != after.get(k)}
+        assert differ <= changed, (name, differ - changed)
+        allowed = {"listen/endpoints", "connect/endpoints", "transport/auth/usrpwd/password",
+                   "transport/auth/usrpwd/dictionary_file", *TLS_PATHS}
+        assert changed <= allowed, (name, changed - allowed)
+
+
+def test_secure_configs_require_tls_mtls_and_credentials() -> None:
+    for name in ("router-secure.json5", "router-site-a.json5", "router-site-b.json5"):
+        flat = flatten(committed(name))
+        assert flat["transport/link/protocols"] == ["tls"], name
+        assert flat["transport/link/tls/enable_mtls"] is True, name
+        assert flat["access_control/enabled"] is True, name
+        assert flat["access_control/default_permission"] == "deny", name
+        assert flat["transport/auth/usrpwd/dictionary_file"], name
+    for role in ("worker", "operator", "service"):
+        flat = flatten(committed(f"client-{role}.json5"))
+        assert flat["mode"] == "client"
+        assert flat["transport/link/tls/enable_mtls"] is True
+        assert flat["transport/link/tls/connect_certificate"].endswith(f"/{role}.pem")
+        assert flat["transport/auth/usrpwd/user"] == role
+        assert flat["transport/auth/usrpwd/password"].startswith("CHANGE-ME"), "placeholder only"
+
+
+def test_site_routers_share_the_production_acl_and_tls() -> None:
+    base = committed("router-secure.json5")
+    for name in ("router-site-a.json5", "router-site-b.json5"):
+        site = committed(name)
+        if name == "router-site-b.json5":
+            # the one deliberate difference: the router it dialled never sent it a user name
+            (router,) = [s for s in site["access_control"]["subjects"] if s["id"] == "router"]
+            assert router["usernames"] is None and router["cert_common_names"] == ["bpicert-router"]
+            router["usernames"] = ["router"]
+        assert site["access_control"] == base["access_control"], name
+        assert site["transport"]["link"] == base["transport"]["link"], name
+    b = committed("router-site-b.json5")
+    assert b["connect"]["endpoints"] and b["transport"]["auth"]["usrpwd"]["user"] == "router"
+
+
+def test_acl_covers_every_key_the_services_use() -> None:
+    """Each key in services/keys.py is allowed to some role: a new key needs an ACL decision."""
+    acl = committed("router-secure.json5")["access_control"]
+    granted = {ke for rule in acl["rules"] for ke in rule["key_exprs"]}
+    k = Keys("ns")
+    used = [k.submit, k.cancel, k.status, k.lease, k.renew, k.done, k.result, k.events("j1"),
+            k.worker_token("w1")]
+    for attr in ("release",):
+        if hasattr(k, attr):
+            used.append(getattr(k, attr))
+    if hasattr(k, "service_token"):
+        used.append(k.service_token("coordinator", "c1"))
+    for key in used:
+        assert any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted
+                   if ke != "bpicert/**"), key
+
+
+# ---------------------------------------------------------------------------------------------
+# the production router, router-level
+
+
+@pytest.mark.slow
+def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service) -> None:
+    with open_client(secure.client("worker")) as worker, open_client(secure.client("operator")) as op:
+        # granted: worker leases, renews, sends results, holds a token; operator submits
+        assert get_until(worker, KEYS.lease) == [b"ok"]
+        assert get_once(worker, KEYS.renew) == [b"ok"]
+        assert get_once(worker, KEYS.result) == [b"ok"]
+        token = worker.liveliness().declare_token(KEYS.worker_token("w1"))
+        assert wait_for(lambda: (KEYS.worker_token("w1"), "SampleKind.PUT") in service.tokens)
+        assert get_until(op, KEYS.submit) == [b"ok"]
+        assert get_once(op, KEYS.cancel) == [b"ok"]
+        assert get_once(op, KEYS.status) == [b"ok"]
+        events: list[bytes] = []
+        sub = op.declare_subscriber(KEYS.events("**"), lambda s: events.append(s.payload.to_bytes()))
+
+        def published() -> bool:
+            service.session.put(KEYS.events("j1"), b"progress")
+            return bool(events)
+
+        assert wait_for(published)
+
+        # refused: the worker submits, cancels, reads status, plays aggregator; nobody wildcards
+        before = list(service.seen)
+        for key in (KEYS.submit, KEYS.cancel, KEYS.status, KEYS.done):
+            assert get_once(worker, key) == [], key
+        assert get_once(worker, f"{KEYS.prefix}/**") == []
+        assert get_once(op, f"{KEYS.prefix}/**") == []
+        # the router's admin space (a session always answers for its own, so name the router)
+        router_zid = str(op.info.routers_zid()[0])
+        assert get_once(op, f"@/{router_zid}/**") == []
+        assert service.seen == before, "a denied query reached the service"
+        # a worker cannot subscribe to events nor publish them (its own session still delivers
+        # its own put to its own subscriber, which is local and not what is checked)
+        wevents: list[bytes] = []
+        wsub = worker.declare_subscriber(KEYS.events("**"), lambda s: wevents.append(s.payload.to_bytes()))
+        worker.put(KEYS.events("j1"), b"forged")
+        service.session.put(KEYS.events("j2"), b"progress-2")
+        assert wait_for(lambda: b"progress-2" in events)
+        time.sleep(0.5)
+        assert b"progress-2" not in wevents and b"forged" not in events
+        token.undeclare()
+        assert wait_for(lambda: (KEYS.worker_token("w1"), "SampleKind.DELETE") in service.tokens)
+        sub.undeclare()
+        wsub.undeclare()
+
+
+@pytest.mark.slow
+def test_a_worker_cannot_impersonate_the_coordinator(secure: Secure) -> None:
+    with open_client(secure.client("worker")) as rogue, open_client(secure.client("operator")) as op:
+        seen: list[str] = []
+        q = rogue.declare_queryable(KEYS.submit, lambda query: (seen.append("x"),
+                                                                 query.reply(query.key_expr, b"fake")))
+        t = rogue.liveliness().declare_token(KEYS.service_token("coordinator", "fake")
+                                             if hasattr(KEYS, "service_token")
+                                             else f"{KEYS.prefix}/alive/coordinator/fake")
+        time.sleep(0.5)
+        assert get_once(op, KEYS.submit) == [] and seen == []
+        with open_client(secure.client("service")) as svc:
+            alive = [str(r.ok.key_expr) for r in svc.liveliness().get(f"{KEYS.prefix}/alive/**",
+                                                                      timeout=1.5) if r.ok]
+        assert alive == []
+        t.undeclare()
+        q.undeclare()
+
+
+def test_wrong_password_is_refused(secure: Secure, service: Service) -> None:
+    refused(secure.client("worker", password="not-the-password"))
+    # the right password of another role does not fit this certificate's user either
+    refused(secure.client("worker", password=secure.pki.passwords["operator"]))
+    assert service.seen == []
+
+
+def test_missing_credentials_are_refused(secure: Secure, service: Service) -> None:
+    refused(secure.client("worker", edits={"transport/auth/usrpwd/user": None,
+                                           "transport/auth/usrpwd/password": None}))
+    assert service.seen == []
+
+
+def test_missing_client_certificate_is_refused(secure: Secure, service: Service) -> None:
+    no_cert = {"transport/link/tls/enable_mtls": False,
+               "transport/link/tls/connect_private_key": None,
+               "transport/link/tls/connect_certificate": None}
+    refused(secure.client("worker", edits=no_cert))
+    assert service.seen == []
+
+
+def test_certificate_from_another_ca_is_refused(secure: Secure, service: Service) -> None:
+    conf = secure.client("worker")
+    tls = conf["transport"]["link"]["tls"]
+    tls["connect_private_key"] = str(secure.pki.dir / "rogue-worker.key")
+    tls["connect_certificate"] = str(secure.pki.dir / "rogue-worker.pem")
+    refused(conf)
+
+
+def test_plain_tcp_is_refused(secure: Secure) -> None:
+    conf = json.loads(str(zenoh.Config.from_file(str(ZDIR / "client.json5"))))
+    conf["connect"]["endpoints"] = [f"tcp/127.0.0.1:{secure.port}"]
+    refused(conf)
+
+
+def test_credentials_of_one_role_with_the_certificate_of_another_get_nothing(
+    secure: Secure, service: Service
+) -> None:
+    # operator's user and password, worker's certificate: authenticated, but no subject matches
+    conf = secure.client("operator")
+    tls = conf["transport"]["link"]["tls"]
+    tls["connect_private_key"] = str(secure.pki.dir / "worker.key")
+    tls["connect_certificate"] = str(secure.pki.dir / "worker.pem")
+    with open_client(conf) as mixed:
+        assert get_once(mixed, KEYS.submit) == [] and get_once(mixed, KEYS.lease) == []
+    assert service.seen == []
+
+
+@pytest.mark.slow
+def test_two_sites_a_worker_at_site_b_reaches_the_coordinator_at_site_a(tmp_path: Path) -> None:
+    pki = make_pki(tmp_path / "pki")
+    port_a, port_b = free_port(), free_port()
+    a, _ = materialize("router-site-a.json5", pki, listen=[f"tls/localhost:{port_a}"])
+    b, _ = materialize("router-site-b.json5", pki, listen=[f"tls/localhost:{port_b}"],
+                       connect=[f"tls/localhost:{port_a}"])
+    ra = start_router(write_config(a, tmp_path / "a.json5"))
+    rb = start_router(write_config(b, tmp_path / "b.json5"))
+    try:
+        def client(role: str, port: int) -> dict[str, Any]:
+            return materialize(f"client-{role}.json5", pki, connect=[f"tls/localhost:{port}"])[0]
+
+        svc = Service(client("service", port_a))
+        try:
+            with open_client(client("worker", port_b)) as worker:
+                assert get_until(worker, KEYS.lease, deadline=20.0) == [b"ok"]
+                worker.liveliness().declare_token(KEYS.worker_token("wb"))
+                assert wait_for(lambda: (KEYS.worker_token("wb"), "SampleKind.PUT") in svc.tokens)
+                # site B's own ACL still applies to its clients
+                assert get_once(worker, KEYS.submit) == []
+                assert KEYS.submit not in svc.seen
+        finally:
+            svc.close()
+    finally:
+        stop(rb)
+        stop(ra)
