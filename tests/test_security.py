@@ -100,8 +100,13 @@ TLS_PATHS = [
 
 
 def materialize(
-    name: str, pki: Pki, *, listen: list[str] | None = None, connect: list[str] | None = None,
-    password: str | None = None, edits: dict[str, Any] | None = None,
+    name: str,
+    pki: Pki,
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    password: str | None = None,
+    edits: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], set[str]]:
     """Load ``name``, point it at ``pki`` and loopback; return the config and the keys changed."""
     conf = committed(name)
@@ -211,20 +216,28 @@ def refused(conf: dict[str, Any]) -> str:
     return str(info.value)
 
 
-def get_until(session: Any, key: str, payload: bytes = b"{}", deadline: float = 10.0) -> list[bytes]:
+def get_until(
+    session: Any, key: str, payload: bytes = b"{}", deadline: float = 10.0
+) -> list[bytes]:
     """Query until a reply arrives (right after connect a get may see no queryable yet)."""
     t0 = time.monotonic()
     while True:
-        replies = [r.ok.payload.to_bytes() for r in session.get(key, payload=payload, timeout=2.0)
-                   if r.ok is not None]
+        replies = [
+            r.ok.payload.to_bytes()
+            for r in session.get(key, payload=payload, timeout=2.0)
+            if r.ok is not None
+        ]
         if replies or time.monotonic() - t0 > deadline:
             return replies
         time.sleep(0.1)
 
 
 def get_once(session: Any, key: str, timeout: float = 1.5) -> list[bytes]:
-    return [r.ok.payload.to_bytes() for r in session.get(key, payload=b"{}", timeout=timeout)
-            if r.ok is not None]
+    return [
+        r.ok.payload.to_bytes()
+        for r in session.get(key, payload=b"{}", timeout=timeout)
+        if r.ok is not None
+    ]
 
 
 def wait_for(pred: Callable[[], bool], deadline: float = 10.0) -> bool:
@@ -280,11 +293,20 @@ class Service:
         self._lock = threading.Lock()
         self._decl = [
             self.session.declare_queryable(k, self._answer)
-            for k in (keys.submit, keys.cancel, keys.status, keys.lease, keys.renew, keys.release,
-                      keys.done, keys.result)
+            for k in (
+                keys.submit,
+                keys.cancel,
+                keys.status,
+                keys.lease,
+                keys.renew,
+                f"{keys.prefix}/coord/release",
+                keys.done,
+                keys.result,
+            )
         ]
-        self._decl.append(self.session.liveliness().declare_subscriber(
-            keys.worker_token("**"), self._token))
+        self._decl.append(
+            self.session.liveliness().declare_subscriber(keys.worker_token("**"), self._token)
+        )
 
     def _answer(self, query: Any) -> None:
         with self._lock:
@@ -318,12 +340,21 @@ def test_substitution_changes_only_paths_endpoints_and_passwords(tmp_path: Path)
     pki = make_pki(tmp_path / "pki")
     for name in sorted(p.name for p in ZDIR.glob("*.json5")):
         original = flatten(committed(name))
-        conf, changed = materialize(name, pki, listen=["tls/localhost:1"], connect=["tls/localhost:2"])
-        after = flatten(json.loads(str(zenoh.Config.from_file(str(write_config(conf, tmp_path / name))))))
+        conf, changed = materialize(
+            name, pki, listen=["tls/localhost:1"], connect=["tls/localhost:2"]
+        )
+        after = flatten(
+            json.loads(str(zenoh.Config.from_file(str(write_config(conf, tmp_path / name)))))
+        )
         differ = {k for k in original.keys() | after.keys() if original.get(k) != after.get(k)}
         assert differ <= changed, (name, differ - changed)
-        allowed = {"listen/endpoints", "connect/endpoints", "transport/auth/usrpwd/password",
-                   "transport/auth/usrpwd/dictionary_file", *TLS_PATHS}
+        allowed = {
+            "listen/endpoints",
+            "connect/endpoints",
+            "transport/auth/usrpwd/password",
+            "transport/auth/usrpwd/dictionary_file",
+            *TLS_PATHS,
+        }
         assert changed <= allowed, (name, changed - allowed)
 
 
@@ -364,16 +395,26 @@ def test_acl_covers_every_key_the_services_use() -> None:
     acl = committed("router-secure.json5")["access_control"]
     granted = {ke for rule in acl["rules"] for ke in rule["key_exprs"]}
     k = Keys("ns")
-    used = [k.submit, k.cancel, k.status, k.lease, k.renew, k.done, k.result, k.events("j1"),
-            k.worker_token("w1")]
+    used = [
+        k.submit,
+        k.cancel,
+        k.status,
+        k.lease,
+        k.renew,
+        k.done,
+        k.result,
+        k.events("j1"),
+        k.worker_token("w1"),
+    ]
     for attr in ("release",):
         if hasattr(k, attr):
             used.append(getattr(k, attr))
     if hasattr(k, "service_token"):
         used.append(k.service_token("coordinator", "c1"))
     for key in used:
-        assert any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted
-                   if ke != "bpicert/**"), key
+        assert any(
+            zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted if ke != "bpicert/**"
+        ), key
 
 
 # ---------------------------------------------------------------------------------------------
@@ -382,7 +423,10 @@ def test_acl_covers_every_key_the_services_use() -> None:
 
 @pytest.mark.slow
 def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service) -> None:
-    with open_client(secure.client("worker")) as worker, open_client(secure.client("operator")) as op:
+    with (
+        open_client(secure.client("worker")) as worker,
+        open_client(secure.client("operator")) as op,
+    ):
         # granted: worker leases, renews, sends results, holds a token; operator submits
         assert get_until(worker, KEYS.lease) == [b"ok"]
         assert get_once(worker, KEYS.renew) == [b"ok"]
@@ -393,7 +437,9 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
         assert get_once(op, KEYS.cancel) == [b"ok"]
         assert get_once(op, KEYS.status) == [b"ok"]
         events: list[bytes] = []
-        sub = op.declare_subscriber(KEYS.events("**"), lambda s: events.append(s.payload.to_bytes()))
+        sub = op.declare_subscriber(
+            KEYS.events("**"), lambda s: events.append(s.payload.to_bytes())
+        )
 
         def published() -> bool:
             service.session.put(KEYS.events("j1"), b"progress")
@@ -414,7 +460,9 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
         # a worker cannot subscribe to events nor publish them (its own session still delivers
         # its own put to its own subscriber, which is local and not what is checked)
         wevents: list[bytes] = []
-        wsub = worker.declare_subscriber(KEYS.events("**"), lambda s: wevents.append(s.payload.to_bytes()))
+        wsub = worker.declare_subscriber(
+            KEYS.events("**"), lambda s: wevents.append(s.payload.to_bytes())
+        )
         worker.put(KEYS.events("j1"), b"forged")
         service.session.put(KEYS.events("j2"), b"progress-2")
         assert wait_for(lambda: b"progress-2" in events)
@@ -428,18 +476,23 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
 
 @pytest.mark.slow
 def test_a_worker_cannot_impersonate_the_coordinator(secure: Secure) -> None:
-    with open_client(secure.client("worker")) as rogue, open_client(secure.client("operator")) as op:
+    with (
+        open_client(secure.client("worker")) as rogue,
+        open_client(secure.client("operator")) as op,
+    ):
         seen: list[str] = []
-        q = rogue.declare_queryable(KEYS.submit, lambda query: (seen.append("x"),
-                                                                 query.reply(query.key_expr, b"fake")))
-        t = rogue.liveliness().declare_token(KEYS.service_token("coordinator", "fake")
-                                             if hasattr(KEYS, "service_token")
-                                             else f"{KEYS.prefix}/alive/coordinator/fake")
+        q = rogue.declare_queryable(
+            KEYS.submit, lambda query: (seen.append("x"), query.reply(query.key_expr, b"fake"))
+        )
+        t = rogue.liveliness().declare_token(f"{KEYS.prefix}/alive/coordinator/fake")
         time.sleep(0.5)
         assert get_once(op, KEYS.submit) == [] and seen == []
         with open_client(secure.client("service")) as svc:
-            alive = [str(r.ok.key_expr) for r in svc.liveliness().get(f"{KEYS.prefix}/alive/**",
-                                                                      timeout=1.5) if r.ok]
+            alive = [
+                str(r.ok.key_expr)
+                for r in svc.liveliness().get(f"{KEYS.prefix}/alive/**", timeout=1.5)
+                if r.ok
+            ]
         assert alive == []
         t.undeclare()
         q.undeclare()
@@ -453,15 +506,21 @@ def test_wrong_password_is_refused(secure: Secure, service: Service) -> None:
 
 
 def test_missing_credentials_are_refused(secure: Secure, service: Service) -> None:
-    refused(secure.client("worker", edits={"transport/auth/usrpwd/user": None,
-                                           "transport/auth/usrpwd/password": None}))
+    refused(
+        secure.client(
+            "worker",
+            edits={"transport/auth/usrpwd/user": None, "transport/auth/usrpwd/password": None},
+        )
+    )
     assert service.seen == []
 
 
 def test_missing_client_certificate_is_refused(secure: Secure, service: Service) -> None:
-    no_cert = {"transport/link/tls/enable_mtls": False,
-               "transport/link/tls/connect_private_key": None,
-               "transport/link/tls/connect_certificate": None}
+    no_cert = {
+        "transport/link/tls/enable_mtls": False,
+        "transport/link/tls/connect_private_key": None,
+        "transport/link/tls/connect_certificate": None,
+    }
     refused(secure.client("worker", edits=no_cert))
     assert service.seen == []
 
@@ -498,11 +557,16 @@ def test_two_sites_a_worker_at_site_b_reaches_the_coordinator_at_site_a(tmp_path
     pki = make_pki(tmp_path / "pki")
     port_a, port_b = free_port(), free_port()
     a, _ = materialize("router-site-a.json5", pki, listen=[f"tls/localhost:{port_a}"])
-    b, _ = materialize("router-site-b.json5", pki, listen=[f"tls/localhost:{port_b}"],
-                       connect=[f"tls/localhost:{port_a}"])
+    b, _ = materialize(
+        "router-site-b.json5",
+        pki,
+        listen=[f"tls/localhost:{port_b}"],
+        connect=[f"tls/localhost:{port_a}"],
+    )
     ra = start_router(write_config(a, tmp_path / "a.json5"))
     rb = start_router(write_config(b, tmp_path / "b.json5"))
     try:
+
         def client(role: str, port: int) -> dict[str, Any]:
             return materialize(f"client-{role}.json5", pki, connect=[f"tls/localhost:{port}"])[0]
 
