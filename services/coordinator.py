@@ -1,0 +1,292 @@
+"""The coordinator daemon: the job queue, served over Zenoh from a durable ledger.
+
+One thread owns the :class:`~bpicert.services.ledger.Ledger`; Zenoh callbacks only queue
+queries and liveliness changes (:class:`~bpicert.services.rpc.Inbox`). Between requests
+the loop expires overdue leases. Worker presence comes from liveliness tokens: when a
+worker's token disappears its leases are re-queued at once instead of waiting for the
+deadline. On start the ledger is reloaded and every outstanding lease is voided (without
+counting a failure — see the ledger's docstring).
+"""
+
+from __future__ import annotations
+
+import secrets
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from bpicert.services import messages as m
+from bpicert.services.config import Settings, die_with_parent, open_session
+from bpicert.services.ledger import Ledger, Requeued, UnitPlan
+from bpicert.services.logs import Log
+from bpicert.services.rpc import Inbox
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = ["CoordinatorOptions", "Coordinator", "run_coordinator"]
+
+
+@dataclass(frozen=True)
+class CoordinatorOptions:
+    state_dir: Path
+    lease_seconds: float = 30.0
+    max_attempts: int = 3
+    max_work: float | None = None
+
+
+class Coordinator:
+    """Serves submit, lease, renew, release, done, status and cancel on one session."""
+
+    def __init__(
+        self, settings: Settings, options: CoordinatorOptions, session: zenoh.Session, log: Log
+    ) -> None:
+        self.keys = settings.keys
+        self.options = options
+        self.session = session
+        self.log = log
+        options.state_dir.mkdir(parents=True, exist_ok=True)
+        self.ledger = Ledger(
+            options.state_dir / "ledger.sqlite3",
+            lease_seconds=options.lease_seconds,
+            max_attempts=options.max_attempts,
+        )
+        self.inbox = Inbox(session, log)
+        self.ident = secrets.token_hex(4)
+
+    # -- handlers (run on the serving thread) -------------------------------------------
+    def _submit(self, data: bytes, query: Any) -> bytes:
+        from bpicert.shared.mc.pipeline import parse_spec, plan_units
+
+        msg = m.decode(data, m.Submit)
+        spec = parse_spec(msg.spec, source=msg.source, max_work=self.options.max_work)
+        units = [
+            UnitPlan(u.unit_id, u.kind, int(u.n_samples), float(u.cost)) for u in plan_units(spec)
+        ]
+        for u in units:
+            m.unit_id("unit_id", u.unit_id)  # the wire and the aggregator's files need this form
+        job_id = m.make_job_id(spec.name, spec.sha256, secrets.token_hex(3))
+        self.ledger.submit(
+            job_id, name=spec.name, spec_text=msg.spec, sha256=spec.sha256, units=units
+        )
+        n_samples = sum(u.n_samples for u in units)
+        self.log.info(
+            "job-submitted", job_id=job_id, name=spec.name, units=len(units), samples=n_samples
+        )
+        self._progress(job_id)
+        return m.SubmitReply(
+            job_id=job_id, name=spec.name, n_units=len(units), n_samples=n_samples
+        ).to_bytes()
+
+    def _status(self, data: bytes, query: Any) -> bytes:
+        msg = m.decode(data, m.StatusRequest) if data else m.StatusRequest()
+        rows = self.ledger.jobs(msg.job_id)
+        return m.StatusReply(jobs=tuple(self._job_status(r) for r in rows)).to_bytes()
+
+    def _cancel(self, data: bytes, query: Any) -> bytes:
+        msg = m.decode(data, m.Cancel)
+        state = self.ledger.cancel(msg.job_id)
+        self.log.info("job-canceled", job_id=msg.job_id, state=state)
+        self._progress(msg.job_id)
+        return m.CancelReply(job_id=msg.job_id, state=state).to_bytes()
+
+    def _lease(self, data: bytes, query: Any) -> bytes:
+        msg = m.decode(data, m.Lease)
+        grants = self.ledger.lease(msg.worker_id, msg.max_units)
+        have = set(msg.have)
+        specs = {g.job_id: "" for g in grants if g.job_id not in have}
+        for job_id in specs:
+            specs[job_id] = self.ledger.spec(job_id)
+        for g in grants:
+            self.log.info(
+                "unit-leased",
+                job_id=g.job_id,
+                unit_id=g.unit_id,
+                lease_id=g.lease_id,
+                worker_id=msg.worker_id,
+            )
+        return m.LeaseReply(
+            leases=tuple(
+                m.Grant(
+                    lease_id=g.lease_id, job_id=g.job_id, unit_id=g.unit_id, n_samples=g.n_samples
+                )
+                for g in grants
+            ),
+            specs=specs,
+            lease_seconds=self.options.lease_seconds,
+        ).to_bytes()
+
+    def _renew(self, data: bytes, query: Any) -> bytes:
+        msg = m.decode(data, m.Renew)
+        valid, revoked = self.ledger.renew(msg.worker_id, msg.lease_ids)
+        if revoked:
+            self.log.info("renew-revoked", worker_id=msg.worker_id, lease_ids=revoked)
+        return m.RenewReply(valid=tuple(valid), revoked=tuple(revoked)).to_bytes()
+
+    def _release(self, data: bytes, query: Any) -> bytes:
+        msg = m.decode(data, m.Release)
+        out = self.ledger.release(msg.worker_id, msg.lease_id, error=msg.error)
+        if out is not None:
+            self._requeued([out], worker_id=msg.worker_id)
+        return m.Ack(duplicate=out is None).to_bytes()
+
+    def _done(self, data: bytes, query: Any) -> bytes:
+        msg = m.decode_any(data, (m.UnitDone, m.JobDone))
+        if isinstance(msg, m.JobDone):
+            state = self.ledger.job_done(msg.job_id, msg.certificate)
+            self.log.info("job-done", job_id=msg.job_id, certificate=msg.certificate)
+            self._progress(msg.job_id)
+            return m.DoneReply(job_id=msg.job_id, state=state).to_bytes()
+        assert isinstance(msg, m.UnitDone)
+        state, duplicate, complete = self.ledger.unit_done(
+            msg.job_id, msg.unit_id, lease_id=msg.lease_id
+        )
+        self.log.info(
+            "unit-done",
+            job_id=msg.job_id,
+            unit_id=msg.unit_id,
+            lease_id=msg.lease_id,
+            duplicate=duplicate,
+            state=state,
+        )
+        if not duplicate:
+            self._progress(msg.job_id)
+        return m.DoneReply(
+            job_id=msg.job_id,
+            state=state,
+            duplicate=duplicate,
+            complete=complete,
+            spec=self.ledger.spec(msg.job_id) if complete else None,
+        ).to_bytes()
+
+    # -- helpers -------------------------------------------------------------------------
+    @staticmethod
+    def _job_status(r: Any) -> m.JobStatus:
+        return m.JobStatus(
+            job_id=r.job_id,
+            name=r.name,
+            state=r.state,
+            reason=r.reason,
+            units_total=r.units_total,
+            units_done=r.units_done,
+            samples_total=r.samples_total,
+            samples_done=r.samples_done,
+            leased=r.leased,
+            created=r.created,
+            certificate=r.certificate,
+        )
+
+    def _progress(self, job_id: str) -> None:
+        import zenoh
+
+        rows = self.ledger.jobs(job_id)
+        if not rows:
+            return
+        r = rows[0]
+        event = m.Progress(
+            job_id=r.job_id,
+            state=r.state,
+            units_done=r.units_done,
+            units_total=r.units_total,
+            samples_done=r.samples_done,
+            samples_total=r.samples_total,
+            reason=r.reason,
+        )
+        try:
+            self.session.put(
+                self.keys.events(job_id),
+                event.to_bytes(),
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        except Exception as exc:  # progress is advisory; status is the truth
+            self.log.warning("event-failed", job_id=job_id, error=repr(exc))
+
+    def _requeued(self, items: list[Requeued], **fields: Any) -> None:
+        for it in items:
+            if it.job_failed:
+                self.log.error(
+                    "job-failed", job_id=it.job_id, unit_id=it.unit_id, why=it.why, **fields
+                )
+            else:
+                self.log.warning(
+                    "unit-requeued", job_id=it.job_id, unit_id=it.unit_id, why=it.why, **fields
+                )
+            self._progress(it.job_id)
+
+    def _liveliness(self, sample: Any) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        worker = key.rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE:
+            lost = self.ledger.worker_lost(worker)
+            self.log.info("worker-gone", worker_id=worker, requeued=len(lost))
+            self._requeued(lost, worker_id=worker)
+        else:
+            self.log.info("worker-seen", worker_id=worker)
+
+    # -- loop ----------------------------------------------------------------------------
+    def serve(self, stop: threading.Event) -> None:
+        k = self.keys
+        recovered = self.ledger.recover()
+        inbox = self.inbox
+        inbox.serve("submit", k.submit, self._submit, limit=m.MAX_SPEC_BYTES + (64 << 10))
+        inbox.serve("status", k.status, self._status)
+        inbox.serve("cancel", k.cancel, self._cancel)
+        inbox.serve("lease", k.lease, self._lease)
+        inbox.serve("renew", k.renew, self._renew)
+        inbox.serve("release", k.release, self._release)
+        inbox.serve("done", k.done, self._done)
+        inbox.subscribe_liveliness("live", k.worker_token("*"))
+        token = self.session.liveliness().declare_token(k.service_token("coordinator", self.ident))
+        self.log.info(
+            "ready",
+            recovered_leases=recovered,
+            state=str(self.options.state_dir),
+            lease_seconds=self.options.lease_seconds,
+            max_attempts=self.options.max_attempts,
+        )
+        next_expiry = 0.0
+        try:
+            while not stop.is_set():
+                item = inbox.next(timeout=0.05)
+                if item is not None:
+                    name, obj = item
+                    if name == "live":
+                        self._liveliness(obj)
+                    else:
+                        inbox.answer(name, obj)
+                now = time.time()
+                if now >= next_expiry:
+                    self._requeued(self.ledger.expire(now=now))
+                    next_expiry = now + 0.05
+        finally:
+            inbox.close()
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+            self.ledger.close()
+
+
+def run_coordinator(settings: Settings, options: CoordinatorOptions) -> int:
+    """Entry point of ``bpicert coordinator``: serve until SIGTERM/SIGINT."""
+    die_with_parent()
+    log = Log("coordinator")
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_session(
+        settings,
+        should_stop=stop.is_set,
+        on_retry=lambda d, e: log.warning("router-unreachable", retry_s=d),
+    )
+    try:
+        Coordinator(settings, options, session, log).serve(stop)
+    finally:
+        session.close()
+        log.info("stopped")
+    return 0
