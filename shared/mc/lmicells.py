@@ -136,7 +136,7 @@ def cell_lmi_verdict(geo: CellGeometry, notion: str, row: dict) -> tuple[bool, f
     if is_delay_notion(notion):
         ok = ok and delay > geo.delay_hi
         if not math.isnan(beta):
-            ok = ok and geo.beta_need <= beta
+            ok = ok and geo.beta_need <= beta * (1 + 1e-9)
     else:
-        ok = ok and geo.beta_need <= beta
+        ok = ok and geo.beta_need <= beta * (1 + 1e-9)  # problems store 12 digits
     return bool(ok), beta, delay

@@ -131,15 +131,20 @@ def compute_unit(spec: JobSpec, unit_id: str) -> pa.Table:
     return _compute_sim(spec, unit)
 
 
-def _compute_sim(spec: JobSpec, unit: Unit) -> pa.Table:
+def simulate_metrics(spec: JobSpec, fidelity: str, controller: str, params: dict) -> dict:
+    """Simulate a batch of samples and return its metric columns (name → (n,) array)."""
     from bpicert.shared.metrics import compute_metrics
     from bpicert.shared.simulation import simulate
 
+    result = simulate(fidelity, to_batch(params), sim_options(spec, controller))
+    metrics = compute_metrics(result, settle_band=spec.criteria.settle_band)
+    return {k: np.asarray(v) for k, v in metrics.as_columns().items()}
+
+
+def _compute_sim(spec: JobSpec, unit: Unit) -> pa.Table:
     cell = cells_of(spec)[unit.cell]
     params = cell_samples(spec, cell, unit.start, unit.stop)
-    result = simulate(unit.fidelity, to_batch(params), sim_options(spec, unit.controller))
-    metrics = compute_metrics(result, settle_band=spec.criteria.settle_band)
-    cols = {k: np.asarray(v) for k, v in metrics.as_columns().items()}
+    cols = simulate_metrics(spec, unit.fidelity, unit.controller, params)
     passed, failed, severity = evaluate(cols, spec.criteria)
     n = unit.n_samples
     data: dict[str, pa.Array] = {

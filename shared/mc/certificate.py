@@ -1,0 +1,221 @@
+"""Certificate files on disk: the schema's metadata, an atomic writer and a checked reader.
+
+A certificate is a directory::
+
+    samples.parquet   one row per trajectory
+    regions.parquet   one row per cell × fidelity × controller
+    lmi.parquet       one row per LMI problem
+    job.toml          the exact spec text
+
+Each Parquet file carries key-value metadata ``bpicert.schema_version``,
+``bpicert.job_id``, ``bpicert.spec_sha256``, ``bpicert.version``, ``bpicert.seed`` and
+``bpicert.spec`` (the TOML text), so any one file identifies its job.
+
+Writing is atomic: everything goes into a temporary directory beside the target, each
+file and the directory are fsynced, then the directory is renamed into place. An
+existing *certificate* at the target is replaced by an atomic exchange
+(``renameat2(RENAME_EXCHANGE)`` on Linux; elsewhere a rename-aside with a moment where
+the path is absent) and then deleted; anything else at the target is refused, so a
+writer never deletes a directory it did not write.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+from bpicert.shared.errors import SchemaError, SpecError
+from bpicert.shared.mc.merge import Certificate
+from bpicert.shared.mc.spec import JobSpec, parse_spec
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "FILES",
+    "CertificateData",
+    "write_certificate",
+    "read_certificate",
+    "read_metadata",
+]
+
+SCHEMA_VERSION = 1
+FILES = ("samples", "regions", "lmi")
+_PREFIX = "bpicert."
+
+
+@dataclass(frozen=True)
+class CertificateData:
+    """A certificate read back: pandas DataFrames, the spec, and the file metadata."""
+
+    samples: Any  # pandas.DataFrame
+    regions: Any
+    lmi: Any
+    spec: JobSpec
+    metadata: dict[str, str]
+    path: Path
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.samples)
+
+
+def _metadata(spec: JobSpec, job_id: str) -> dict[str, str]:
+    from bpicert.shared import __version__
+
+    return {
+        "schema_version": str(SCHEMA_VERSION),
+        "job_id": job_id,
+        "spec_sha256": spec.sha256,
+        "version": __version__,
+        "seed": str(spec.seed),
+        "spec": spec.text,
+    }
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux renameat2); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    return rc == 0
+
+
+def _is_certificate(path: Path) -> bool:
+    return path.is_dir() and (path / "job.toml").is_file() and (path / "regions.parquet").is_file()
+
+
+def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) -> Path:
+    """Write ``cert`` atomically to ``directory`` and return the final path.
+
+    Raises
+    ------
+    SpecError
+        On field ``out`` when the target exists and is not a certificate.
+    """
+    import pyarrow.parquet as pq
+
+    final = Path(directory).absolute()
+    if final.exists() and not _is_certificate(final):
+        raise SpecError("out", str(final), "a new path or an existing certificate to replace")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    meta = {(_PREFIX + k).encode(): v.encode() for k, v in _metadata(cert.spec, job_id).items()}
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    try:
+        for name in FILES:
+            table: pa.Table = getattr(cert, name)
+            table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
+            pq.write_table(table, tmp / f"{name}.parquet", compression="zstd")
+            _fsync(tmp / f"{name}.parquet")
+        (tmp / "job.toml").write_bytes(cert.spec.text.encode("utf-8"))
+        _fsync(tmp / "job.toml")
+        _fsync(tmp)
+        if final.exists():
+            if not _exchange(tmp, final):
+                aside = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
+                os.rename(final, aside / "old")
+                os.rename(tmp, final)
+                tmp = aside
+        else:
+            os.rename(tmp, final)
+            tmp = None  # type: ignore[assignment]
+        _fsync(final.parent)
+    finally:
+        if tmp is not None and tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The ``bpicert.*`` metadata of one Parquet file (prefix stripped)."""
+    import pyarrow.parquet as pq
+
+    raw = pq.read_schema(path).metadata or {}
+    return {
+        k.decode()[len(_PREFIX) :]: v.decode()
+        for k, v in raw.items()
+        if k.decode().startswith(_PREFIX)
+    }
+
+
+def _check_version(meta: dict[str, str], where: Path) -> None:
+    v = meta.get("schema_version")
+    if v is None:
+        raise SchemaError(f"{where}: no bpicert.schema_version metadata; not a bpicert certificate")
+    try:
+        n = int(v)
+    except ValueError:
+        raise SchemaError(f"{where}: schema version {v!r} is not a number") from None
+    if n > SCHEMA_VERSION:
+        raise SchemaError(
+            f"{where}: certificate schema version {n} is newer than this bpicert reads "
+            f"(schema {SCHEMA_VERSION}); upgrade bpicert to read it"
+        )
+    if n < 1:
+        raise SchemaError(f"{where}: unknown schema version {n}")
+
+
+def read_certificate(directory: str | Path) -> CertificateData:
+    """Read a certificate directory back.
+
+    Raises
+    ------
+    SpecError
+        On field ``certificate`` when the directory or a file is missing.
+    SchemaError
+        When the schema version is unknown (e.g. from a newer bpicert) or the files
+        disagree about the job.
+    """
+    import pyarrow.parquet as pq
+
+    root = Path(directory)
+    need = [root / f"{n}.parquet" for n in FILES] + [root / "job.toml"]
+    absent = [p.name for p in need if not p.is_file()]
+    if absent:
+        raise SpecError(
+            "certificate", str(root), f"a certificate directory (missing: {', '.join(absent)})"
+        )
+    metas = {}
+    frames = {}
+    for name in FILES:
+        path = root / f"{name}.parquet"
+        try:
+            meta = read_metadata(path)
+        except (OSError, pa.ArrowException) as exc:
+            raise SchemaError(f"{path}: not a readable Parquet file ({exc})") from None
+        _check_version(meta, path)
+        metas[name] = meta
+        frames[name] = pq.read_table(path).to_pandas()
+    first = metas["samples"]
+    for name, meta in metas.items():
+        for key in ("job_id", "spec_sha256", "seed"):
+            if meta.get(key) != first.get(key):
+                raise SchemaError(f"{root}: {name}.parquet has another {key} than samples.parquet")
+    text = (root / "job.toml").read_bytes().decode("utf-8")
+    spec = parse_spec(text, source=str(root / "job.toml"))
+    if spec.sha256 != first.get("spec_sha256"):
+        raise SchemaError(f"{root}: job.toml does not match the spec the tables were made from")
+    return CertificateData(
+        samples=frames["samples"],
+        regions=frames["regions"],
+        lmi=frames["lmi"],
+        spec=spec,
+        metadata=dict(first),
+        path=root,
+    )

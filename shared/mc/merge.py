@@ -1,0 +1,169 @@
+"""Merge unit results into a certificate: samples, per-cell verdicts, LMI rows.
+
+Merging needs exactly the planned units, concatenates them in plan order (so the
+mapping's order never matters) and a unit given twice under one id counts once by
+construction. Regions rows are one per cell × fidelity × controller (plan order).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+from bpicert.shared.errors import SchemaError, SpecError
+from bpicert.shared.mc.envelope import PARAMETERS
+from bpicert.shared.mc.lmicells import (
+    NOT_CERTIFICATES,
+    cell_geometry,
+    cell_lmi_verdict,
+    cell_problem,
+)
+from bpicert.shared.mc.spec import JobSpec
+from bpicert.shared.mc.units import cells_of, plan_units, problems_of, rows_to_table
+from bpicert.shared.mc.verdict import cell_verdict, clopper_pearson
+
+__all__ = ["Certificate", "merge_units"]
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """A complete certificate in memory: the spec and three Arrow tables."""
+
+    spec: JobSpec
+    samples: pa.Table
+    regions: pa.Table
+    lmi: pa.Table
+
+    @property
+    def n_samples(self) -> int:
+        """Trajectories in the certificate (all cells × fidelities × controllers)."""
+        return self.samples.num_rows
+
+
+def merge_units(spec: JobSpec, results: Mapping[str, pa.Table]) -> Certificate:
+    """Build the certificate from every planned unit's table.
+
+    Raises
+    ------
+    SpecError
+        On field ``units`` when units are missing or not part of the plan (both listed).
+    SchemaError
+        When a unit's table does not have the rows or columns its unit implies.
+    """
+    plan = plan_units(spec)
+    planned = {u.unit_id for u in plan}
+    missing = [u.unit_id for u in plan if u.unit_id not in results]
+    extra = sorted(set(results) - planned)
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)}: {', '.join(missing[:20])}")
+        if extra:
+            parts.append(f"not in the plan {len(extra)}: {', '.join(extra[:20])}")
+        raise SpecError("units", "; ".join(parts), "exactly the units of plan_units(spec)")
+
+    sims = [u for u in plan if u.kind == "sim"]
+    tables = []
+    for u in sims:
+        t = results[u.unit_id]
+        if t.num_rows != u.n_samples:
+            raise SchemaError(f"unit {u.unit_id}: {t.num_rows} rows, expected {u.n_samples}")
+        if tables and not t.schema.equals(tables[0].schema):
+            raise SchemaError(f"unit {u.unit_id}: columns differ from {sims[0].unit_id}")
+        tables.append(t)
+    samples = pa.concat_tables(tables) if tables else pa.table({})
+
+    rows = [r for u in plan if u.kind == "lmi" for r in results[u.unit_id].to_pylist()]
+    rows.sort(key=lambda r: r["problem"])
+    if [r["problem"] for r in rows] != list(range(len(problems_of(spec)))):
+        raise SchemaError("LMI units do not hold every problem exactly once")
+    lmi = rows_to_table(rows)
+    regions = _regions(spec, samples, rows)
+    return Certificate(spec=spec, samples=samples, regions=regions, lmi=lmi)
+
+
+def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table:
+    cells = cells_of(spec)
+    problems = problems_of(spec)
+    by_problem = {problems[r["problem"]]: r for r in lmi_rows}
+    sample_col = samples.column("sample").to_numpy()
+    cell_col = samples.column("cell").to_numpy()
+    fid_col = np.asarray(samples.column("fidelity").to_pylist(), dtype=object)
+    ctrl_col = np.asarray(samples.column("controller").to_pylist(), dtype=object)
+    passed = samples.column("passed").to_numpy(zero_copy_only=False)
+    severity = samples.column("severity").to_numpy()
+    failed = samples.column("failed_criterion").to_pylist()
+    param_cols = [p.column for p in PARAMETERS.values()]
+    params = {c: samples.column(c).to_numpy() for c in param_cols}
+    level = 1.0 - spec.delta_cell
+    out: list[dict] = []
+    for cell in cells:
+        geo = cell_geometry(spec, cell)
+        in_cell = cell_col == cell.index
+        for fid in spec.fidelity:
+            for ctrl in spec.controller:
+                idx = np.flatnonzero(in_cell & (fid_col == fid) & (ctrl_col == ctrl))
+                k = int(np.count_nonzero(~passed[idx]))
+                lo, hi = clopper_pearson(k, len(idx), level)
+                row: dict = {"cell": cell.index, "fidelity": fid, "controller": ctrl}
+                for axis, a_lo, a_hi in cell.bounds:
+                    col = PARAMETERS[axis].column
+                    row[f"{col}_lo"], row[f"{col}_hi"] = a_lo, a_hi
+                row |= {
+                    "n": len(idx),
+                    "failures": k,
+                    "fail_rate_lo": lo,
+                    "fail_rate_hi": hi,
+                    "ci_level": level,
+                    "epsilon": spec.certify.epsilon,
+                    "delta_cell": spec.delta_cell,
+                    "n_required": spec.n_required,
+                    "verdict": cell_verdict(
+                        len(idx), k, spec.certify.epsilon, spec.delta_cell
+                    ).value,
+                }
+                worst = None
+                if k:
+                    bad = idx[~passed[idx]]
+                    # largest severity, ties to the lowest sample index (bad is sorted)
+                    worst = int(bad[np.argmax(severity[bad])])
+                row["worst_sample"] = None if worst is None else int(sample_col[worst])
+                row["worst_failed_criterion"] = None if worst is None else failed[worst]
+                row["worst_severity"] = None if worst is None else float(severity[worst])
+                for c in param_cols:
+                    row[f"worst_{c}"] = None if worst is None else float(params[c][worst])
+                row |= {
+                    "inc_lo_rad": geo.inc_lo,
+                    "inc_hi_rad": geo.inc_hi,
+                    "beta_need_rad": geo.beta_need,
+                    "delay_hi_min": geo.delay_hi,
+                    "build_rate_hi_rad_per_min": geo.build_rate_hi,
+                }
+                any_ok = False
+                for notion in spec.lmi.notions:
+                    r = by_problem[cell_problem(spec, cell, ctrl, notion)]
+                    ok, beta, delay = cell_lmi_verdict(geo, notion, r)
+                    key = f"lmi_{notion.replace('-', '_')}"
+                    row[f"{key}_certified"] = ok
+                    row[f"{key}_beta_max_rad"] = beta
+                    row[f"{key}_delay_max_min"] = delay
+                    if notion not in NOT_CERTIFICATES:
+                        any_ok = any_ok or ok
+                row["lmi_certified"] = any_ok if spec.lmi.notions else None
+                out.append(row)
+    table = rows_to_table(out)
+    # columns that are null in every row still get their real type (a stable schema)
+    for i, f in enumerate(table.schema):
+        if pa.types.is_null(f.type):
+            typ = _NULL_TYPES.get(f.name, pa.float64())
+            table = table.set_column(i, f.name, table.column(i).cast(typ))
+    return table
+
+
+_NULL_TYPES = {
+    "worst_sample": pa.int64(),
+    "worst_failed_criterion": pa.string(),
+    "lmi_certified": pa.bool_(),
+}
