@@ -10,17 +10,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
-
-from bpicert.shared.series import lpv_parameter
+from bpicert.shared.series import lpv_parameter, sec_coefficients
 
 __all__ = ["LmiStatus", "SolverStats", "LmiResult", "AzimuthLoop", "NOTIONS", "notion_names"]
 
 
-class LmiStatus(str, Enum):
+class LmiStatus(StrEnum):
     CERTIFIED = "certified"
     NOT_CERTIFIED = "not-certified"
     INACCURATE = "inaccurate"
@@ -70,6 +69,69 @@ class AzimuthLoop:
     def p_of_beta(self, beta: float) -> float:
         return float(lpv_parameter(beta, self.controller, self.compensator_terms))
 
+    def validate(self) -> AzimuthLoop:
+        """Raise a SpecError naming the first field outside its domain; return self."""
+        from bpicert.shared.errors import SpecError
+
+        if not (math.isfinite(self.build_rate) and self.build_rate > 0):
+            raise SpecError("build_rate", self.build_rate, "a finite build rate > 0 rad/min")
+        for name in ("kpa", "kia"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise SpecError(name, value, "a finite gain >= 0")
+        if self.controller not in ("bpi", "pi"):
+            raise SpecError("controller", self.controller, "'bpi' or 'pi'")
+        if not (isinstance(self.compensator_terms, int) and self.compensator_terms >= 1):
+            raise SpecError("compensator_terms", self.compensator_terms, "an integer >= 1")
+        return self
+
+    def dp_dbeta(self, beta: np.ndarray | float) -> np.ndarray:
+        """df/dβ, analytically (finite differences are far off near β = π/2).
+
+        PI: sec β tan β.  BPI: f = 1/g, g = cos β · S(β), S = Σ_{n<N_c} s_n β^{2n}, so
+        f' = (sin β · S − cos β · S') / g².
+        """
+        b = np.asarray(beta, dtype=float)
+        if self.controller == "pi":
+            return np.tan(b) / np.cos(b)
+        coeffs = [float(c) for c in sec_coefficients(self.compensator_terms)]
+        b2 = b * b
+        s = np.zeros_like(b)
+        ds = np.zeros_like(b)
+        for n, c in enumerate(coeffs):
+            s = s + c * b2**n
+            if n:
+                ds = ds + 2 * n * c * b ** (2 * n - 1)
+        g = np.cos(b) * s
+        return (np.sin(b) * s - np.cos(b) * ds) / (g * g)
+
+    def parameter_range(self, beta_bar: float, n_grid: int = 2049) -> tuple[float, float, float]:
+        """(p_min, p_max, ṗ_max) over β ∈ [0, β̄], ṗ_max = max|df/dβ| · a in 1/min.
+
+        f is increasing for the PI and for the BPI orders checked (N_c = 1…8), but this does
+        not assume it: a dense grid plus the endpoints is searched and, when the extreme is
+        interior, refined by a bounded scalar search, so the polytope vertices are the true
+        min/max of f over the interval.
+        """
+        if beta_bar <= 0:
+            p0 = self.p_of_beta(0.0)
+            return p0, p0, abs(float(self.dp_dbeta(0.0))) * self.build_rate
+        grid = np.linspace(0.0, beta_bar, n_grid)
+        p = np.asarray(lpv_parameter(grid, self.controller, self.compensator_terms))
+        dp = np.abs(self.dp_dbeta(grid))
+        p_min = float(p.min())
+        p_max = float(p.max())
+        dp_max = float(dp.max())
+        if np.all(np.diff(p) >= 0):
+            p_min, p_max = float(p[0]), float(p[-1])
+        else:  # interior extremes: refine each around its grid argmin/argmax
+            p_min = min(p_min, _refine(lambda b: self.p_of_beta(b), grid, int(p.argmin()), +1))
+            p_max = max(p_max, -_refine(lambda b: -self.p_of_beta(b), grid, int(p.argmax()), +1))
+        j = int(dp.argmax())
+        if 0 < j < n_grid - 1:
+            dp_max = max(dp_max, -_refine(lambda b: -abs(float(self.dp_dbeta(b))), grid, j, +1))
+        return p_min, p_max, dp_max * self.build_rate
+
 
 @dataclass(frozen=True, slots=True)
 class LmiResult:
@@ -114,6 +176,19 @@ class LmiResult:
             if isinstance(v, (int, float, str, bool)) or v is None:
                 row[k] = v
         return row
+
+
+def _refine(fn: Any, grid: np.ndarray, j: int, _sign: int) -> float:
+    """min of fn on [grid[j−1], grid[j+1]] (bounded Brent), never worse than fn(grid[j])."""
+    from scipy.optimize import minimize_scalar
+
+    lo, hi = grid[max(j - 1, 0)], grid[min(j + 1, len(grid) - 1)]
+    best = float(fn(float(grid[j])))
+    if hi > lo:
+        res = minimize_scalar(fn, bounds=(float(lo), float(hi)), method="bounded",
+                              options={"xatol": 1e-12})
+        best = min(best, float(res.fun))
+    return best
 
 
 #: notion name -> "module:function"; every function has the signature

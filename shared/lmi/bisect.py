@@ -1,0 +1,118 @@
+"""Bisection for the largest certified β̄ and the assembly of an :class:`LmiResult`.
+
+β̄ is searched on the lattice β̄ = k·tol (k integer), so the answer is deterministic, is
+itself a value that was certified, and is within ``tol`` of the true boundary when the
+notion's feasibility is monotone in β̄ (it is for all notions here: a larger β̄ only adds
+parameter values and rates). The upper end is β_cap = min(beta_max, π/2) rounded down to
+the lattice (f(β) → ∞ at π/2), so "everything certified" reads 1.5707 at tol = 1e-4.
+
+A step that is inaccurate or a solver error counts as *not certified* for the search (never
+a pass) and is recorded; the final status is ``certified`` when some β̄ ≥ 0 was certified,
+otherwise the worst trouble seen (solver-error, then inaccurate), otherwise not-certified.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
+
+__all__ = ["Step", "bisect_lattice", "beta_cap", "run_notion"]
+
+
+@dataclass(slots=True)
+class Step:
+    """One oracle call at one β̄ (possibly several solves, e.g. a ξ line search)."""
+
+    status: LmiStatus
+    n_solves: int = 0
+    iterations: int = 0
+    solve_time_s: float = 0.0
+    raw_status: str = ""
+    margins: dict[str, float] = field(default_factory=dict)
+    matrices: dict[str, np.ndarray] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def beta_cap(beta_max: float | None, tol: float) -> int:
+    """Largest lattice index k with k·tol ≤ min(beta_max, π/2) and k·tol < π/2."""
+    top = 0.5 * math.pi if beta_max is None else min(float(beta_max), 0.5 * math.pi)
+    k = math.floor(top / tol + 1e-9)
+    if k * tol >= 0.5 * math.pi:
+        k -= 1
+    return max(k, 0)
+
+
+def bisect_lattice(oracle: Callable[[int], Step], k_hi: int) -> tuple[int | None, list[Step]]:
+    """Largest k ∈ [0, k_hi] with oracle(k) certified, assuming monotone feasibility.
+
+    Tries k_hi first (the whole range), then 0, then bisects. Returns (k or None, steps in
+    call order) — the certificate of the answer is the last certified step for that k.
+    """
+    steps: list[Step] = []
+
+    def ok(k: int) -> bool:
+        step = oracle(k)
+        step.extra.setdefault("k", k)
+        steps.append(step)
+        return step.status is LmiStatus.CERTIFIED
+
+    if ok(k_hi):
+        return k_hi, steps
+    if k_hi == 0 or not ok(0):
+        return None, steps
+    lo, hi = 0, k_hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo, steps
+
+
+def run_notion(notion: str, loop: AzimuthLoop, oracle: Callable[[int], Step], k_hi: int,
+               spacing: float, setup_time_s: float, start: float, solver: str,
+               extra: dict[str, Any] | None = None) -> LmiResult:
+    """Bisect and assemble the LmiResult (β̄ = k·spacing, p̄ = f(β̄))."""
+    k, steps = bisect_lattice(oracle, k_hi)
+    statuses = [s.status for s in steps]
+    stats = SolverStats(
+        solver=solver,
+        n_solves=sum(s.n_solves for s in steps),
+        solve_time_s=time.perf_counter() - start,
+        setup_time_s=setup_time_s,
+        iterations=sum(s.iterations for s in steps),
+        raw_status=steps[-1].raw_status if steps else "",
+    )
+    out_extra: dict[str, Any] = dict(extra or {})
+    out_extra["n_inaccurate_steps"] = statuses.count(LmiStatus.INACCURATE)
+    out_extra["n_solver_error_steps"] = statuses.count(LmiStatus.SOLVER_ERROR)
+    if k is None:
+        if LmiStatus.SOLVER_ERROR in statuses:
+            status = LmiStatus.SOLVER_ERROR
+        elif LmiStatus.INACCURATE in statuses:
+            status = LmiStatus.INACCURATE
+        else:
+            status = LmiStatus.NOT_CERTIFIED
+        return LmiResult(notion=notion, loop=loop, status=status, stats=stats,
+                         extra=out_extra, message="nothing certified, not even β̄ = 0")
+    best = next(s for s in reversed(steps) if s.extra.get("k") == k
+                and s.status is LmiStatus.CERTIFIED)
+    for key, value in best.extra.items():
+        if key != "k":
+            out_extra[key] = value
+    beta = round(k * spacing, 12)
+    message = ""
+    trouble = out_extra["n_inaccurate_steps"] + out_extra["n_solver_error_steps"]
+    if trouble:
+        message = (f"{trouble} bisection step(s) inaccurate or solver-error"
+                   " (counted as not certified)")
+    return LmiResult(notion=notion, loop=loop, status=LmiStatus.CERTIFIED, beta_max_rad=beta,
+                     p_bar=loop.parameter_range(beta)[1], margins=best.margins, stats=stats,
+                     matrices=best.matrices, extra=out_extra, message=message)
