@@ -22,6 +22,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+from urllib.parse import quote, unquote
 
 from bpicert.services import messages as m
 from bpicert.services.config import Settings, die_with_parent, open_session
@@ -37,6 +38,11 @@ __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 @dataclass(frozen=True)
 class AggregatorOptions:
     out: Path
+
+
+def _unit_file(job_dir: Path, unit_id: str) -> Path:
+    """One flat file per unit: the path-like unit id, percent-encoded (reversible)."""
+    return job_dir / f"{quote(unit_id, safe='')}.arrow"
 
 
 def _fsync_dir(path: Path) -> None:
@@ -97,7 +103,7 @@ class Aggregator:
             worker_id=header.worker_id,
         )
         job_dir = self.partial / header.job_id
-        path = job_dir / f"{header.unit_id}.arrow"
+        path = _unit_file(job_dir, header.unit_id)
         with self.lock:
             closed = header.job_id in self.closed_jobs
         if closed or path.exists() or (self.root / header.job_id).exists():
@@ -193,7 +199,7 @@ class Aggregator:
         wanted = [u.unit_id for u in plan_units(spec)]
         results: dict[str, pa.Table] = {}
         for unit_id in wanted:
-            data = (self.partial / job_id / f"{unit_id}.arrow").read_bytes()
+            data = _unit_file(self.partial / job_id, unit_id).read_bytes()
             results[unit_id] = m.decode_table(data)
         cert = merge_units(spec, results)
         path = Path(write_certificate(cert, final, job_id=job_id))
@@ -212,7 +218,7 @@ class Aggregator:
                 n += 1
                 continue
             for f in sorted(job_dir.glob("*.arrow")):
-                self.notices.put(m.UnitDone(job_id=job_id, unit_id=f.stem))
+                self.notices.put(m.UnitDone(job_id=job_id, unit_id=unquote(f.stem)))
                 n += 1
         return n
 

@@ -68,7 +68,8 @@ MAX_ERROR_CHARS = 8 << 10  # an exception text reported by a worker
 MAX_LIST = 1024
 
 JOB_ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,47}-[0-9a-f]{8}-[0-9a-f]{6}$")
-UNIT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:=+-]{0,127}$")
+# unit ids are path-like ("sim/c003/lfm/bpi/k00"); ".." never appears in a valid one
+UNIT_ID_RE = re.compile(r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9_.:=+/-]{0,127}$")
 WORKER_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 LEASE_ID_RE = re.compile(r"^[0-9a-f]{16}$")
 _STATES = {"running", "merging", "done", "failed", "canceled"}

@@ -1,0 +1,396 @@
+"""Service commands: run (embedded cluster), submit, status, cancel and the daemons.
+
+Only click is imported at module level; everything else inside the command bodies, so
+``bpicert --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _zenoh_options(fn: Callable[..., Any]) -> Callable[..., Any]:
+    fn = click.option(
+        "--namespace",
+        default="default",
+        show_default=True,
+        help="Key prefix bpicert/<NS>/ (separates deployments on one router).",
+    )(fn)
+    fn = click.option(
+        "--config",
+        "config_file",
+        type=click.Path(dir_okay=False),
+        help="Zenoh JSON5 config (TLS, auth...), e.g. from deploy/zenoh/.",
+    )(fn)
+    fn = click.option(
+        "--connect",
+        multiple=True,
+        metavar="ENDPOINT",
+        help=f"Router endpoint (repeatable; default {DEFAULT_ENDPOINT}).",
+    )(fn)
+    return fn
+
+
+def _settings(connect: tuple[str, ...], config_file: str | None, namespace: str) -> Any:
+    from bpicert.services.config import Settings
+
+    if not connect and config_file is None:
+        connect = (DEFAULT_ENDPOINT,)
+    return Settings(
+        connect=tuple(connect),
+        config_file=Path(config_file) if config_file else None,
+        namespace=namespace,
+    )
+
+
+def _positive(name: str, value: float) -> None:
+    from bpicert.shared.errors import SpecError
+
+    if not value > 0:
+        raise SpecError(name, value, "a number > 0")
+
+
+@click.command("router")
+@click.option(
+    "--listen",
+    multiple=True,
+    metavar="ENDPOINT",
+    help=f"Endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT}).",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(dir_okay=False),
+    help="Zenoh JSON5 router config (TLS, ACL...).",
+)
+def router(listen: tuple[str, ...], config_file: str | None) -> int:
+    """Run a Zenoh router (router mode, multicast scouting off)."""
+    from bpicert.services.config import Settings
+    from bpicert.services.router import run_router
+
+    if not listen and config_file is None:
+        listen = (DEFAULT_ENDPOINT,)
+    settings = Settings(
+        listen=tuple(listen), config_file=Path(config_file) if config_file else None
+    )
+    return run_router(settings)
+
+
+@click.command("coordinator")
+@_zenoh_options
+@click.option(
+    "--state",
+    "state_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Directory of the durable ledger (SQLite WAL).",
+)
+@click.option(
+    "--lease-seconds",
+    default=30.0,
+    show_default=True,
+    type=float,
+    help="Lease duration; workers renew at a quarter of it.",
+)
+@click.option(
+    "--max-attempts",
+    default=3,
+    show_default=True,
+    type=int,
+    help="Failed attempts after which a unit (and its job) fails.",
+)
+@click.option(
+    "--max-work", default=None, type=float, help="Reject specs whose estimated work exceeds this."
+)
+def coordinator(
+    connect: tuple[str, ...],
+    config_file: str | None,
+    namespace: str,
+    state_dir: str,
+    lease_seconds: float,
+    max_attempts: int,
+    max_work: float | None,
+) -> int:
+    """Run the coordinator (job queue and ledger)."""
+    from bpicert.services.coordinator import CoordinatorOptions, run_coordinator
+    from bpicert.shared.errors import SpecError
+
+    _positive("--lease-seconds", lease_seconds)
+    if max_attempts < 1:
+        raise SpecError("--max-attempts", max_attempts, "an integer >= 1")
+    opts = CoordinatorOptions(
+        state_dir=Path(state_dir),
+        lease_seconds=lease_seconds,
+        max_attempts=max_attempts,
+        max_work=max_work,
+    )
+    return run_coordinator(_settings(connect, config_file, namespace), opts)
+
+
+@click.command("worker")
+@_zenoh_options
+@click.option(
+    "--concurrency",
+    default=1,
+    show_default=True,
+    type=int,
+    help="Worker processes to start (spawned, one session each).",
+)
+@click.option(
+    "--compute",
+    default=None,
+    metavar="MODULE:FUNC",
+    help="Unit function (spec, unit_id) -> pyarrow.Table "
+    "[default: bpicert.shared.mc.pipeline:compute_unit].",
+)
+@click.option(
+    "--max-units",
+    default=16,
+    show_default=True,
+    type=int,
+    help="Most units leased at once (when units are short).",
+)
+def worker(
+    connect: tuple[str, ...],
+    config_file: str | None,
+    namespace: str,
+    concurrency: int,
+    compute: str | None,
+    max_units: int,
+) -> int:
+    """Run worker processes that lease and compute units."""
+    from bpicert.services.worker import DEFAULT_COMPUTE, WorkerOptions, run_workers
+    from bpicert.shared.errors import SpecError
+
+    if not 1 <= concurrency <= 1024:
+        raise SpecError("--concurrency", concurrency, "an integer in [1, 1024]")
+    if not 1 <= max_units <= 256:
+        raise SpecError("--max-units", max_units, "an integer in [1, 256]")
+    opts = WorkerOptions(
+        concurrency=concurrency, compute=compute or DEFAULT_COMPUTE, max_units=max_units
+    )
+    return run_workers(_settings(connect, config_file, namespace), opts)
+
+
+@click.command("aggregator")
+@_zenoh_options
+@click.option(
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Root directory: certificates go to ROOT/<job-id>/.",
+)
+def aggregator(connect: tuple[str, ...], config_file: str | None, namespace: str, out: str) -> int:
+    """Run the aggregator (persists results, writes certificates)."""
+    from bpicert.services.aggregator import AggregatorOptions, run_aggregator
+
+    return run_aggregator(
+        _settings(connect, config_file, namespace), AggregatorOptions(out=Path(out))
+    )
+
+
+def _read_spec(path: str) -> tuple[Any, str]:
+    from bpicert.shared.errors import SpecError
+    from bpicert.shared.mc.pipeline import parse_spec
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError("JOB", path, f"a readable UTF-8 TOML file ({exc})") from exc
+    return parse_spec(text, source=path), text
+
+
+@click.command("submit")
+@_zenoh_options
+@click.argument("job", type=click.Path(dir_okay=False))
+@click.option("--wait", is_flag=True, help="Show progress until the job ends; print the path.")
+def submit(
+    connect: tuple[str, ...], config_file: str | None, namespace: str, job: str, wait: bool
+) -> int:
+    """Submit JOB.toml to a running coordinator and print the job id."""
+    from bpicert.services import client
+    from bpicert.services.config import open_session
+
+    _read_spec(job)  # client-side validation, same errors as the coordinator's
+    text = Path(job).read_text(encoding="utf-8")
+    settings = _settings(connect, config_file, namespace)
+    with open_session(settings, max_wait=10.0) as session:
+        reply = client.submit(session, settings.keys, text, source=job)
+        click.echo(reply.job_id)
+        if not wait:
+            return 0
+        from bpicert.services.progress import follow_job
+
+        final = follow_job(session, settings.keys, reply.job_id)
+    if final.state != "done":
+        click.echo(f"error: job {final.job_id} {final.state}: {final.reason}", err=True)
+        return 1
+    click.echo(final.certificate)
+    return 0
+
+
+@click.command("status")
+@_zenoh_options
+@click.argument("job_id", required=False)
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def status(
+    connect: tuple[str, ...],
+    config_file: str | None,
+    namespace: str,
+    job_id: str | None,
+    as_json: bool,
+) -> int:
+    """Show the status of one job, or of all jobs."""
+    import json
+
+    from bpicert.services import client
+    from bpicert.services import messages as m
+    from bpicert.services.config import open_session
+
+    if job_id is not None:
+        m.job_id("JOB_ID", job_id)
+    settings = _settings(connect, config_file, namespace)
+    with open_session(settings, max_wait=10.0) as session:
+        jobs = client.status(session, settings.keys, job_id)
+    if as_json:
+        click.echo(json.dumps([j.to_obj() for j in jobs], indent=1))
+        return 0
+    for j in jobs:
+        extra = j.certificate if j.state == "done" else (j.reason or "")
+        click.echo(
+            f"{j.job_id}  {j.state:<8}  {j.units_done}/{j.units_total} units  "
+            f"{j.samples_done}/{j.samples_total} samples  {extra}"
+        )
+    if not jobs:
+        click.echo("no jobs")
+    return 0
+
+
+@click.command("cancel")
+@_zenoh_options
+@click.argument("job_id")
+def cancel(connect: tuple[str, ...], config_file: str | None, namespace: str, job_id: str) -> int:
+    """Cancel a job: no more units are handed out."""
+    from bpicert.services import client
+    from bpicert.services import messages as m
+    from bpicert.services.config import open_session
+
+    m.job_id("JOB_ID", job_id)
+    settings = _settings(connect, config_file, namespace)
+    with open_session(settings, max_wait=10.0) as session:
+        state = client.cancel(session, settings.keys, job_id)
+    click.echo(f"{job_id} {state}")
+    return 0
+
+
+def _summary(cert_dir: Path) -> str:
+    import pandas as pd
+
+    regions = pd.read_parquet(cert_dir / "regions.parquet")
+    counts = regions["verdict"].value_counts()
+    parts = [f"{counts.get(v, 0)} {v}" for v in ("certified", "violated", "inconclusive")]
+    return f"{len(regions)} regions: " + ", ".join(parts)
+
+
+@click.command("run")
+@click.argument("job", type=click.Path(dir_okay=False))
+@click.option("--workers", default=None, type=int, help="Worker processes [default: cores].")
+@click.option(
+    "--out",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Certificate directory [default: certificates/<job name>/].",
+)
+@click.option(
+    "--state",
+    "state_dir",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Keep the coordinator's ledger here [default: a temp dir].",
+)
+@click.option("--lease-seconds", default=None, type=float, hidden=True)
+@click.option("--compute", default=None, hidden=True)
+def run(
+    job: str,
+    workers: int | None,
+    out: str | None,
+    state_dir: str | None,
+    lease_seconds: float | None,
+    compute: str | None,
+) -> int:
+    """Run JOB.toml on an embedded local cluster and write its certificate."""
+    import secrets
+    import shutil
+    import signal
+    import tempfile
+
+    from bpicert.services import client
+    from bpicert.services.cluster import LocalCluster, move_certificate
+    from bpicert.services.config import Settings, open_session
+    from bpicert.services.progress import follow_job
+    from bpicert.shared.errors import SpecError, TransportError
+
+    spec, text = _read_spec(job)
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    if not 1 <= n <= 256:
+        raise SpecError("--workers", n, "an integer in [1, 256]")
+    dest = Path(out) if out else Path("certificates") / spec.name
+    dest = dest.absolute()
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if dest.exists() and not (dest / "job.toml").is_file():
+        raise SpecError("--out", str(dest), "a new path or an existing certificate to replace")
+    # beside the destination, so the finished certificate is moved by a rename
+    work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent))
+
+    def on_term(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    cluster = LocalCluster(
+        workers=n,
+        work_dir=work,
+        state_dir=Path(state_dir) if state_dir else None,
+        lease_seconds=lease_seconds,
+        compute=compute,
+    )
+    ok = False
+    try:
+        with cluster:
+            click.echo(
+                f"cluster: router {cluster.endpoint}, {n} worker(s); logs in {cluster.log_dir}",
+                err=True,
+            )
+            settings = Settings(connect=(cluster.endpoint,))
+            with open_session(settings, max_wait=15.0) as session:
+                client.wait_service(
+                    session, settings.keys.service_token("coordinator"), check=cluster.check
+                )
+                client.wait_service(
+                    session, settings.keys.service_token("aggregator"), check=cluster.check
+                )
+                reply = client.submit(session, settings.keys, text, source=job)
+                click.echo(
+                    f"job {reply.job_id}: {reply.n_units} units, {reply.n_samples} samples",
+                    err=True,
+                )
+                final = follow_job(session, settings.keys, reply.job_id, check=cluster.check)
+        if final.state != "done" or final.certificate is None:
+            raise TransportError(f"job {final.job_id} {final.state}: {final.reason}")
+        path = move_certificate(Path(final.certificate), dest)
+        ok = True
+    finally:
+        if ok:
+            shutil.rmtree(work, ignore_errors=True)
+        else:
+            click.echo(f"logs kept in {work / 'logs'}", err=True)
+    click.echo(str(path))
+    click.echo(_summary(path))
+    return 0

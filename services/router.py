@@ -1,0 +1,36 @@
+"""``bpicert router``: a Zenoh session in router mode (the pure-Python default router)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+
+from bpicert.services.config import Settings, die_with_parent, make_config
+from bpicert.services.logs import Log
+
+__all__ = ["run_router"]
+
+
+def run_router(settings: Settings) -> int:
+    """Route until SIGTERM/SIGINT, then close the session (never exit with it open)."""
+    import zenoh
+
+    die_with_parent()
+    log = Log("router")
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(make_config(settings, mode="router"))
+    except zenoh.ZError as exc:
+        from bpicert.shared.errors import TransportError
+
+        raise TransportError(f"router cannot listen on {list(settings.listen)}: {exc}") from exc
+    try:
+        log.info("ready", listen=list(settings.listen), zid=str(session.zid()))
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+        log.info("stopped")
+    return 0
