@@ -1,0 +1,232 @@
+"""Rate-bounded robust stability of the polytopic azimuth loop (paper §4.2.2, Thm 3).
+
+With V = [p_min, p_max], D = [−ṗ_max, ṗ_max] (ṗ_max = max df/dβ · a, a = max |β̇|) the
+columns of L = [V; 1ᵀ; 0]⁺ [D; 0; 1ᵀ] (eq. 58, Moore–Penrose) are the vertices of the set of
+λ̇ (column k ↔ ṗ = d_k). Theorem 3's LMI at polytope vertex i and rate vertex k:
+
+    [ −(X + Xᵀ)   Pᵢ + XᵀAᵢ                  Xᵀ     ]
+    [     ⋆       −ξPᵢ + Σⱼ Pⱼ l_{jk}        0      ]  ≺ 0
+    [     ⋆           ⋆                   −Pᵢ/ξ     ]
+
+``rate-polytope-paper`` imposes it for k = i only, exactly as eq. 59 is printed: p_min is
+paired only with ṗ_min and p_max only with ṗ_max. The LMI is affine in λ and, separately,
+in λ̇, so a certificate for *every* trajectory with |ṗ| ≤ ṗ_max needs all (i, k) pairs —
+``rate-polytope`` imposes the four. The paper's form certifies a Lyapunov function whose
+derivative is negative only where the parameter moves towards the vertex it sits at
+(decreasing at p_min, increasing at p_max), which is not a property of every admissible
+trajectory; its 1.5707 is therefore not a stability certificate for |β̇| ≤ a.
+
+ξ is found by a line search on an increasing grid (1/min), first feasible wins (paper's
+footnote 1). Under the balancing t' = s·t the LMI keeps its form with A/s, L/s and ξ/s, so
+the grid is in original units and the solver sees ξ/s.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import cache
+from typing import Any
+
+import numpy as np
+from bpicert.shared.lmi.bisect import Step, beta_cap, run_notion
+from bpicert.shared.lmi.numerics import (
+    DEFAULT_EPS,
+    balance_for,
+    check_blocks,
+    classify,
+    loop_matrix,
+    num,
+    solve_problem,
+)
+from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus
+
+__all__ = ["rate_polytope_paper", "rate_polytope", "rate_vertex_matrix", "XI_GRID",
+           "PAPER_PAIRS", "ALL_PAIRS"]
+
+#: ξ line search (1/min), increasing: a few small values (near its boundary the valid
+#: form is feasible only for small ξ, where its margin falls off a cliff instead of fading,
+#: which keeps β̄ insensitive to ε), the paper's 0.1 steps, then coarser up to 10.
+XI_GRID: tuple[float, ...] = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7,
+                              0.8, 0.9, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0)
+PAPER_PAIRS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1))
+ALL_PAIRS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (0, 1), (1, 0))
+_P_WIDEN = 1e-12
+
+
+def rate_vertex_matrix(p_lo: float, p_hi: float, pdot_max: float) -> np.ndarray:
+    """L of eq. 58 with V = [p_lo, p_hi], D = [−ṗ_max, ṗ_max]; shape (2, 2), 1/min.
+
+    L[j, k] = l_{jk}: column k is λ̇ at the rate vertex d_k (Σ_j L[j, k] = 0 and
+    Σ_j L[j, k]·v_j = d_k). For the paper's numbers l₁₁ = l₂₂ = −l₁₂ = −l₂₁ = 48.317.
+    """
+    V = np.array([[p_lo, p_hi], [1.0, 1.0], [0.0, 0.0]])  # noqa: N806
+    D = np.array([[-pdot_max, pdot_max], [0.0, 0.0], [1.0, 1.0]])  # noqa: N806
+    return np.linalg.pinv(V) @ D
+
+
+def _block(A: Any, Pi: Any, Pl: Any, X: Any, xi: Any, zero: Any) -> Any:  # noqa: N803
+    """The 6×6 matrix of eq. 59 (float or Fraction object arrays, or cvxpy expressions)."""
+    top = [-(X + X.T), Pi + X.T @ A, X.T]
+    mid = [(Pi + X.T @ A).T, -xi * Pi + Pl, zero]
+    bot = [X, zero, -Pi / xi]
+    return [top, mid, bot]
+
+
+class _RateProblem:
+    """max t: tI ⪯ Pᵢ ⪯ I, −M(i, k) ⪰ tI for the given (i, k) pairs; all data Parameters."""
+
+    def __init__(self, pairs: tuple[tuple[int, int], ...]) -> None:
+        import cvxpy as cp
+
+        start = time.perf_counter()
+        self.pairs = pairs
+        self.A = [cp.Parameter((2, 2)) for _ in range(2)]
+        self.L = cp.Parameter((2, 2))
+        self.xi = cp.Parameter(pos=True)
+        self.inv_xi = cp.Parameter(pos=True)  # 1/ξ as its own parameter keeps DPP
+        # margin in the block scales of eq. 59: −M ⪰ t·diag(I, ξI, I/ξ), so that t measures
+        # the same relative strictness whatever ξ the line search tries
+        self.scale = cp.Parameter(6, nonneg=True)
+        self.P = [cp.Variable((2, 2), symmetric=True) for _ in range(2)]
+        self.X = cp.Variable((2, 2))
+        self.t = cp.Variable()
+        eye2, zero = np.eye(2), np.zeros((2, 2))
+        cons = []
+        for P in self.P:  # noqa: N806
+            cons += [P >> self.t * eye2, P << eye2]
+        for i, k in pairs:
+            Pl = self.L[0, k] * self.P[0] + self.L[1, k] * self.P[1]  # noqa: N806
+            Pi, X = self.P[i], self.X  # noqa: N806
+            M = cp.bmat([[-(X + X.T), Pi + X.T @ self.A[i], X.T],  # noqa: N806
+                         [(Pi + X.T @ self.A[i]).T, -self.xi * Pi + Pl, zero],
+                         [X, zero, -self.inv_xi * Pi]])
+            cons.append(-0.5 * (M + M.T) >> cp.multiply(self.t, cp.diag(self.scale)))
+        self.problem = cp.Problem(cp.Maximize(self.t), cons)
+        for A in self.A:  # noqa: N806
+            A.value = np.array([[0.0, -1.0], [1.0, -1.0]])
+        self.L.value = np.zeros((2, 2))
+        self.xi.value, self.inv_xi.value = 1.0, 1.0
+        self.scale.value = np.ones(6)
+        solve_problem(self.problem, self.t)
+        self.setup_time_s = time.perf_counter() - start
+
+
+@cache
+def _problem(pairs: tuple[tuple[int, int], ...]) -> _RateProblem:
+    return _RateProblem(pairs)
+
+
+def _run(notion: str, pairs: tuple[tuple[int, int], ...], loop: AzimuthLoop,
+         beta_max: float | None, tol: float, eps: float, balance: Any,
+         xi_grid: tuple[float, ...], solver: str) -> LmiResult:
+    start = time.perf_counter()
+    loop.validate()
+    prob = _problem(pairs)
+    setup = time.perf_counter() - start
+
+    def oracle(k: int) -> Step:
+        p_lo, p_hi, pdot = loop.parameter_range(k * tol)
+        p_lo, p_hi = p_lo * (1 - _P_WIDEN), p_hi * (1 + _P_WIDEN)
+        pdot = pdot * (1 + _P_WIDEN)
+        L = rate_vertex_matrix(p_lo, p_hi, pdot)  # noqa: N806
+        bal = balance_for(loop.a1, loop.a2, p_lo, p_hi, balance)
+        a_bal = [bal.matrix(loop_matrix(loop.a1, loop.a2, p)) for p in (p_lo, p_hi)]
+        for param, value in zip(prob.A, a_bal, strict=True):
+            param.value = value
+        prob.L.value = bal.rate(L)
+        agg = Step(status=LmiStatus.NOT_CERTIFIED)
+        for xi in xi_grid:
+            xi_bal = bal.rate(xi)
+            prob.xi.value, prob.inv_xi.value = xi_bal, 1.0 / xi_bal
+            prob.scale.value = np.array([1.0, 1.0, xi_bal, xi_bal, 1.0 / xi_bal, 1.0 / xi_bal])
+            out = solve_problem(prob.problem, prob.t, solver)
+            agg.n_solves += 1
+            agg.iterations += out.iterations
+            agg.solve_time_s += out.solve_time_s
+            agg.raw_status = out.raw_status
+            passed = None
+            margins: dict[str, float] = {}
+            if out.kind.startswith("solution") and out.t >= eps:
+                P_bal = [0.5 * (np.asarray(P.value) + np.asarray(P.value).T) for P in prob.P]  # noqa: N806
+                X_bal = np.asarray(prob.X.value, dtype=float)  # noqa: N806
+
+                def build(exact: bool, P_bal: Any = P_bal, X_bal: Any = X_bal,  # noqa: N803
+                          xi: float = xi, L: Any = L) -> dict[str, np.ndarray]:  # noqa: N803
+                    a1, a2 = num(loop.a1, exact), num(loop.a2, exact)
+                    Ps = [num(P, exact) for P in P_bal]  # noqa: N806
+                    X = num(X_bal, exact)  # noqa: N806
+                    Lb = bal.rate(num(L, exact)) if not exact else _frac_rate(bal, L)  # noqa: N806
+                    xib = bal.rate(num(xi, exact))
+                    zero = num(np.zeros((2, 2)), exact)
+                    A = [bal.matrix(loop_matrix(a1, a2, num(p, exact)))  # noqa: N806
+                         for p in (p_lo, p_hi)]
+                    blocks = {"P1": Ps[0], "P2": Ps[1]}
+                    for i, kk in pairs:
+                        Pl = Lb[0, kk] * Ps[0] + Lb[1, kk] * Ps[1]  # noqa: N806
+                        rows = _block(A[i], Ps[i], Pl, X, xib, zero)
+                        blocks[f"lmi_{i + 1}{kk + 1}"] = -np.block(rows)
+                    return blocks
+
+                passed, margins = check_blocks(build)
+            status = classify(out, eps, passed)
+            if status is LmiStatus.CERTIFIED:
+                return Step(status=status, n_solves=agg.n_solves, iterations=agg.iterations,
+                            solve_time_s=agg.solve_time_s, raw_status=out.raw_status,
+                            margins=margins,
+                            matrices={"P1": bal.lyapunov_to_original(P_bal[0]),
+                                      "P2": bal.lyapunov_to_original(P_bal[1]),
+                                      "X_balanced": X_bal, "L": L},
+                            extra={"xi": xi, "pdot_max": pdot, "l11": float(L[0, 0]),
+                                   "l12": float(L[0, 1]), "l21": float(L[1, 0]),
+                                   "l22": float(L[1, 1]), "margin_t": out.t,
+                                   "balance_s": bal.s})
+            if status in (LmiStatus.SOLVER_ERROR, LmiStatus.INACCURATE):
+                agg.extra[f"xi_{xi}"] = status.value
+        # no ξ worked: not certified unless every ξ was trouble
+        trouble = [v for key, v in agg.extra.items() if key.startswith("xi_")]
+        if len(trouble) == len(xi_grid):
+            agg.status = (LmiStatus.SOLVER_ERROR if "solver-error" in trouble
+                          else LmiStatus.INACCURATE)
+        agg.extra = {"pdot_max": pdot}
+        return agg
+
+    return run_notion(notion, loop, oracle, beta_cap(beta_max, tol), tol, setup, start, solver,
+                      extra={"eps": eps, "pairs": " ".join(f"{i + 1}{k + 1}" for i, k in pairs)})
+
+
+def _frac_rate(bal: Any, L: np.ndarray) -> np.ndarray:
+    """L/s exactly (object array of Fractions)."""
+    out = num(L, True)
+    for idx in np.ndindex(out.shape):
+        out[idx] = bal.rate(out[idx])
+    return out
+
+
+def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
+                        tol: float = 1e-4, eps: float = DEFAULT_EPS, balance: Any = True,
+                        xi_grid: tuple[float, ...] = XI_GRID,
+                        solver: str = "CLARABEL", **_: Any) -> LmiResult:
+    """Theorem 3 exactly as printed (eq. 59, vertex i with rate column i only).
+
+    Parameters
+    ----------
+    loop : the azimuth loop; ṗ_max = max df/dβ over [0, β̄] times a = max |β̇| (rad/min).
+    beta_max, tol : search range and resolution (rad).
+    eps : strictness margin in balanced coordinates.
+    xi_grid : increasing ξ values (1/min) for the line search; the first feasible is kept
+        and reported as ``extra["xi"]``.
+    """
+    return _run("rate-polytope-paper", PAPER_PAIRS, loop, beta_max, tol, eps, balance,
+                tuple(xi_grid), solver)
+
+
+def rate_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
+                  eps: float = DEFAULT_EPS, balance: Any = True,
+                  xi_grid: tuple[float, ...] = XI_GRID, solver: str = "CLARABEL",
+                  **_: Any) -> LmiResult:
+    """Theorem 3 in its valid form: the LMI at every (λ-vertex i, λ̇-vertex k) pair.
+
+    Same parameters as :func:`rate_polytope_paper`.
+    """
+    return _run("rate-polytope", ALL_PAIRS, loop, beta_max, tol, eps, balance,
+                tuple(xi_grid), solver)
