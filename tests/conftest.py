@@ -1,0 +1,332 @@
+"""Shared fixtures for the service tests: free ports, real daemon processes, and a
+teardown that kills every child (SIGTERM, then SIGKILL) whatever the test did."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+LAUNCH = "import sys; from bpicert.services.cli import main; sys.exit(main(sys.argv[1:]))"
+
+# The compute function the service tests give workers through the documented `--compute`
+# extension point: the pipeline's own compute_unit, optionally slowed down (so faults can
+# hit a unit mid-computation) or poisoned for one unit id (poison-unit test).
+TEST_COMPUTE = """
+import os, time
+from bpicert.shared.mc import pipeline
+
+def compute_unit(spec, unit_id):
+    poison = os.environ.get("BPICERT_TEST_POISON", "")
+    if poison and spec.name.startswith("poison") and unit_id == poison:
+        raise RuntimeError(f"poisoned unit {unit_id} always raises")
+    time.sleep(float(os.environ.get("BPICERT_TEST_UNIT_SLEEP", "0")))
+    return pipeline.compute_unit(spec, unit_id)
+"""
+
+# Only while bpicert.shared.metrics (the real simulator metrics) has not landed: a cheap
+# analytic stand-in for simulate_metrics, so the service tests still run the real
+# plan/compute/merge/write pipeline end to end.
+TOY_SIM = """
+import numpy as np
+from bpicert.shared.mc import units as _units
+
+def _toy(spec, fidelity, controller, params):
+    d = params["delay"]
+    k = 2.0 if controller == "bpi" else 1.0
+    err = 0.015 * (1 + d / k)
+    return {"status": np.where(err > 0.2, 1, 0).astype(np.int8), "max_abs_err_rad": err,
+            "settle_min": 20 * d, "overshoot": d / 10, "saturated_min": np.zeros(d.shape[0])}
+
+_units.simulate_metrics = _toy
+"""
+
+TINY_SPEC = """
+name = "{name}"
+seed = {seed}
+fidelity = ["lfm"]
+controller = ["bpi", "pi"]
+
+[envelope]
+rop = {{ uniform = ["50 ft/h", "300 ft/h"] }}
+delay = {{ uniform = ["0 min", "8 min"] }}
+
+[regions]
+rop = 2
+delay = 2
+
+[certify]
+samples_per_cell = 8
+chunk = 4
+
+[lmi]
+notions = ["delay-margin"]
+batch = 2
+"""
+
+
+def real_simulator() -> bool:
+    return importlib.util.find_spec("bpicert.shared.metrics") is not None
+
+
+@pytest.fixture(scope="session")
+def compute_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A directory on the workers' PYTHONPATH holding the test compute module."""
+    d = tmp_path_factory.mktemp("compute")
+    body = TEST_COMPUTE if real_simulator() else TOY_SIM + TEST_COMPUTE
+    (d / "svc_test_compute.py").write_text(textwrap.dedent(body))
+    return d
+
+
+@pytest.fixture(scope="session")
+def job_spec(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """jobs/smoke.toml when the real simulator is there, else a tiny spec of the same form."""
+    smoke = REPO / "jobs" / "smoke.toml"
+    if smoke.is_file() and real_simulator():
+        return smoke
+    p = tmp_path_factory.mktemp("spec") / "tiny.toml"
+    p.write_text(TINY_SPEC.format(name="tiny", seed=7))
+    return p
+
+
+class Procs:
+    """Child processes of one test, each logging to its own file."""
+
+    def __init__(self, root: Path, compute_dir: Path) -> None:
+        self.root = root
+        self.log_dir = root / "logs"
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.compute_dir = compute_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.all: list[subprocess.Popen[bytes]] = []
+        self.env = dict(os.environ)
+        self.env["PYTHONPATH"] = os.pathsep.join(
+            [str(compute_dir), *filter(None, [os.environ.get("PYTHONPATH")])]
+        )
+        self.env.pop("BPICERT_PARENT_PID", None)
+
+    def start(
+        self, name: str, *args: str, env: dict[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
+        log = open(self.log_dir / f"{name}.log", "ab")
+        p = subprocess.Popen(
+            [sys.executable, "-c", LAUNCH, *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env={**self.env, **(env or {})},
+            start_new_session=True,
+        )
+        log.close()
+        self.procs[name] = p
+        self.all.append(p)
+        return p
+
+    def run(
+        self, *args: str, timeout: float = 240, env: dict[str, str] | None = None
+    ) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-c", LAUNCH, *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env={**self.env, **(env or {})},
+            stdin=subprocess.DEVNULL,
+        )
+
+    def signal(self, name: str, sig: int) -> None:
+        self.procs[name].send_signal(sig)
+
+    def kill(self, name: str) -> None:
+        p = self.procs[name]
+        p.kill()
+        p.wait(10)
+
+    def events(self, name: str) -> list[dict]:
+        out = []
+        text = (self.log_dir / f"{name}.log").read_text(errors="replace")
+        for line in text.splitlines():
+            if line.startswith("{"):
+                try:
+                    out.append(json.loads(line))
+                except ValueError:
+                    pass
+        return out
+
+    def wait_event(self, name: str, event: str, timeout: float = 60.0, **match: object) -> dict:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            for e in self.events(name):
+                if e.get("event") == event and all(e.get(k) == v for k, v in match.items()):
+                    return e
+            p = self.procs[name]
+            if p.poll() is not None:
+                raise AssertionError(f"{name} exited ({p.returncode}): {self.tail(name)}")
+            time.sleep(0.1)
+        raise AssertionError(f"{name}: no {event!r} within {timeout} s: {self.tail(name)}")
+
+    def tail(self, name: str, n: int = 15) -> str:
+        try:
+            lines = (self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+    def close(self) -> None:
+        for p in self.all:
+            if p.poll() is None:
+                try:
+                    os.kill(p.pid, signal.SIGCONT)
+                    p.terminate()
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + 8
+        for p in self.all:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+
+
+@pytest.fixture
+def procs(tmp_path: Path, compute_dir: Path) -> Iterator[Procs]:
+    pm = Procs(tmp_path, compute_dir)
+    try:
+        yield pm
+    finally:
+        pm.close()
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+COMPUTE = "svc_test_compute:compute_unit"
+
+
+class ServiceCluster:
+    """Separate router, coordinator, aggregator and worker processes on one loopback port."""
+
+    def __init__(self, procs: Procs, port: int) -> None:
+        self.procs = procs
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.state = procs.root / "state"
+        self.out = procs.root / "out"
+        self._session = None
+
+    def conn(self) -> list[str]:
+        return ["--connect", self.endpoint]
+
+    def router(self, name: str = "router") -> None:
+        self.procs.start(name, "router", "--listen", self.endpoint)
+        self.procs.wait_event(name, "ready")
+
+    def coordinator(self, *extra: str, name: str = "coordinator", wait: bool = True) -> None:
+        self.procs.start(name, "coordinator", *self.conn(), "--state", str(self.state), *extra)
+        if wait:
+            self.procs.wait_event(name, "ready")
+
+    def aggregator(self, name: str = "aggregator", wait: bool = True) -> None:
+        self.procs.start(name, "aggregator", *self.conn(), "--out", str(self.out))
+        if wait:
+            self.procs.wait_event(name, "ready")
+
+    def worker(self, i: int, *extra: str, env: dict[str, str] | None = None) -> str:
+        name = f"worker-{i}"
+        self.procs.start(name, "worker", *self.conn(), "--compute", COMPUTE, *extra, env=env)
+        return name
+
+    @property
+    def session(self):  # noqa: ANN201
+        if self._session is None:
+            from bpicert.services.config import Settings, open_session
+
+            self._session = open_session(Settings(connect=(self.endpoint,)), max_wait=20)
+        return self._session
+
+    @property
+    def keys(self):  # noqa: ANN201
+        from bpicert.services.keys import Keys
+
+        return Keys("default")
+
+    def submit(self, spec: Path) -> str:
+        from bpicert.services import client
+
+        return client.submit(self.session, self.keys, spec.read_text(), source=str(spec)).job_id
+
+    def status(self, job_id: str):  # noqa: ANN201
+        from bpicert.services import client
+
+        (job,) = client.status(self.session, self.keys, job_id, timeout=20)
+        return job
+
+    def wait(self, job_id: str, timeout: float = 180.0):  # noqa: ANN201
+        from bpicert.services import client
+
+        return client.wait_job(self.session, self.keys, job_id, timeout=timeout)
+
+    def wait_until(self, job_id: str, pred, timeout: float = 60.0):  # noqa: ANN001, ANN201
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            try:
+                job = self.status(job_id)
+            except Exception:
+                job = None
+            if job is not None and pred(job):
+                return job
+            time.sleep(0.05)
+        raise AssertionError(f"condition on {job_id} not reached within {timeout} s")
+
+    def close(self) -> None:
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+
+@pytest.fixture
+def cluster(procs: Procs, port: int) -> Iterator[ServiceCluster]:
+    c = ServiceCluster(procs, port)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+@pytest.fixture(scope="session")
+def reference_certificate(
+    tmp_path_factory: pytest.TempPathFactory, compute_dir: Path, job_spec: Path
+) -> Path:
+    """The job's certificate from ``bpicert run --workers 1`` (the identity reference)."""
+    root = tmp_path_factory.mktemp("reference")
+    pm = Procs(root, compute_dir)
+    try:
+        out = root / "cert"
+        res = pm.run(
+            "run", str(job_spec), "--workers", "1", "--out", str(out), "--compute", COMPUTE
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert res.stdout.splitlines()[0] == str(out)
+        return out
+    finally:
+        pm.close()

@@ -1,0 +1,123 @@
+"""The certification service over real Zenoh: separate router, coordinator, aggregator
+and worker processes on 127.0.0.1, with faults. Every run must end with the certificate
+of ``bpicert run --workers 1`` — same samples, regions and lmi tables — with nothing lost
+and no sample twice."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+SLOW = {"BPICERT_TEST_UNIT_SLEEP": "0.4"}  # each unit lasts long enough to be hit mid-way
+
+
+def _assert_same_certificate(path: str | Path, reference: Path) -> None:
+    from bpicert.shared.mc.pipeline import read_certificate, tables_equal
+
+    got, ref = read_certificate(path), read_certificate(reference)
+    keys = ["cell", "sample", "fidelity", "controller"]
+    assert not got.samples.duplicated(keys).any(), "a sample appears twice"
+    assert len(got.samples) == len(ref.samples), "samples lost"
+    assert tables_equal(got, ref)
+
+
+def _start(cluster, workers: int = 2, lease: str = "3", env=None) -> list[str]:  # noqa: ANN001
+    cluster.router()
+    cluster.coordinator("--lease-seconds", lease)
+    cluster.aggregator()
+    return [cluster.worker(i, env=env) for i in range(workers)]
+
+
+def _duplicates(procs) -> int:  # noqa: ANN001
+    return sum(e["event"] == "result-duplicate" for e in procs.events("aggregator"))
+
+
+def test_separate_daemons_match_single_worker_run(cluster, procs, job_spec, reference_certificate):
+    _start(cluster)
+    res = procs.run("submit", str(job_spec), "--wait", "--connect", cluster.endpoint)
+    assert res.returncode == 0, res.stderr[-2000:]
+    job_id, cert = res.stdout.split()
+    assert cert == str(cluster.out.resolve() / job_id)
+    _assert_same_certificate(cert, reference_certificate)
+    job = cluster.status(job_id)
+    assert job.state == "done" and job.units_done == job.units_total
+    # both workers took part
+    workers = {e["worker_id"] for e in procs.events("coordinator") if e["event"] == "unit-leased"}
+    assert len(workers) == 2
+
+
+def test_worker_sigkill_mid_unit(cluster, procs, job_spec, reference_certificate):
+    _start(cluster, env=SLOW)
+    job_id = cluster.submit(job_spec)
+    ev = procs.wait_event("worker-0", "unit-computed")  # it is now well into its next unit
+    del ev
+    procs.kill("worker-0")
+    gone = procs.wait_event("coordinator", "worker-gone", timeout=30)
+    assert gone["requeued"] >= 0
+    job = cluster.wait(job_id)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+
+
+def test_worker_sigstop_past_lease_then_sigcont(cluster, procs, job_spec, reference_certificate):
+    _start(cluster, lease="1", env=SLOW)
+    job_id = cluster.submit(job_spec)
+    procs.wait_event("worker-0", "unit-computed")
+    procs.signal("worker-0", signal.SIGSTOP)
+    # its lease expires and the unit goes to worker-1
+    procs.wait_event("coordinator", "unit-requeued", timeout=30)
+    time.sleep(1.5)
+    procs.signal("worker-0", signal.SIGCONT)
+    job = cluster.wait(job_id)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+    # the late result was dropped (by the aggregator) or abandoned (by the worker)
+    time.sleep(1.0)
+    abandoned = any(e["event"] == "result-abandoned" for e in procs.events("worker-0"))
+    assert _duplicates(procs) >= 1 or abandoned
+
+
+def test_coordinator_sigkill_and_restart(cluster, procs, job_spec, reference_certificate):
+    _start(cluster, env=SLOW)
+    job_id = cluster.submit(job_spec)
+    cluster.wait_until(job_id, lambda j: j.units_done >= 3)
+    procs.kill("coordinator")
+    time.sleep(1.0)
+    cluster.coordinator("--lease-seconds", "3", name="coordinator-2")
+    ready = procs.events("coordinator-2")
+    assert any(e["event"] == "ready" for e in ready)
+    job = cluster.wait(job_id)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+
+
+def test_aggregator_sigkill_and_restart(cluster, procs, job_spec, reference_certificate):
+    _start(cluster, env=SLOW)
+    job_id = cluster.submit(job_spec)
+    cluster.wait_until(job_id, lambda j: j.units_done >= 3)
+    procs.kill("aggregator")
+    time.sleep(1.5)
+    cluster.aggregator(name="aggregator-2")
+    ready = [e for e in procs.events("aggregator-2") if e["event"] == "ready"]
+    assert ready[0]["reannounced"] >= 3
+    job = cluster.wait(job_id)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+
+
+def test_worker_started_before_router(cluster, procs, job_spec, reference_certificate):
+    cluster.worker(0)
+    time.sleep(2.0)
+    assert procs.procs["worker-0"].poll() is None
+    cluster.router()
+    cluster.coordinator()
+    cluster.aggregator()
+    job = cluster.wait(cluster.submit(job_spec))
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+    assert any(e["event"] == "router-unreachable" for e in procs.events("worker-0"))
