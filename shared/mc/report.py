@@ -1,0 +1,375 @@
+"""A certificate's report: summary numbers, PNG maps and worst trajectories, summary.md.
+
+Maps show one fidelity × controller each: the region grid's first two axes in field
+units (ft/h, min, deg, deg/100ft), every cell coloured by its verdict (certified green,
+violated red, inconclusive grey) and labelled k/N, with the boundary of the cells that
+an LMI notion certifies drawn on top. Further region axes are collapsed onto the first
+two by the worst verdict (violated > inconclusive > certified); a cell counts as
+LMI-certified only when all of its collapsed cells are. The worst counterexample is
+re-simulated from its stored parameters (trajectories are never stored) and plotted.
+
+matplotlib is imported lazily with the Agg backend.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from bpicert.shared.mc.certificate import CertificateData
+from bpicert.shared.mc.envelope import PARAMETERS
+from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
+from bpicert.shared.units import parse_quantity
+
+__all__ = ["Report", "summarize", "field_factor", "plot_map", "plot_worst", "make_report"]
+
+COLOURS = {"certified": "#2ca02c", "violated": "#d62728", "inconclusive": "#9e9e9e"}
+_RANK = {"certified": 0, "inconclusive": 1, "violated": 2}
+_STYLES = ["-", "--", ":", "-."]
+_LMI_COLOUR = "#1f3fbf"
+
+
+def field_factor(name: str) -> tuple[float, str]:
+    """(internal units per field unit, field unit) of a parameter; (1, "") if plain."""
+    p = PARAMETERS[name]
+    if p.dimension is None:
+        return 1.0, ""
+    return parse_quantity(f"1 {p.field_unit}", p.dimension, field=name), p.field_unit
+
+
+def _label(name: str) -> str:
+    _, unit = field_factor(name)
+    return f"{name} [{unit}]" if unit else name
+
+
+@dataclass
+class Report:
+    """What :func:`make_report` produced: the summary and the files written."""
+
+    summary: dict[str, Any]
+    figures: list[Path] = field(default_factory=list)
+    markdown: Path | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def _pairs(data: CertificateData) -> list[tuple[str, str]]:
+    return [(f, c) for f in data.spec.fidelity for c in data.spec.controller]
+
+
+def summarize(data: CertificateData) -> dict[str, Any]:
+    """Verdict counts per fidelity × controller, the certified cells' extent, LMI bounds."""
+    reg = data.regions
+    spec = data.spec
+    counts = []
+    extents = []
+    for fid, ctrl in _pairs(data):
+        r = reg[(reg.fidelity == fid) & (reg.controller == ctrl)]
+        row = {"fidelity": fid, "controller": ctrl, "cells": len(r)}
+        for v in ("certified", "violated", "inconclusive"):
+            row[v] = int((r.verdict == v).sum())
+        row["lmi_certified"] = (
+            int(r.lmi_certified.fillna(False).astype(bool).sum()) if len(r) else 0
+        )
+        counts.append(row)
+        cert = r[r.verdict == "certified"]
+        ext = {"fidelity": fid, "controller": ctrl, "certified_cells": len(cert)}
+        for axis, _ in spec.regions:
+            col = PARAMETERS[axis].column
+            f, unit = field_factor(axis)
+            if len(cert):
+                ext[axis] = (
+                    float(cert[f"{col}_lo"].min()) / f,
+                    float(cert[f"{col}_hi"].max()) / f,
+                    unit,
+                )
+            else:
+                ext[axis] = None
+        extents.append(ext)
+    lmi_rows = []
+    lmi = data.lmi
+    if len(lmi) and "notion" in lmi:
+        for (notion, ctrl), g in lmi.groupby(["notion", "controller"], sort=True):
+            beta = g["beta_max_rad"].astype(float)
+            row = {
+                "notion": notion,
+                "controller": ctrl,
+                "problems": len(g),
+                "certified": int((g.status == "certified").sum()),
+                "beta_max_rad_min": float(beta.min()) if beta.notna().any() else math.nan,
+                "inclination_min_deg_max": float(np.degrees(0.5 * np.pi - beta).max())
+                if beta.notna().any()
+                else math.nan,
+            }
+            if "delay_max_min" in g:
+                d = g["delay_max_min"].astype(float)
+                row["delay_max_min_min"] = float(d.min()) if d.notna().any() else math.nan
+            lmi_rows.append(row)
+    return {"job": spec.name, "counts": counts, "extents": extents, "lmi": lmi_rows}
+
+
+def _grid(data: CertificateData, fid: str, ctrl: str) -> dict[str, Any]:
+    """Cells of the map: x/y edges (field units) and per cell the collapsed verdict etc."""
+    spec = data.spec
+    reg = data.regions[(data.regions.fidelity == fid) & (data.regions.controller == ctrl)]
+    axes = [a for a, _ in spec.regions][:2]
+    edges = []
+    for axis in axes:
+        col = PARAMETERS[axis].column
+        f, _ = field_factor(axis)
+        e = np.unique(np.concatenate([reg[f"{col}_lo"], reg[f"{col}_hi"]]))
+        edges.append(e / f)
+    while len(edges) < 2:
+        edges.append(np.array([0.0, 1.0]))
+    nx, ny = len(edges[0]) - 1, len(edges[1]) - 1
+    verdict = np.zeros((nx, ny), int)
+    k = np.zeros((nx, ny), int)
+    n = np.zeros((nx, ny), int)
+    notions = [x for x in spec.lmi.notions if x not in NOT_CERTIFICATES]
+    lmi_ok = {x: np.ones((nx, ny), bool) for x in notions}
+    for _, r in reg.iterrows():
+        ij = []
+        for d, axis in enumerate(axes):
+            f, _ = field_factor(axis)
+            lo = r[f"{PARAMETERS[axis].column}_lo"] / f
+            ij.append(
+                int(np.clip(np.searchsorted(edges[d], lo, side="right") - 1, 0, len(edges[d]) - 2))
+            )
+        while len(ij) < 2:
+            ij.append(0)
+        i, j = ij
+        verdict[i, j] = max(verdict[i, j], _RANK[r.verdict])
+        k[i, j] += int(r.failures)
+        n[i, j] += int(r.n)
+        for x in notions:
+            lmi_ok[x][i, j] &= bool(r[f"lmi_{x.replace('-', '_')}_certified"])
+    return {"axes": axes, "edges": edges, "verdict": verdict, "k": k, "n": n, "lmi": lmi_ok}
+
+
+def plot_map(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path:
+    """The verdict map of one fidelity × controller as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Rectangle
+
+    g = _grid(data, fid, ctrl)
+    ex, ey = g["edges"]
+    inv = {v: name for name, v in _RANK.items()}
+    fig, ax = plt.subplots(figsize=(7.5, 5.2), dpi=110)
+    for i in range(len(ex) - 1):
+        for j in range(len(ey) - 1):
+            name = inv[g["verdict"][i, j]]
+            ax.add_patch(
+                Rectangle(
+                    (ex[i], ey[j]),
+                    ex[i + 1] - ex[i],
+                    ey[j + 1] - ey[j],
+                    facecolor=COLOURS[name],
+                    edgecolor="white",
+                    lw=1.5,
+                    alpha=0.85,
+                )
+            )
+            ax.text(
+                0.5 * (ex[i] + ex[i + 1]),
+                0.5 * (ey[j] + ey[j + 1]),
+                f"{g['k'][i, j]}/{g['n'][i, j]}",
+                ha="center",
+                va="center",
+                fontsize=8,
+            )
+    handles: list[Any] = [Patch(facecolor=COLOURS[v], label=v) for v in COLOURS]
+    for s, (notion, ok) in enumerate(g["lmi"].items()):
+        style = _STYLES[s % len(_STYLES)]
+        drew = False
+        nx, ny = ok.shape
+        for i in range(nx):
+            for j in range(ny):
+                if not ok[i, j]:
+                    continue
+                sides = [
+                    (i == 0 or not ok[i - 1, j], [ex[i], ex[i]], [ey[j], ey[j + 1]]),
+                    (i == nx - 1 or not ok[i + 1, j], [ex[i + 1], ex[i + 1]], [ey[j], ey[j + 1]]),
+                    (j == 0 or not ok[i, j - 1], [ex[i], ex[i + 1]], [ey[j], ey[j]]),
+                    (j == ny - 1 or not ok[i, j + 1], [ex[i], ex[i + 1]], [ey[j + 1], ey[j + 1]]),
+                ]
+                for edge, xs, ys in sides:
+                    if edge:
+                        ax.plot(
+                            xs,
+                            ys,
+                            color=_LMI_COLOUR,
+                            lw=3.0,
+                            ls=style,
+                            clip_on=False,
+                            solid_capstyle="butt",
+                            zorder=5,
+                        )
+                        drew = True
+        label = f"LMI-certified ({notion})" + ("" if drew else ": no cell")
+        handles.append(Line2D([], [], color=_LMI_COLOUR, lw=3.0, ls=style, label=label))
+    ax.set_xlim(ex[0], ex[-1])
+    ax.set_ylim(ey[0], ey[-1])
+    axes = g["axes"]
+    for d, setter in enumerate((ax.set_xscale, ax.set_yscale)):
+        if d < len(axes) and data.spec.envelope[axes[d]].kind == "log_uniform":
+            setter("log")
+    ax.set_xlabel(_label(axes[0]) if axes else "(no region axis)")
+    ax.set_ylabel(_label(axes[1]) if len(axes) > 1 else "")
+    if len(axes) < 2:
+        ax.set_yticks([])
+    spec = data.spec
+    ax.set_title(
+        f"{spec.name}: {fid.upper()} × {ctrl.upper()} — verdict per cell (failures/samples)\n"
+        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g}, "
+        f"{spec.samples_per_cell} samples per cell, seed {spec.seed}",
+        fontsize=10,
+    )
+    ax.legend(
+        handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False
+    )
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def worst_row(data: CertificateData, fid: str, ctrl: str) -> Any | None:
+    """The regions row holding the most severe counterexample of fid × ctrl, or None."""
+    reg = data.regions
+    r = reg[(reg.fidelity == fid) & (reg.controller == ctrl) & (reg.verdict == "violated")]
+    if not len(r):
+        return None
+    sev = r.worst_severity.astype(float).to_numpy()
+    return r.iloc[int(np.argmax(np.where(np.isnan(sev), -np.inf, sev)))]
+
+
+def plot_worst(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path | None:
+    """Re-simulate and plot the worst counterexample of fid × ctrl; None if there is none."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from bpicert.shared.mc.sampling import to_batch
+    from bpicert.shared.mc.units import sim_options
+    from bpicert.shared.simulation import simulate
+
+    row = worst_row(data, fid, ctrl)
+    if row is None:
+        return None
+    spec = data.spec
+    params = {n: np.array([float(row[f"worst_{p.column}"])]) for n, p in PARAMETERS.items()}
+    res = simulate(fid, to_batch(params), sim_options(spec, ctrl))
+    t = res.t
+    fig, axs = plt.subplots(2, 1, figsize=(7.5, 5.6), dpi=110, sharex=True)
+    band = spec.criteria.settle_band
+    for ax, name, y, ref, step in (
+        (axs[0], "inclination", res.inc[0], res.ref_inc[0], params["step_inc"][0]),
+        (axs[1], "azimuth", res.azi[0], res.ref_azi[0], params["step_azi"][0]),
+    ):
+        ax.plot(t, np.degrees(y - ref), color="#d62728", lw=1.4, label=f"{name} error")
+        b = abs(band * step)
+        ax.axhspan(
+            -math.degrees(b),
+            math.degrees(b),
+            color="#2ca02c",
+            alpha=0.15,
+            label=f"settle band ±{band:g} × step",
+        )
+        ax.axvline(spec.criteria.settle_within, color="k", ls=":", lw=1, label="settle_within")
+        ax.set_ylabel(f"{name} error [deg]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    axs[1].set_xlabel("time [min]")
+    parts = []
+    for name in ("rop", "delay", "inc0", "kdls", "gain_scale"):
+        f, unit = field_factor(name)
+        parts.append(f"{name} {params[name][0] / f:.3g}{(' ' + unit) if unit else ''}")
+    fig.suptitle(
+        f"{spec.name}: worst counterexample, {fid.upper()} × {ctrl.upper()}, cell "
+        f"c{int(row.cell):03d} sample {int(row.worst_sample)} "
+        f"(failed: {row.worst_failed_criterion})\n" + ", ".join(parts),
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _fmt_extent(ext: dict[str, Any], axes: list[str]) -> str:
+    if not ext["certified_cells"]:
+        return "no certified cell"
+    out = []
+    for a in axes:
+        lo, hi, unit = ext[a]
+        out.append(f"{a} {lo:.4g}–{hi:.4g}{(' ' + unit) if unit else ''}")
+    return "; ".join(out) if out else "the whole envelope"
+
+
+def write_markdown(
+    data: CertificateData, summary: dict[str, Any], figures: list[Path], out: Path, notes: list[str]
+) -> Path:
+    spec = data.spec
+    axes = [a for a, _ in spec.regions]
+    lines = [
+        f"# Certificate report: {spec.name}",
+        "",
+        f"Job id `{data.metadata.get('job_id', '')}`, seed {spec.seed}, spec sha256 "
+        f"`{spec.sha256[:16]}…`, bpicert {data.metadata.get('version', '')}. "
+        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g} over {spec.n_cells} cells "
+        f"(δ_cell = {spec.delta_cell:.3g}, {spec.samples_per_cell} samples per cell, "
+        f"{spec.n_required} needed to certify).",
+        "",
+        "| fidelity | controller | certified | violated | inconclusive | LMI-certified | "
+        "certified cells span |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c, e in zip(summary["counts"], summary["extents"], strict=True):
+        lines.append(
+            f"| {c['fidelity']} | {c['controller']} | {c['certified']} | {c['violated']} | "
+            f"{c['inconclusive']} | {c['lmi_certified']} | {_fmt_extent(e, axes)} |"
+        )
+    if summary["lmi"]:
+        lines += [
+            "",
+            "| LMI notion | controller | certified problems | min β̄ [rad] | "
+            "max smallest inclination [deg] | min delay margin [min] |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in summary["lmi"]:
+            lines.append(
+                f"| {r['notion']} | {r['controller']} | {r['certified']}/{r['problems']} | "
+                f"{r['beta_max_rad_min']:.4f} | {r['inclination_min_deg_max']:.2f} | "
+                f"{r.get('delay_max_min_min', math.nan):.3g} |"
+            )
+    lines += ["", "## Figures", ""]
+    for p in figures:
+        lines += [f"![{p.stem}]({p.name})", ""]
+    for n in notes:
+        lines += [f"- {n}"]
+    path = out / "summary.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def make_report(data: CertificateData, out: Path) -> Report:
+    """Write every map, every worst-trajectory figure and summary.md into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(data)
+    rep = Report(summary=summary)
+    for fid, ctrl in _pairs(data):
+        rep.figures.append(plot_map(data, fid, ctrl, out / f"map_{fid}_{ctrl}.png"))
+    for fid, ctrl in _pairs(data):
+        w = plot_worst(data, fid, ctrl, out / f"worst_{fid}_{ctrl}.png")
+        if w is None:
+            rep.notes.append(f"{fid} × {ctrl}: no counterexample, so no worst trajectory")
+        else:
+            rep.figures.append(w)
+    rep.markdown = write_markdown(data, summary, rep.figures, out, rep.notes)
+    return rep
