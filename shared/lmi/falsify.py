@@ -1,0 +1,450 @@
+"""``falsify-rate``: an upper bound on the rate-limited robust margin, by counterexample.
+
+The LMI notions give lower bounds on the largest β̄ for which the LPV azimuth loop
+ẋ = A(f(β(t))) x (paper eq. 28) is stable for every admissible parameter trajectory
+
+    β(t) ∈ [0, β̄],   |β̇(t)| ≤ a = V_rop·K_dls   (the build rate, rad/min).
+
+This module searches for an admissible *periodic* β(t) whose monodromy matrix Φ(T) has
+spectral radius ρ > 1: then x(kT) = Φ(T)^k x₀ grows without bound, which proves the loop is not
+stable for that β̄. The smallest such β̄ found is an upper bound on the true margin; with
+``rate-polytope`` (a lower bound) it brackets it, and tells whether the paper's 1.5707 holds.
+
+Trajectory family: a trapezoid wave — dwell ``dwell_lo`` at β_lo, ramp up to β_hi at exactly the
+maximal rate a, dwell ``dwell_hi`` at β_hi, ramp down at rate a (period T = dwell_lo + dwell_hi +
+2(β_hi − β_lo)/a). The slopes are continuous ramps, never staircase steps, so |β̇| ≤ a holds.
+Because det Φ(T) = exp(−a₂∫p dt) < 1, a complex pair always has modulus < 1: ρ > 1 means a real
+eigenvalue, whose eigenvector grows by exactly ρ per period.
+
+Search: in balanced, time-scaled coordinates (z = diag(1, √a₁)⁻¹x, time unit 1/√a₁), the ramp
+propagators are precomputed on a β grid refined towards π/2 (where f blows up) with a
+4th-order Magnus step, so a candidate's Φ(T) costs a few 2×2 exponentials; a seeded random
+search over the shape is refined by Nelder–Mead on log ρ. Verification (a posteriori, not
+trusting the grid): Φ(T) is recomputed by ``solve_ivp`` DOP853 (rtol 1e-12) and Radau
+(rtol 1e-10) segment by segment; a trajectory is reported only when both give ρ > 1 +
+``rho_margin`` and the margin exceeds 10× their disagreement.
+
+β̄ search: the interval starts at [quadratic bound, top] (top = 1.5707 rad by default, the
+paper's claim; a CQLF below the quadratic bound proves no destabilising trajectory exists
+there, so the search never looks below it) and is bisected to ``tol``: a found trajectory moves
+the top down to its own β_hi, a failed search moves the bottom up.
+
+Status (documented for the lead; falsification never certifies): ``not-certified`` with
+``extra["falsified"] = True`` when a destabilising admissible trajectory was found and verified;
+``inaccurate`` with ``falsified = False`` when none was found (absence of a counterexample
+proves nothing). ``beta_max_rad`` stays NaN; ``extra["beta_unstable_rad"]`` is the smallest
+destabilising β̄ (NaN if none).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from bpicert.shared.errors import SpecError
+from bpicert.shared.lmi.delay_margin import check_beta_max, quadratic_bound
+from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
+from bpicert.shared.series import lpv_parameter
+from numpy.typing import NDArray
+from scipy.integrate import solve_ivp
+from scipy.optimize import minimize
+
+__all__ = ["Trajectory", "expm2", "monodromy", "RampGrid", "search_destabilising", "falsify_rate"]
+
+F = NDArray[np.float64]
+PAPER_BETA_MAX = 1.5707  # the paper's rate-polytope claim (SPEC §7)
+_G = math.sqrt(3.0) / 6.0  # Gauss–Legendre nodes at 1/2 ∓ √3/6
+
+
+@dataclass(frozen=True, slots=True)
+class Trajectory:
+    """One period of the trapezoid wave β(t) (rad, min, rad/min); starts at β_lo at t = 0."""
+
+    beta_lo: float
+    beta_hi: float
+    dwell_lo: float
+    dwell_hi: float
+    rate: float
+
+    @property
+    def ramp(self) -> float:
+        return (self.beta_hi - self.beta_lo) / self.rate
+
+    @property
+    def period(self) -> float:
+        return self.dwell_lo + self.dwell_hi + 2.0 * self.ramp
+
+    def beta(self, t: F) -> F:
+        """β(t) for t (min) of any shape, periodic."""
+        s = np.mod(np.asarray(t, float), self.period)
+        t1 = self.dwell_lo
+        t2 = t1 + self.ramp
+        t3 = t2 + self.dwell_hi
+        up = self.beta_lo + self.rate * (s - t1)
+        down = self.beta_hi - self.rate * (s - t3)
+        return np.where(
+            s < t1, self.beta_lo, np.where(s < t2, up, np.where(s < t3, self.beta_hi, down))
+        )
+
+    def samples(self, n: int = 401) -> tuple[F, F]:
+        """(t, β) over one period, shape (n,) each."""
+        t = np.linspace(0.0, self.period, n)
+        return t, self.beta(t)
+
+
+def _scale(loop: AzimuthLoop) -> tuple[float, float]:
+    """(√a₁, a₂/√a₁): in z, τ = √a₁ t the loop is [[0, −1], [p, −κp]] with κ = a₂/√a₁."""
+    r = math.sqrt(loop.a1)
+    return r, loop.a2 / r
+
+
+def _a_scaled(p: F, kappa: float) -> F:
+    p = np.asarray(p, float)
+    out = np.zeros(p.shape + (2, 2))
+    out[..., 0, 1] = -1.0
+    out[..., 1, 0] = p
+    out[..., 1, 1] = -kappa * p
+    return out
+
+
+def expm2(m: F) -> F:
+    """exp of stacked real 2×2 matrices, shape (..., 2, 2), in closed form.
+
+    exp(M) = e^μ (c(q) I + s(q) (M − μI)) with μ = tr/2, q = μ² − det, c = cosh √q and
+    s = sinh √q / √q (cos, sin for q < 0); scipy's Padé ``expm`` costs ~100× more per call on
+    these tiny matrices, and the search evaluates millions of them.
+    """
+    m = np.asarray(m, float)
+    mu = 0.5 * (m[..., 0, 0] + m[..., 1, 1])
+    det = m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0]
+    q = mu * mu - det
+    r = np.sqrt(np.abs(q))
+    small = r < 1e-6
+    rs = np.where(small, 1.0, r)
+    c = np.where(q >= 0, np.cosh(r), np.cos(r))
+    sq = np.where(q >= 0, np.sinh(rs) / rs, np.sin(rs) / rs)
+    s = np.where(small, 1.0 + q / 6.0, sq)
+    e = np.exp(mu)
+    out = (e * s)[..., None, None] * m
+    diag = e * (c - s * mu)
+    out[..., 0, 0] += diag
+    out[..., 1, 1] += diag
+    return out
+
+
+def _magnus(a1: F, a2: F, tau: F) -> F:
+    """exp of the 4th-order Magnus term of one step; a1, a2 at the Gauss nodes in time order."""
+    tau = np.asarray(tau, float)[..., None, None]
+    comm = a2 @ a1 - a1 @ a2
+    return expm2(0.5 * tau * (a1 + a2) + (math.sqrt(3.0) / 12.0) * tau**2 * comm)
+
+
+class RampGrid:
+    """Max-rate ramp propagators of one loop on a β grid ending at β̄ (scaled coordinates)."""
+
+    def __init__(
+        self, loop: AzimuthLoop, beta_bar: float, *, dbeta: float = 2e-3, frac: float = 0.02
+    ):
+        self.loop = loop
+        self.sqrt_a1, self.kappa = _scale(loop)
+        self.rate = loop.build_rate / self.sqrt_a1  # dβ/dτ at the maximal rate
+        nodes = [0.0]
+        while nodes[-1] < beta_bar:
+            nodes.append(nodes[-1] + min(dbeta, frac * (0.5 * math.pi - nodes[-1])))
+        nodes[-1] = beta_bar
+        self.nodes = np.array(nodes)
+        self.up_cum, self.down_cum = self._cumulative(self.nodes[:-1], self.nodes[1:])
+
+    def _p(self, beta: F) -> F:
+        return lpv_parameter(beta, self.loop.controller, self.loop.compensator_terms)
+
+    def _steps(self, b0: F, b1: F) -> tuple[F, F]:
+        """Up (b0 → b1) and down (b1 → b0) propagators over [b0, b1], shape (m, 2, 2)."""
+        d = b1 - b0
+        lo = _a_scaled(self._p(b0 + (0.5 - _G) * d), self.kappa)
+        hi = _a_scaled(self._p(b0 + (0.5 + _G) * d), self.kappa)
+        tau = d / self.rate
+        return _magnus(lo, hi, tau), _magnus(hi, lo, tau)
+
+    def _cumulative(self, b0: F, b1: F) -> tuple[F, F]:
+        up, down = self._steps(b0, b1)
+        n = len(b0) + 1
+        psi = np.empty((n, 2, 2))
+        xi = np.empty((n, 2, 2))
+        psi[0] = xi[0] = np.eye(2)
+        for k in range(1, n):
+            psi[k] = up[k - 1] @ psi[k - 1]  # state at β_0 → state at β_k
+            xi[k] = xi[k - 1] @ down[k - 1]  # state at β_k → state at β_0
+        return psi, xi
+
+    def psi_xi(self, beta: F) -> tuple[F, F]:
+        """Ψ(β) (β_0 → β along the up ramp) and Ξ(β) (β → β_0 down), shape (m, 2, 2)."""
+        beta = np.clip(np.atleast_1d(np.asarray(beta, float)), 0.0, self.nodes[-1])
+        k = np.clip(np.searchsorted(self.nodes, beta, side="right") - 1, 0, len(self.nodes) - 1)
+        bk = self.nodes[k]
+        up, down = self._steps(bk, np.maximum(beta, bk + 1e-300))
+        return up @ self.up_cum[k], self.down_cum[k] @ down
+
+    def monodromy(self, beta_lo: F, beta_hi: F, tau_lo: F, tau_hi: F) -> F:
+        """Φ(T) for stacked shapes (m,), scaled dwell times; shape (m, 2, 2)."""
+        b = np.concatenate([np.atleast_1d(beta_lo), np.atleast_1d(beta_hi)])
+        psi, xi = self.psi_xi(b)
+        m = len(b) // 2
+        up = psi[m:] @ np.linalg.inv(psi[:m])
+        down = np.linalg.inv(xi[:m]) @ xi[m:]
+        e_lo = expm2(
+            _a_scaled(self._p(b[:m]), self.kappa) * np.asarray(tau_lo, float)[..., None, None]
+        )
+        e_hi = expm2(
+            _a_scaled(self._p(b[m:]), self.kappa) * np.asarray(tau_hi, float)[..., None, None]
+        )
+        return down @ e_hi @ up @ e_lo
+
+
+def _rho(phi: F) -> F:
+    return np.max(np.abs(np.linalg.eigvals(phi)), axis=-1)
+
+
+def monodromy(
+    loop: AzimuthLoop, traj: Trajectory, *, method: str = "DOP853", rtol: float = 1e-12
+) -> F:
+    """Φ(T) in the loop's own coordinates x = [e_aa, θ_azi] by ``solve_ivp``, segment by segment.
+
+    Independent of :class:`RampGrid`; integrated in scaled time (1/√a₁) for conditioning.
+    Returns shape (2, 2).
+    """
+    r, kappa = _scale(loop)
+    bounds = np.cumsum([0.0, traj.dwell_lo, traj.ramp, traj.dwell_hi, traj.ramp]) * r
+    phi = np.eye(2)
+
+    def rhs(tau: float, y: F) -> F:
+        p = float(
+            lpv_parameter(traj.beta(np.array(tau / r)), loop.controller, loop.compensator_terms)
+        )
+        return (_a_scaled(np.array(p), kappa) @ y.reshape(2, 2)).ravel()
+
+    for t0, t1 in zip(bounds[:-1], bounds[1:], strict=True):
+        if t1 <= t0:
+            continue
+        sol = solve_ivp(rhs, (t0, t1), phi.ravel(), method=method, rtol=rtol, atol=rtol * 1e-2)
+        if not sol.success:
+            raise RuntimeError(f"solve_ivp {method} failed: {sol.message}")
+        phi = sol.y[:, -1].reshape(2, 2)
+    d = np.diag([1.0, r])
+    return d @ phi @ np.linalg.inv(d)
+
+
+def _unpack(x: F, grid: RampGrid, beta_bar: float) -> tuple[F, F, F, F]:
+    """Unconstrained variables (…, 4) → (β_lo, β_hi, τ_lo, τ_hi), admissible by construction."""
+    u = 0.5 * (1.0 + np.tanh(x))
+    beta_hi = beta_bar * u[..., 1]
+    beta_lo = beta_hi * u[..., 0]
+    w_lo = np.sqrt(grid._p(beta_lo))
+    w_hi = np.sqrt(grid._p(beta_hi))
+    return beta_lo, beta_hi, 2.0 * math.pi * u[..., 2] / w_lo, 2.0 * math.pi * u[..., 3] / w_hi
+
+
+def _pack(traj: Trajectory, grid: RampGrid, beta_bar: float) -> F:
+    """Inverse of :func:`_unpack` for a trajectory clipped to [0, β̄]."""
+    b_hi = min(traj.beta_hi, beta_bar)
+    b_lo = min(traj.beta_lo, b_hi)
+    r = grid.sqrt_a1
+    w_lo = math.sqrt(float(grid._p(np.array(b_lo))))
+    w_hi = math.sqrt(float(grid._p(np.array(b_hi))))
+    u = np.array(
+        [
+            b_lo / b_hi if b_hi > 0 else 0.5,
+            b_hi / beta_bar,
+            traj.dwell_lo * r * w_lo / (2.0 * math.pi),
+            traj.dwell_hi * r * w_hi / (2.0 * math.pi),
+        ]
+    )
+    u = np.clip(u, 1e-7, 1.0 - 1e-7)
+    return np.arctanh(2.0 * u - 1.0)
+
+
+def search_destabilising(
+    loop: AzimuthLoop,
+    beta_bar: float,
+    *,
+    rng: np.random.Generator,
+    n_random: int = 4000,
+    n_refine: int = 6,
+    grid: RampGrid | None = None,
+    warm: Trajectory | None = None,
+) -> tuple[Trajectory, float]:
+    """The shape in the trapezoid family with the largest ρ(Φ(T)) found for β ∈ [0, β̄].
+
+    ``warm``: a trajectory found for a larger β̄, clipped to this β̄ and added as a start, so
+    a bisection on β̄ follows the destabilising shape continuously. Returns the trajectory
+    (min, rad) and its grid spectral radius (not yet verified).
+    """
+    grid = grid or RampGrid(loop, beta_bar)
+    x = rng.normal(0.0, 1.2, size=(n_random, 4))
+    x[: n_random // 2, 1] = 8.0  # half the candidates reach β̄ itself
+    if warm is not None:
+        x[0] = _pack(warm, grid, beta_bar)
+    rho = _rho(grid.monodromy(*_unpack(x, grid, beta_bar)))
+    best_x, best_rho = x[int(np.argmax(rho))], float(rho.max())
+
+    def cost(v: F) -> float:
+        val = float(_rho(grid.monodromy(*_unpack(v[None, :], grid, beta_bar)))[0])
+        return -math.log(max(val, 1e-300))
+
+    starts = list(np.argsort(rho)[::-1][:n_refine])
+    if warm is not None and 0 not in starts:
+        starts.append(0)
+    for k in starts:
+        res = minimize(
+            cost,
+            x[k],
+            method="Nelder-Mead",
+            options={"xatol": 1e-6, "fatol": 1e-10, "maxiter": 600},
+        )
+        if -res.fun > math.log(best_rho):
+            best_x, best_rho = res.x, math.exp(-res.fun)
+    b_lo, b_hi, t_lo, t_hi = (float(v) for v in _unpack(best_x, grid, beta_bar))
+    r = grid.sqrt_a1
+    return Trajectory(b_lo, b_hi, t_lo / r, t_hi / r, loop.build_rate), best_rho
+
+
+@dataclass(frozen=True, slots=True)
+class _Verified:
+    traj: Trajectory
+    rho_grid: float
+    rho: float
+    rho_check: float
+    phi: F
+
+    @property
+    def error(self) -> float:
+        return abs(self.rho - self.rho_check)
+
+
+def _verify(loop: AzimuthLoop, traj: Trajectory, rho_grid: float) -> _Verified:
+    phi = monodromy(loop, traj, method="DOP853", rtol=1e-12)
+    phi_r = monodromy(loop, traj, method="Radau", rtol=1e-10)
+    return _Verified(traj, rho_grid, float(_rho(phi)), float(_rho(phi_r)), phi)
+
+
+def _destabilising(v: _Verified, rho_margin: float) -> bool:
+    return v.rho > 1.0 + rho_margin and v.rho - 1.0 > 10.0 * v.error
+
+
+def falsify_rate(
+    loop: AzimuthLoop,
+    *,
+    beta_max: float | None = None,
+    tol: float = 1e-4,
+    seed: int = 0,
+    n_random: int = 4000,
+    n_refine: int = 6,
+    rho_margin: float = 1e-6,
+    **opts: Any,
+) -> LmiResult:
+    """Notion ``falsify-rate``: the smallest β̄ with a verified destabilising admissible β(t).
+
+    Parameters
+    ----------
+    loop : AzimuthLoop
+    beta_max : float, optional
+        Top of the β̄ search (rad); default 1.5707, the paper's rate-polytope claim.
+    tol : float
+        Bisection tolerance on β̄ (rad).
+    seed : int
+        Seeds the shape search (``SeedSequence([seed, step])``), so results are deterministic.
+    n_random, n_refine : int
+        Random candidates per β̄ and Nelder–Mead refinements of the best of them.
+    rho_margin : float
+        ρ must exceed 1 + rho_margin (and 10× the integrators' disagreement).
+
+    Returns
+    -------
+    LmiResult
+        See the module docstring for the status. ``extra``: ``beta_unstable_rad``,
+        ``falsified``, ``beta_stable_rad`` (the CQLF bound below which none can exist),
+        the trajectory (``traj_*``), ``spectral_radius`` (DOP853), ``spectral_radius_check``
+        (Radau), the same at the top (``top_*``), ``paper_claim_refuted``; ``matrices``:
+        ``trajectory_t_min``, ``trajectory_beta_rad``, ``monodromy``.
+    """
+    if opts:
+        raise SpecError(
+            "options",
+            sorted(opts),
+            "falsify-rate takes beta_max, tol, seed, n_random, n_refine, rho_margin",
+        )
+    t0 = time.perf_counter()
+    top = check_beta_max(beta_max)
+    top = PAPER_BETA_MAX if top is None else top
+    stable, source = quadratic_bound(loop, tol=tol)
+    n_searches = 0
+
+    def attempt(beta_bar: float, warm: Trajectory | None) -> _Verified | None:
+        nonlocal n_searches
+        rng = np.random.default_rng(np.random.SeedSequence([seed, n_searches]))
+        n_searches += 1
+        traj, rho_grid = search_destabilising(
+            loop, beta_bar, rng=rng, n_random=n_random, n_refine=n_refine, warm=warm
+        )
+        if rho_grid <= 1.0 + rho_margin:
+            return None
+        v = _verify(loop, traj, rho_grid)
+        return v if _destabilising(v, rho_margin) else None
+
+    found_top = attempt(top, None) if top > stable else None
+    best = found_top
+    lo = stable
+    if best is not None:
+        hi = best.traj.beta_hi
+        while hi - lo > tol:
+            mid = 0.5 * (lo + hi)
+            v = attempt(mid, best.traj)
+            if v is None:
+                lo = mid
+            else:
+                best, hi = v, v.traj.beta_hi
+    extra: dict[str, Any] = {
+        "falsified": best is not None,
+        "beta_unstable_rad": best.traj.beta_hi if best else math.nan,
+        "beta_stable_rad": stable,  # proven: a CQLF exists, no trajectory can destabilise
+        "beta_stable_source": source,
+        "beta_search_failed_rad": lo,  # the largest β̄ where the search found nothing
+        "beta_search_top_rad": top,
+        "paper_claim_refuted": bool(found_top is not None and top <= PAPER_BETA_MAX),
+        "n_searches": n_searches,
+    }
+    matrices: dict[str, F] = {}
+    for tag, v in (("", best), ("top_", found_top)):
+        if v is None:
+            continue
+        extra.update({f"{tag}traj_{k}": float(val) for k, val in asdict(v.traj).items()})
+        extra[f"{tag}traj_period_min"] = v.traj.period
+        extra[f"{tag}spectral_radius"] = v.rho
+        extra[f"{tag}spectral_radius_check"] = v.rho_check
+        extra[f"{tag}spectral_radius_grid"] = v.rho_grid
+        t, b = v.traj.samples()
+        matrices[f"{tag}trajectory_t_min"], matrices[f"{tag}trajectory_beta_rad"] = t, b
+        matrices[f"{tag}monodromy"] = v.phi
+    status = LmiStatus.NOT_CERTIFIED if best else LmiStatus.INACCURATE
+    margins = {"spectral_radius_excess": best.rho - 1.0 - rho_margin} if best else {}
+    return LmiResult(
+        notion="falsify-rate",
+        loop=loop,
+        status=status,
+        p_bar=loop.p_of_beta(best.traj.beta_hi) if best else math.nan,
+        margins=margins,
+        stats=SolverStats(
+            solver="monodromy", n_solves=n_searches, solve_time_s=time.perf_counter() - t0
+        ),
+        matrices=matrices,
+        extra=extra,
+        message=(
+            f"destabilising admissible β(t) with max β = {best.traj.beta_hi:.4f} rad "
+            f"(period {best.traj.period:.4g} min, ρ = {best.rho:.6g})"
+            if best
+            else f"no destabilising trajectory found for β̄ ≤ {top:.4f} rad (proves nothing)"
+        ),
+    )
