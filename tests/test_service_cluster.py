@@ -53,12 +53,24 @@ def test_separate_daemons_match_single_worker_run(cluster, procs, job_spec, refe
 
 def test_worker_sigkill_mid_unit(cluster, procs, job_spec, reference_certificate):
     _start(cluster, env=SLOW)
+    wid = procs.wait_event("worker-0", "ready")["worker_id"]
     job_id = cluster.submit(job_spec)
-    ev = procs.wait_event("worker-0", "unit-computed")  # it is now well into its next unit
-    del ev
+    procs.wait_event("worker-0", "unit-computed")
+    # kill it right after it was granted another unit: it dies holding a lease
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30:
+        leased = [
+            e
+            for e in procs.events("coordinator")
+            if e["event"] == "unit-leased" and e["worker_id"] == wid
+        ]
+        computed = [e for e in procs.events("worker-0") if e["event"] == "unit-computed"]
+        if len(leased) > len(computed):
+            break
+        time.sleep(0.02)
     procs.kill("worker-0")
-    gone = procs.wait_event("coordinator", "worker-gone", timeout=30)
-    assert gone["requeued"] >= 0
+    gone = procs.wait_event("coordinator", "worker-gone", timeout=30, worker_id=wid)
+    assert gone["requeued"] >= 1
     job = cluster.wait(job_id)
     assert job.state == "done", job.reason
     _assert_same_certificate(job.certificate, reference_certificate)
