@@ -1,0 +1,447 @@
+"""numba kernels of the high-fidelity simulator (see :mod:`bpicert.shared.hfm` for the model).
+
+Everything here works on one sample at a time in internal units (rad, min). The actuator
+state is ``x = [e, ω, ζ]``: ``e = φ_ref − φ`` on the current branch (wrapped into (−π, π]
+during the steer phase, unwrapped while the tool rotates), ω the toolface rate and
+``ζ = k_vi·∫(ω_ref − ω)`` the velocity integrator scaled to rad/min. In each actuator
+*regime* the dynamics are linear with constant input, ``ẋ = A_r x + b_r``:
+
+    regime 0  "linear"   ω_ref = k_p e        (steer, |k_p e| < ω̂_tf)
+    regime 1  "plus"     ω_ref = +ω̂_tf        (neutral rotation; steer, clipped at +ω̂_tf)
+    regime 2  "minus"    ω_ref = −ω̂_tf        (steer, clipped at −ω̂_tf)
+
+so ``x(τ)`` is known exactly: through precomputed transition matrices for the standard step
+``h`` and its Gauss nodes, or through the eigen-decomposition ``A_r = V Λ V⁻¹`` for any
+other τ (``x(τ) = V (e^{Λτ} V⁻¹x₀ + τ φ₁(Λτ) V⁻¹b)``, φ₁(z) = (e^z − 1)/z), used for the
+partial steps that end at switching times and for locating events. The borehole is then
+integrated by 4-stage Gauss–Legendre collocation on the exact toolface values.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["control_step", "run_batch", "P_COLUMNS"]
+
+#: column order of the per-sample parameter matrix handed to :func:`run_batch`
+P_COLUMNS = (
+    "rop", "kdls", "drop", "turn", "delay", "inc0", "azi0", "ref_inc", "ref_azi",
+    "kpi", "kii", "kpa", "kia", "i_inc0", "i_azi0",
+)  # fmt: skip
+
+_TWO_PI = 2.0 * math.pi
+_EV_TOL = 1e-12  # rad: slack before a point counts as outside its regime's interval
+
+
+@numba.njit(cache=True)
+def _wrap(a: float) -> float:
+    """Angle into (−π, π]."""
+    w = a - _TWO_PI * math.floor((a + math.pi) / _TWO_PI)  # [−π, π)
+    return math.pi if w == -math.pi else w
+
+
+@numba.njit(cache=True)
+def control_step(
+    e_inc, e_azi, i_inc, i_azi, inc_meas, kpi, kii, kpa, kia, coef, bpi, saturate, t_cycle
+):  # noqa: ANN001, ANN201, E501
+    """One cycle of the attitude controller (the law of :mod:`bpicert.shared.controllers`).
+
+    Returns ``(U_inc, U_azi, D, φ_ref, I_inc', I_azi', saturated)``: virtual controls (scaled
+    to |U| ≤ 1 when ``saturate``), physical duty cycle D = min(1, |U|), toolface reference,
+    integrators after the update I ← I + e·t_cycle (frozen per channel while saturated and
+    integrating would deepen the saturation).
+    """
+    kb = 1.0
+    if bpi:
+        b2 = (0.5 * math.pi - inc_meas) ** 2
+        acc = 0.0
+        for k in range(coef.shape[0] - 1, -1, -1):
+            acc = acc * b2 + coef[k]
+        kb = 1.0 / acc
+    u_inc = kpi * e_inc + kii * i_inc
+    u_azi = kb * (kpa * e_azi + kia * i_azi)
+    d = math.hypot(u_inc, u_azi)
+    sat = False
+    if saturate and d > 1.0:
+        u_inc /= d
+        u_azi /= d
+        sat = True
+        d = 1.0
+    duty = min(d, 1.0)
+    phi_ref = math.atan2(u_azi, u_inc)
+    if not (sat and e_inc * u_inc > 0.0):
+        i_inc = i_inc + e_inc * t_cycle
+    if not (sat and e_azi * u_azi > 0.0):
+        i_azi = i_azi + e_azi * t_cycle
+    return u_inc, u_azi, duty, phi_ref, i_inc, i_azi, sat
+
+
+@numba.njit(cache=True)
+def _mode(reg, k, x0, tau, lam, vinv, vb):  # noqa: ANN001, ANN202
+    """Modal coordinate k of x(τ): e^{λτ}(V⁻¹x₀)_k + τ φ₁(λτ)(V⁻¹b)_k."""
+    m = vinv[reg, k, 0] * x0[0] + vinv[reg, k, 1] * x0[1] + vinv[reg, k, 2] * x0[2]
+    z = lam[reg, k] * tau
+    ez = cmath.exp(z)
+    if abs(z) < 1e-5:
+        phi1 = 1.0 + z * (0.5 + z / 6.0)
+    else:
+        phi1 = (ez - 1.0) / z
+    return ez * m + tau * phi1 * vb[reg, k]
+
+
+@numba.njit(cache=True)
+def _eval(reg, x0, tau, lam, vec, vinv, vb, out):  # noqa: ANN001, ANN202
+    """x(τ) in regime ``reg`` from x0 (exact, via the eigen-decomposition)."""
+    y0 = _mode(reg, 0, x0, tau, lam, vinv, vb)
+    y1 = _mode(reg, 1, x0, tau, lam, vinv, vb)
+    y2 = _mode(reg, 2, x0, tau, lam, vinv, vb)
+    for i in range(3):
+        out[i] = (vec[reg, i, 0] * y0 + vec[reg, i, 1] * y1 + vec[reg, i, 2] * y2).real
+
+
+@numba.njit(cache=True)
+def _apply(pm, x0, out):  # noqa: ANN001, ANN202
+    """out = Φ x0 + γ for a precomputed augmented transition matrix ``pm`` (3, 4)."""
+    for i in range(3):
+        out[i] = pm[i, 0] * x0[0] + pm[i, 1] * x0[1] + pm[i, 2] * x0[2] + pm[i, 3]
+
+
+@numba.njit(cache=True)
+def _locate(reg, x0, ta, tb, fa, target, lam, vec, vinv, vb, tmp):  # noqa: ANN001, ANN202
+    """First τ in (ta, tb] with e(τ) = target, given the sign change on [ta, tb].
+
+    Safeguarded Newton on e(τ) − target with e' = −ω; returns the end of the final bracket
+    on the far side of the crossing (so the state there lies in the next regime).
+    """
+    sa = fa > 0.0
+    tau = 0.5 * (ta + tb)
+    for _ in range(80):
+        _eval(reg, x0, tau, lam, vec, vinv, vb, tmp)
+        f = tmp[0] - target
+        if (f > 0.0) == sa:
+            ta = tau
+        else:
+            tb = tau
+        if tb - ta <= 1e-15 * (1.0 + tb):
+            break
+        df = -tmp[1]
+        tn = tau - f / df if df != 0.0 else 0.5 * (ta + tb)
+        if not (ta < tn < tb):
+            tn = 0.5 * (ta + tb)
+        if abs(f) < 1e-14:
+            # land just past the root, inside the far side
+            tn = min(tb, tau + 1e-15 * (1.0 + tau))
+            if tn <= ta:
+                break
+        tau = tn
+    return tb
+
+
+@numba.njit(cache=True)
+def _sin_near(d, sb, cb):  # noqa: ANN001, ANN202
+    """sin(θ_b + d) from sin θ_b, cos θ_b, for |d| ≲ 1e-3 (error below 1e-20)."""
+    d2 = d * d
+    return sb * (1.0 - d2 * (0.5 - d2 / 24.0)) + cb * d * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+
+
+@numba.njit(cache=True)
+def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
+    p, coef, bpi, saturate, t_cycle, n_cyc, h, lam, vec, vinv, vb, pre, w_tf, b_sw, clip,
+    gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
+    o_inc, o_azi, o_uinc, o_uazi, o_duty, o_tf, o_tfa,
+    c_duty, c_tfref, c_tfact, c_reach, c_eff, c_lat,
+):  # fmt: skip
+    rop, kdls, drop, turn, delay = p[0], p[1], p[2], p[3], p[4]
+    inc, azi, r_inc, r_azi = p[5], p[6], p[7], p[8]
+    kpi, kii, kpa, kia, i_inc, i_azi = p[9], p[10], p[11], p[12], p[13], p[14]
+    inc0, azi0 = inc, azi
+    n_t = t_out.shape[0]
+    ns = gl_c.shape[0]
+    # measurement timing: θ(cT − τ_d) is the record taken in cycle c − lag at offset s_rec
+    q = delay / t_cycle
+    qr = round(q)
+    if abs(q - qr) <= 1e-9 * max(1.0, q):
+        lag = int(qr)
+        s_rec = 0.0
+    else:
+        lag = int(math.ceil(q))
+        s_rec = t_cycle * (lag - q)
+    rec_inc = np.empty(n_cyc + 1)
+    rec_azi = np.empty(n_cyc + 1)
+
+    x = np.empty(3)
+    x[0] = 0.0
+    x[1] = w_tf  # start rotating: ω = ω̂_tf, ∫(ω_ref − ω) = ω̂_tf / k_vi
+    x[2] = w_tf
+    phi = 0.0
+    pts = np.empty((ns + 1, 3))
+    tmp = np.empty(3)
+    cs = np.empty(ns)
+    sn = np.empty(ns)
+    fi = np.empty(ns)
+    fa = np.empty(ns)
+    stg = np.empty(ns)
+    t_pts = np.empty(ns + 2)
+    e_pts = np.empty(ns + 2)
+
+    j_out = 0
+    tol_t = 1e-9 * t_cycle
+    inc_b = inc
+    sb = math.sin(inc)
+    cb = math.cos(inc)
+    status = 0
+    for c in range(n_cyc + 1):
+        t_c = c * t_cycle
+        # -- status at the cycle start ------------------------------------------------------
+        if not (math.isfinite(inc) and math.isfinite(azi)):
+            status = 3
+        elif inc <= min_inc or inc >= math.pi - min_inc:
+            status = 2
+        elif abs(r_inc - inc) > bound or abs(r_azi - azi) > bound:
+            status = 1
+        if status != 0:
+            break
+        if s_rec == 0.0:
+            rec_inc[c] = inc
+            rec_azi[c] = azi
+        # -- controller on the delayed measurement ------------------------------------------
+        m = c - lag
+        if m < 0:  # before t = 0 the attitude is θ(0)
+            mi, ma = inc0, azi0
+        else:
+            mi, ma = rec_inc[m], rec_azi[m]
+        u_inc, u_azi, duty, phi_ref, i_inc, i_azi, _sat = control_step(
+            r_inc - mi,
+            r_azi - ma,
+            i_inc,
+            i_azi,
+            mi,
+            kpi,
+            kii,
+            kpa,
+            kia,
+            coef,
+            bpi,
+            saturate,
+            t_cycle,
+        )
+        # -- outputs at the cycle start ------------------------------------------------------
+        while j_out < n_t and t_out[j_out] <= t_c + tol_t:
+            o_inc[j_out] = inc
+            o_azi[j_out] = azi
+            o_uinc[j_out] = u_inc
+            o_uazi[j_out] = u_azi
+            o_duty[j_out] = duty
+            o_tf[j_out] = phi_ref
+            o_tfa[j_out] = phi
+            j_out += 1
+        if c == n_cyc:
+            break
+        # -- one drilling cycle ----------------------------------------------------------------
+        x[0] = _wrap(phi_ref - phi)
+        steer_end = duty * t_cycle
+        reg = 0
+        if clip:
+            if x[0] > b_sw:
+                reg = 1
+            elif x[0] < -b_sw:
+                reg = 2
+        if steer_end <= 0.0:
+            reg = 1
+        recorded = s_rec == 0.0
+        reached = False
+        t_reach = steer_end
+        c_tot = 0.0
+        s_tot = 0.0
+        c_st = 0.0
+        s_st = 0.0
+        t_loc = 0.0
+        while t_loc < t_cycle:
+            steer = t_loc < steer_end
+            nb = t_cycle
+            if steer and steer_end < nb:
+                nb = steer_end
+            if not recorded and s_rec < nb:
+                nb = s_rec
+            o_off = -1.0
+            if j_out < n_t and t_out[j_out] < t_c + t_cycle - tol_t:
+                o_off = t_out[j_out] - t_c
+                if o_off < nb:
+                    nb = o_off
+            # ---- integrate [t_loc, nb] in steps of at most h ----------------------------------
+            t = t_loc
+            while t < nb:
+                rem = nb - t
+                last = rem <= h
+                r = rem if last else h
+                if r == h:
+                    for k in range(ns + 1):
+                        _apply(pre[reg, k], x, pts[k])
+                else:
+                    for k in range(ns):
+                        _eval(reg, x, gl_c[k] * r, lam, vec, vinv, vb, pts[k])
+                    _eval(reg, x, r, lam, vec, vinv, vb, pts[ns])
+                new_reg = reg
+                shift = 0.0
+                if steer:
+                    if clip:
+                        lo = -math.pi if reg == 2 else (b_sw if reg == 1 else -b_sw)
+                        hi = math.pi if reg == 1 else (-b_sw if reg == 2 else b_sw)
+                    else:
+                        lo = -math.pi
+                        hi = math.pi
+                    t_in = 0.0
+                    e_in = x[0]
+                    for k in range(ns + 1):
+                        ek = pts[k][0]
+                        tk = gl_c[k] * r if k < ns else r
+                        if ek < lo - _EV_TOL or ek > hi + _EV_TOL:
+                            up = ek > hi
+                            target = hi if up else lo
+                            tau = _locate(
+                                reg, x, t_in, tk, e_in - target, target, lam, vec, vinv, vb, tmp
+                            )
+                            r = tau
+                            last = False
+                            for kk in range(ns):
+                                _eval(reg, x, gl_c[kk] * r, lam, vec, vinv, vb, pts[kk])
+                            _eval(reg, x, r, lam, vec, vinv, vb, pts[ns])
+                            # which regime the crossing leads to
+                            if not clip:
+                                shift = -_TWO_PI if up else _TWO_PI
+                            elif reg == 0:
+                                new_reg = 1 if up else 2
+                            elif reg == 1:
+                                if up:
+                                    shift = -_TWO_PI
+                                    new_reg = 2
+                                else:
+                                    new_reg = 0
+                            else:
+                                if up:
+                                    new_reg = 0
+                                else:
+                                    shift = _TWO_PI
+                                    new_reg = 1
+                            break
+                        t_in = tk
+                        e_in = ek
+                # ---- borehole: Gauss collocation on the exact toolface -----------------------
+                if abs(inc - inc_b) > 1e-3:
+                    inc_b = inc
+                    sb = math.sin(inc)
+                    cb = math.cos(inc)
+                s_k = _sin_near(inc - inc_b, sb, cb)
+                for k in range(ns):
+                    ph = phi_ref - pts[k][0]
+                    cs[k] = math.cos(ph)
+                    sn[k] = math.sin(ph)
+                    fi[k] = rop * (kdls * cs[k] - drop * s_k)
+                for _it in range(2):
+                    for i in range(ns):
+                        acc = 0.0
+                        for k in range(ns):
+                            acc += gl_a[i, k] * fi[k]
+                        stg[i] = inc + r * acc
+                    for i in range(ns):
+                        s_i = _sin_near(stg[i] - inc_b, sb, cb)
+                        fi[i] = rop * (kdls * cs[i] - drop * s_i)
+                        fa[i] = rop * (kdls * sn[i] - turn) / s_i
+                d_inc = 0.0
+                d_azi = 0.0
+                qc = 0.0
+                qs = 0.0
+                for k in range(ns):
+                    d_inc += gl_b[k] * fi[k]
+                    d_azi += gl_b[k] * fa[k]
+                    qc += gl_b[k] * cs[k]
+                    qs += gl_b[k] * sn[k]
+                inc += r * d_inc
+                azi += r * d_azi
+                c_tot += r * qc
+                s_tot += r * qs
+                if steer:
+                    c_st += r * qc
+                    s_st += r * qs
+                    # ---- first time |φ_ref − φ| ≤ tolerance ---------------------------------
+                    if not reached:
+                        t_pts[0] = 0.0
+                        e_pts[0] = x[0]
+                        for k in range(ns):
+                            t_pts[k + 1] = gl_c[k] * r
+                            e_pts[k + 1] = pts[k][0]
+                        t_pts[ns + 1] = r
+                        e_pts[ns + 1] = pts[ns][0]
+                        if abs(e_pts[0]) <= reach_tol:
+                            reached = True
+                            t_reach = t
+                        else:
+                            for k in range(1, ns + 2):
+                                ek = e_pts[k]
+                                if abs(ek) <= reach_tol or (ek > 0.0) != (e_pts[k - 1] > 0.0):
+                                    target = reach_tol if e_pts[k - 1] > 0.0 else -reach_tol
+                                    tau = _locate(
+                                        reg,
+                                        x,
+                                        t_pts[k - 1],
+                                        t_pts[k],
+                                        e_pts[k - 1] - target,
+                                        target,
+                                        lam,
+                                        vec,
+                                        vinv,
+                                        vb,
+                                        tmp,
+                                    )  # noqa: E501
+                                    reached = True
+                                    t_reach = t + tau
+                                    break
+                x[0] = pts[ns][0] + shift
+                x[1] = pts[ns][1]
+                x[2] = pts[ns][2]
+                reg = new_reg
+                t = nb if last else t + r
+            t_loc = nb
+            if t_loc >= steer_end and reg != 1:
+                reg = 1  # neutral rotation: ω_ref = +ω̂_tf
+            if not recorded and t_loc == s_rec:
+                rec_inc[c] = inc
+                rec_azi[c] = azi
+                recorded = True
+            if o_off >= 0.0 and t_loc == o_off:
+                o_inc[j_out] = inc
+                o_azi[j_out] = azi
+                o_uinc[j_out] = u_inc
+                o_uazi[j_out] = u_azi
+                o_duty[j_out] = duty
+                o_tf[j_out] = phi_ref
+                o_tfa[j_out] = _wrap(phi_ref - x[0])
+                j_out += 1
+        phi = _wrap(phi_ref - x[0])
+        c_duty[c] = duty
+        c_tfref[c] = phi_ref
+        if steer_end > 0.0:
+            c_tfact[c] = math.atan2(s_st, c_st)
+            c_reach[c] = t_reach / steer_end
+        c_eff[c] = (c_tot * math.cos(phi_ref) + s_tot * math.sin(phi_ref)) / t_cycle
+        c_lat[c] = (s_tot * math.cos(phi_ref) - c_tot * math.sin(phi_ref)) / t_cycle
+    return status
+
+
+@numba.njit(cache=True)
+def run_batch(  # noqa: ANN201
+    prm, coef, bpi, saturate, t_cycle, n_cyc, h, lam, vec, vinv, vb, pre, w_tf, b_sw, clip,
+    gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
+):  # fmt: skip
+    """Simulate every sample; ``out`` (7, n, n_t) and ``cyc`` (6, n, n_cyc) pre-filled with NaN."""
+    for s in range(prm.shape[0]):
+        status[s] = _run_sample(
+            prm[s], coef, bpi, saturate, t_cycle, n_cyc, h, lam, vec, vinv, vb, pre, w_tf, b_sw,
+            clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
+            out[0, s], out[1, s], out[2, s], out[3, s], out[4, s], out[5, s], out[6, s],
+            cyc[0, s], cyc[1, s], cyc[2, s], cyc[3, s], cyc[4, s], cyc[5, s],
+        )  # fmt: skip
