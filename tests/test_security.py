@@ -584,3 +584,109 @@ def test_two_sites_a_worker_at_site_b_reaches_the_coordinator_at_site_a(tmp_path
     finally:
         stop(rb)
         stop(ra)
+
+
+# ---------------------------------------------------------------------------------------------
+# the real daemons behind the production router (fixtures procs, compute_dir, job_spec come
+# from tests/conftest.py; the compute target is the one conftest writes to compute_dir)
+
+DAEMON_COMPUTE = "svc_test_compute:compute_unit"
+
+
+def _ledger_jobs(state: Path) -> list[tuple[str, str]]:
+    import sqlite3
+
+    db = sqlite3.connect(f"file:{state / 'ledger.sqlite3'}?mode=ro", uri=True)
+    try:
+        return [tuple(r) for r in db.execute("SELECT job_id, state FROM jobs ORDER BY seq")]
+    finally:
+        db.close()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not all(_has_cli(c) for c in ("router", "coordinator", "aggregator", "worker", "submit")),
+    reason="needs `bpicert router/coordinator/aggregator/worker/submit` "
+    "(bpicert.services.cli.cluster), not on main yet",
+)
+def test_daemons_behind_the_secure_router_refuse_bad_clients_and_complete_a_job(
+    procs: Any, job_spec: Path, tmp_path: Path
+) -> None:
+    pki = make_pki(tmp_path / "pki")
+    port = free_port()
+    endpoint = f"tls/localhost:{port}"
+    conf, _ = materialize("router-secure.json5", pki, listen=[endpoint])
+    cfg = tmp_path / "cfg"
+    cfg.mkdir()
+    router_file = write_config(conf, cfg / "router-secure.json5")
+
+    def client_file(name: str, role: str, **kw: Any) -> Path:
+        c, _ = materialize(f"client-{role}.json5", pki, connect=[endpoint], **kw)
+        return write_config(c, cfg / f"{name}.json5")
+
+    service_file = client_file("service", "service")
+    ns = ["--namespace", "sec"]
+    state, out = tmp_path / "state", tmp_path / "certificates"
+    procs.start("router", "router", "--config", str(router_file))
+    procs.wait_event("router", "ready")
+    common = ["--connect", endpoint, "--config", str(service_file), *ns]
+    procs.start("coordinator", "coordinator", *common, "--state", str(state))
+    procs.start("aggregator", "aggregator", *common, "--out", str(out))
+    procs.wait_event("coordinator", "ready")
+    procs.wait_event("aggregator", "ready")
+
+    def submit(config: Path, *extra: str) -> Any:
+        return procs.run(
+            "submit",
+            str(job_spec),
+            "--connect",
+            endpoint,
+            "--config",
+            str(config),
+            *ns,
+            *extra,
+            timeout=120,
+        )
+
+    # the coordinator answers an operator: the ledger is reachable and empty
+    operator = client_file("operator", "operator")
+    st = procs.run("status", "--json", "--connect", endpoint, "--config", str(operator), *ns)
+    assert st.returncode == 0 and json.loads(st.stdout) == [], st.stderr[-2000:]
+
+    no_cert = {
+        "transport/link/tls/enable_mtls": False,
+        "transport/link/tls/connect_private_key": None,
+        "transport/link/tls/connect_certificate": None,
+    }
+    refused_clients = {
+        "no client certificate": client_file("no-cert", "operator", edits=no_cert),
+        "wrong password": client_file("bad-password", "operator", password="guess"),
+        "worker credentials": client_file("worker-submits", "worker"),
+    }
+    for why, config in refused_clients.items():
+        res = submit(config)
+        assert res.returncode != 0, f"{why}: submit succeeded: {res.stdout}"
+        assert res.stderr.strip().startswith("error:"), (why, res.stderr[-2000:])
+        assert _ledger_jobs(state) == [], f"{why}: the ledger changed"
+
+    # a worker with valid credentials completes an operator's job
+    procs.start(
+        "worker-0",
+        "worker",
+        "--connect",
+        endpoint,
+        "--config",
+        str(client_file("worker", "worker")),
+        *ns,
+        "--compute",
+        DAEMON_COMPUTE,
+    )
+    res = submit(operator, "--wait")
+    assert res.returncode == 0, res.stderr[-3000:]
+    job_id, certificate = res.stdout.split()
+    assert (Path(certificate) / "regions.parquet").is_file()
+    assert _ledger_jobs(state) == [(job_id, "done")]
+    leased_by = {
+        e.get("worker_id") for e in procs.events("coordinator") if e.get("event") == "unit-leased"
+    }
+    assert len(leased_by) == 1
