@@ -32,7 +32,8 @@ from bpicert.shared.lmi.numerics import (
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult
 
-__all__ = ["quadratic_polytope", "quadratic_affine", "quadratic_grid", "GRID_STEP"]
+__all__ = ["quadratic_polytope", "quadratic_affine", "quadratic_grid", "polytope_step",
+           "GRID_STEP"]
 
 GRID_STEP = 0.01  # rad, the paper's grid for Theorem 1
 _P_WIDEN = 1e-12  # relative widening of [p_min, p_max]: covers the rounding of f(β̄)
@@ -127,6 +128,20 @@ def _vertex_step(loop: AzimuthLoop, p_points: list[float], prob: Any, set_params
     return Step(status=status, n_solves=1, iterations=out.iterations,
                 solve_time_s=out.solve_time_s, raw_status=out.raw_status, margins=margins,
                 matrices=matrices, extra={"margin_t": out.t, "balance_s": bal.s})
+
+
+def polytope_step(loop: AzimuthLoop, p_lo: float, p_hi: float, *, eps: float = DEFAULT_EPS,
+                  balance: Any = True, solver: str = "CLARABEL") -> Step:
+    """One common-P test at the vertices A(p_lo), A(p_hi) (no bisection), checked exactly."""
+    loop.validate()
+    prob = _common_p(2)
+    p_pts = [p_lo, p_hi]
+
+    def set_params(bal: Any) -> None:
+        for param, p in zip(prob.A, p_pts, strict=True):
+            param.value = bal.matrix(loop_matrix(loop.a1, loop.a2, p))
+
+    return _vertex_step(loop, p_pts, prob, set_params, eps, balance, solver)
 
 
 def _widened(loop: AzimuthLoop, beta_bar: float) -> tuple[float, float]:
