@@ -73,7 +73,7 @@ def merge_units(spec: JobSpec, results: Mapping[str, pa.Table]) -> Certificate:
         if tables and not t.schema.equals(tables[0].schema):
             raise SchemaError(f"unit {u.unit_id}: columns differ from {sims[0].unit_id}")
         tables.append(t)
-    samples = pa.concat_tables(tables) if tables else pa.table({})
+    samples = pa.concat_tables(tables) if tables else _empty_samples()
 
     rows = [r for u in plan if u.kind == "lmi" for r in results[u.unit_id].to_pylist()]
     rows.sort(key=lambda r: r["problem"])
@@ -82,6 +82,23 @@ def merge_units(spec: JobSpec, results: Mapping[str, pa.Table]) -> Certificate:
     lmi = rows_to_table(rows)
     regions = _regions(spec, samples, rows)
     return Certificate(spec=spec, samples=samples, regions=regions, lmi=lmi)
+
+
+def _empty_samples() -> pa.Table:
+    """The samples table of a job without samples (e.g. an LMI-only job)."""
+    cols: dict[str, pa.Array] = {
+        "cell": pa.array([], pa.int32()),
+        "sample": pa.array([], pa.int32()),
+        "fidelity": pa.array([], pa.string()),
+        "controller": pa.array([], pa.string()),
+    }
+    cols |= {p.column: pa.array([], pa.float64()) for p in PARAMETERS.values()}
+    cols |= {
+        "passed": pa.array([], pa.bool_()),
+        "failed_criterion": pa.array([], pa.string()),
+        "severity": pa.array([], pa.float64()),
+    }
+    return pa.table(cols)
 
 
 def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table:

@@ -507,7 +507,7 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
     )
     spc = None
     if "samples_per_cell" in cert:
-        spc = _integer(c, "certify.samples_per_cell", cert["samples_per_cell"], 1, 10**7)
+        spc = _integer(c, "certify.samples_per_cell", cert["samples_per_cell"], 0, 10**7)
     chunk = _integer(c, "certify.chunk", cert.get("chunk", 256), 1, 10**7)
 
     lmi_raw = c.table(doc, "lmi", _LMI)

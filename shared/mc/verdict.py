@@ -48,8 +48,10 @@ def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
     """
     from scipy.stats import beta
 
-    if n <= 0 or not 0 <= k <= n:
-        raise ValueError("need 0 ≤ k ≤ n and n > 0")
+    if not 0 <= k <= n:
+        raise ValueError("need 0 ≤ k ≤ n")
+    if n == 0:
+        return 0.0, 1.0  # no information
     alpha = 1.0 - confidence
     lo = 0.0 if k == 0 else float(beta.ppf(alpha / 2, k, n - k + 1))
     hi = 1.0 if k == n else float(beta.ppf(1 - alpha / 2, k + 1, n - k))

@@ -1,0 +1,139 @@
+"""``bpicert report`` and ``bpicert verify`` on certificates made with an analytic stand-in
+simulator (the real simulators go through the same code in test_mc_lfm.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpicert.shared.mc.units as units_mod
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from bpicert.services.cli import main
+from bpicert.shared.mc.pipeline import parse_spec, run_local, write_certificate
+
+SPEC = """
+name = "cli"
+seed = 5
+fidelity = "lfm"
+controller = ["bpi", "pi"]
+
+[envelope]
+rop = { uniform = ["100 ft/h", "300 ft/h"] }
+delay = { uniform = ["0 min", "8 min"] }
+
+[regions]
+rop = 2
+delay = 3
+
+[criteria]
+max_abs_err = "0.1 rad"
+
+[certify]
+epsilon = 0.3
+delta = 0.3
+
+[lmi]
+notions = ["delay-margin"]
+"""
+
+
+def _toy(limit: float):  # noqa: ANN202
+    def simulate_metrics(spec, fidelity, controller, params):  # noqa: ANN001, ANN202
+        d = params["delay"]
+        n = d.shape[0]
+        k = 2.0 if controller == "bpi" else 1.0
+        err = 0.015 * (1 + d / k) * (0.1 / limit)
+        return {
+            "status": np.zeros(n, np.int8),
+            "max_abs_err_rad": err,
+            "settle_min": 20 * d,
+            "overshoot": d / 10,
+            "saturated_min": np.zeros(n),
+        }
+
+    return simulate_metrics
+
+
+def _certificate(tmp: Path, name: str, limit: float, monkeypatch: pytest.MonkeyPatch) -> Path:
+    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(limit))
+    cert = run_local(parse_spec(SPEC))
+    return write_certificate(cert, tmp / name, job_id=name)
+
+
+@pytest.fixture
+def certs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, Path]:
+    good = _certificate(tmp_path, "good", 0.1, monkeypatch)
+    worse = _certificate(tmp_path, "worse", 0.05, monkeypatch)
+    return good, worse
+
+
+def test_report_writes_figures_and_summary(
+    certs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good, _ = certs
+    out = tmp_path / "report"
+    assert main(["report", str(good), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "verdicts per cell" in text and "delay-margin" in text
+    for ctrl in ("bpi", "pi"):
+        png = out / f"map_lfm_{ctrl}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    md = (out / "summary.md").read_text()
+    assert "# Certificate report: cli" in md
+    assert "](map_lfm_bpi.png)" in md and "](map_lfm_pi.png)" in md
+    for line in md.splitlines():
+        if line.startswith("!["):
+            assert (out / line.split("](")[1].rstrip(")")).is_file()
+
+
+def test_verify_exit_codes(
+    certs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good, worse = certs
+    assert main(["verify", str(good), "--baseline", str(good)]) == 0
+    assert "ok: nothing regressed" in capsys.readouterr().out
+    # the worse certificate loses certified cells
+    assert main(["verify", str(worse), "--baseline", str(good)]) == 1
+    out = capsys.readouterr().out
+    assert "certified in the baseline, violated now" in out
+    # improvements are not regressions
+    assert main(["verify", str(good), "--baseline", str(worse)]) == 0
+    capsys.readouterr()
+    # unusable input: exit 2 with one line, no traceback
+    assert main(["verify", str(tmp_path / "nope"), "--baseline", str(good)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "certificate" in err
+
+
+def test_verify_reports_schema_and_lmi_changes(
+    certs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    good, _ = certs
+    changed = tmp_path / "changed"
+    shutil.copytree(good, changed)
+    t = pq.read_table(changed / "lmi.parquet")
+    i = t.schema.get_field_index("delay_max_min")
+    import pyarrow as pa
+
+    t = t.set_column(i, "delay_max_min", pa.array(t.column(i).to_numpy() * 0.5))
+    t = t.drop_columns(["p_bar"])
+    pq.write_table(t, changed / "lmi.parquet")
+    assert main(["verify", str(changed), "--baseline", str(good)]) == 1
+    out = capsys.readouterr().out
+    assert "lost columns p_bar" in out and "delay margin" in out
+
+
+def test_bad_spec_in_certificate_is_one_line_per_problem(
+    certs: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    good, _ = certs
+    (good / "job.toml").write_text(
+        SPEC.replace('"100 ft/h"', '"100"').replace("seed = 5", "seed = -5")
+    )
+    assert main(["report", str(good), "--no-figures"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "Traceback" not in "\n".join(err)
+    assert {e.split(":")[1].strip() for e in err} == {"seed", "envelope.rop.uniform[0]"}
