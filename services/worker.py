@@ -211,7 +211,7 @@ class Worker:
                 with self.lock:
                     revoked = g.lease_id in self.revoked
                 waited = time.monotonic() - t_send
-                if revoked or (self.stop.is_set() and waited > 10.0) or waited > 600.0:
+                if revoked or (self.stop.is_set() and waited > 5.0) or waited > 600.0:
                     # someone else has (or will get) this unit; results are deterministic
                     log.warning("result-abandoned", revoked=revoked, waited_s=round(waited, 1))
                     if not revoked:

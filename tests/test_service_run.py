@@ -1,0 +1,133 @@
+"""``bpicert run``: the embedded cluster writes the certificate, and shuts everything down
+— on success, on Ctrl-C, when one of its daemons dies, and when it is itself killed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+LAUNCH = "import sys; from bpicert.services.cli import main; sys.exit(main(sys.argv[1:]))"
+COMPUTE = "svc_test_compute:compute_unit"
+
+
+def _children(pid: int) -> dict[int, str]:
+    """Direct children of ``pid`` with their command lines (from /proc)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            if ppid == pid:
+                out[int(d.name)] = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _wait_gone(pids, timeout: float = 20.0) -> list[int]:  # noqa: ANN001
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        left = [p for p in pids if _alive(p)]
+        if not left:
+            return []
+        time.sleep(0.1)
+    return [p for p in pids if _alive(p)]
+
+
+def _start_run(procs, job_spec: Path, out: Path, *extra: str) -> subprocess.Popen[str]:  # noqa: ANN001
+    env = {**procs.env, "BPICERT_TEST_UNIT_SLEEP": "0.5"}
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            LAUNCH,
+            "run",
+            str(job_spec),
+            "--out",
+            str(out),
+            "--compute",
+            COMPUTE,
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+def _wait_children(run: subprocess.Popen[str], n: int, timeout: float = 30.0) -> dict[int, str]:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        kids = _children(run.pid)
+        if len(kids) >= n:
+            return kids
+        assert run.poll() is None, run.communicate()
+        time.sleep(0.1)
+    raise AssertionError("the cluster did not start")
+
+
+def test_run_writes_certificate_and_replaces_it(procs, tmp_path, job_spec, reference_certificate):
+    from bpicert.shared.mc.pipeline import read_certificate, tables_equal
+
+    out = tmp_path / "cert"
+    for _ in range(2):  # the second run replaces the first certificate
+        res = procs.run(
+            "run", str(job_spec), "--workers", "2", "--out", str(out), "--compute", COMPUTE
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        lines = res.stdout.splitlines()
+        assert lines[0] == str(out)
+        assert "regions:" in lines[1]
+        assert tables_equal(read_certificate(out), read_certificate(reference_certificate))
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name != "cert" and p.name != "logs"]
+    assert leftovers == []
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "sigkill-run", "component-dies"])
+def test_run_stops_everything(procs, tmp_path, job_spec, how):
+    run = _start_run(procs, job_spec, tmp_path / "cert", "--workers", "2")
+    try:
+        kids = _wait_children(run, 5)  # router, coordinator, aggregator, 2 workers
+        time.sleep(3.0)  # the job is under way
+        if how == "ctrl-c":
+            run.send_signal(signal.SIGINT)
+        elif how == "sigkill-run":
+            run.kill()
+        else:
+            (coord,) = [p for p, cmd in kids.items() if " coordinator " in cmd]
+            os.kill(coord, signal.SIGKILL)
+        _, err = run.communicate(timeout=60)
+        assert run.returncode != 0
+        if how == "ctrl-c":
+            assert run.returncode == 130
+        if how == "component-dies":
+            assert "coordinator exited with code -9" in err
+            assert "Traceback" not in err
+        assert _wait_gone(list(kids)) == [], "orphans left behind"
+        assert not (tmp_path / "cert").exists()
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+        for pid in _children(run.pid):
+            os.kill(pid, signal.SIGKILL)
