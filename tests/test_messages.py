@@ -1,0 +1,160 @@
+"""Wire messages: round trips, strict field-by-field validation, size limits, Arrow IPC."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from bpicert.services import messages as m
+from hypothesis import given
+from hypothesis import strategies as st
+
+JOB = "smoke-0123abcd-00ff00"
+LEASE = "0123456789abcdef"
+
+
+def _obj(**kw: object) -> bytes:
+    return json.dumps({"v": 1, **kw}).encode()
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        m.Submit(spec='name = "x"\n', source="a.toml"),
+        m.SubmitReply(job_id=JOB, name="smoke", n_units=3, n_samples=90),
+        m.StatusRequest(),
+        m.StatusRequest(job_id=JOB),
+        m.StatusReply(jobs=(m.JobStatus(job_id=JOB, name="s", state="done", certificate="/c"),)),
+        m.Cancel(job_id=JOB),
+        m.Lease(worker_id="host-1-ab12", max_units=4, have=(JOB,)),
+        m.LeaseReply(
+            leases=(
+                m.Grant(lease_id=LEASE, job_id=JOB, unit_id="sim/c000/lfm/bpi/k00", n_samples=8),
+            ),
+            specs={JOB: "spec"},
+            lease_seconds=2.5,
+        ),
+        m.Renew(worker_id="w", lease_ids=(LEASE,)),
+        m.RenewReply(valid=(LEASE,), revoked=()),
+        m.Release(
+            worker_id="w", lease_id=LEASE, job_id=JOB, unit_id="lmi/b000", error="ValueError: x"
+        ),
+        m.UnitDone(job_id=JOB, unit_id="lmi/b000", rows=3, lease_id=LEASE),
+        m.JobDone(job_id=JOB, certificate="/out/x"),
+        m.DoneReply(job_id=JOB, state="merging", complete=True, spec="s"),
+        m.Ack(duplicate=True),
+        m.ResultHeader(job_id=JOB, unit_id="u", lease_id=LEASE, worker_id="w"),
+        m.Progress(job_id=JOB, state="running", units_done=1, units_total=2),
+    ],
+)
+def test_round_trip(msg: m.Message) -> None:
+    data = msg.to_bytes()
+    assert json.loads(data)["v"] == m.VERSION and json.loads(data)["type"] == msg.TYPE
+    assert m.decode(data, type(msg)) == msg
+
+
+@pytest.mark.parametrize(
+    ("data", "error"),
+    [
+        (b'{"v": 2, "type": "lease", "worker_id": "w"}', "v: unsupported version 2"),
+        (b'{"type": "lease", "worker_id": "w"}', "v: missing"),
+        (b'{"v": true, "type": "lease", "worker_id": "w"}', "v: missing or not an integer"),
+        (b'{"v": 1, "worker_id": "w"}', "type: missing"),
+        (b'{"v": 1, "type": "renew", "worker_id": "w"}', "type: 'renew' not accepted"),
+        (_obj(type="lease"), "worker_id: missing"),
+        (_obj(type="lease", worker_id=3), "worker_id: expected a string"),
+        (_obj(type="lease", worker_id="w/../x"), "worker_id: 'w/../x' is not a worker id"),
+        (_obj(type="lease", worker_id="w", max_units=0), "max_units: 0 outside [1, 256]"),
+        (_obj(type="lease", worker_id="w", max_units=True), "max_units: expected an integer"),
+        (_obj(type="lease", worker_id="w", max_units=2.0), "max_units: expected an integer"),
+        (_obj(type="lease", worker_id="w", extra=1), "extra: unknown field"),
+        (_obj(type="lease", worker_id="w", have="x"), "have: expected a list"),
+        (_obj(type="lease", worker_id="w", have=["nope"]), "have[0]: 'nope' is not a job id"),
+        (b'{"v": 1, "type": "lease", "worker_id": "w", "max_units": NaN}', "message: not JSON"),
+        (b"\xff\xfe\x00", "message: not JSON"),
+        (b"[]", "message: expected a JSON object"),
+        (b"1" * (m.MAX_CONTROL_BYTES + 1), "message: 1048577 bytes exceeds the limit"),
+    ],
+)
+def test_rejections_name_the_field(data: bytes, error: str) -> None:
+    with pytest.raises(m.MessageError) as exc:
+        m.decode(data, m.Lease)
+    assert str(exc.value).startswith(error), str(exc.value)
+    reply = json.loads(m.error_bytes(exc.value))
+    assert reply == {"v": 1, "type": "error", "error": str(exc.value)}
+
+
+def test_nested_records_are_validated() -> None:
+    data = _obj(
+        type="leased", leases=[{"lease_id": "xyz", "job_id": JOB, "unit_id": "u"}], specs={}
+    )
+    with pytest.raises(m.MessageError, match=r"^leases\[0\]\.lease_id: 'xyz' is not a lease id"):
+        m.decode(data, m.LeaseReply)
+    with pytest.raises(m.MessageError, match=r"^specs key: "):
+        m.decode(_obj(type="leased", specs={"bad": "x"}), m.LeaseReply)
+
+
+def test_spec_size_limit() -> None:
+    with pytest.raises(m.MessageError, match="^spec: longer than"):
+        m.decode(
+            _obj(type="submit", spec="x" * (m.MAX_SPEC_BYTES + 1)),
+            m.Submit,
+            max_bytes=2 * m.MAX_SPEC_BYTES,
+        )
+
+
+def test_decode_any_picks_by_type() -> None:
+    got = m.decode_any(m.JobDone(job_id=JOB, certificate="/c").to_bytes(), (m.UnitDone, m.JobDone))
+    assert isinstance(got, m.JobDone)
+
+
+def test_job_id_format() -> None:
+    sha = "89abcdef" + "0" * 56
+    jid = m.make_job_id("Paper.Table-2", sha, "a1b2c3")
+    assert jid == "paper-table-2-89abcdef-a1b2c3"
+    assert m.JOB_ID_RE.match(jid)
+    assert m.JOB_ID_RE.match(m.make_job_id("x" * 64, sha, "000000"))
+
+
+def test_arrow_ipc_round_trip_and_garbage() -> None:
+    import numpy as np
+    import pyarrow as pa
+
+    table = pa.table({"cell": pa.array([0, 1], pa.int32()), "x": [0.5, float("nan")]})
+    back = m.decode_table(m.encode_table(table))
+    assert back.schema == table.schema
+    assert back.column("cell").to_pylist() == [0, 1]
+    np.testing.assert_array_equal(back.column("x").to_numpy(), [0.5, np.nan])  # NaN kept
+    with pytest.raises(m.MessageError, match="^result: not an Arrow IPC stream"):
+        m.decode_table(b"PAR1 not arrow")
+    with pytest.raises(m.MessageError, match="exceeds the limit"):
+        m.decode_table(b"\0" * 100, max_bytes=10)
+
+
+@given(st.binary(max_size=300))
+def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
+    for cls in (m.Lease, m.Submit, m.UnitDone, m.ResultHeader):
+        try:
+            m.decode(data, cls)
+        except m.MessageError:
+            pass
+
+
+@given(
+    st.recursive(
+        st.none()
+        | st.booleans()
+        | st.integers()
+        | st.floats(allow_nan=False)
+        | st.text(max_size=20),
+        lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=10), c, max_size=4),
+        max_leaves=20,
+    )
+)
+def test_arbitrary_json_fields_never_escape(value: object) -> None:
+    for field in ("worker_id", "max_units", "have"):
+        data = json.dumps({"v": 1, "type": "lease", "worker_id": "w", field: value}).encode()
+        try:
+            m.decode(data, m.Lease)
+        except m.MessageError:
+            pass
