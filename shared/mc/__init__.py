@@ -1,1 +1,46 @@
-"""Monte Carlo certification: job specs, envelopes, units of work, verdicts, certificates."""
+"""Monte Carlo certification: job specs, envelopes, units of work, verdicts, certificates.
+
+The pipeline is a set of pure functions (:mod:`bpicert.shared.mc.pipeline`)::
+
+    parse_spec / load_spec  →  JobSpec          (TOML in field units, validated)
+    plan_units(spec)        →  [Unit]           (cell × fidelity × controller × chunk, LMI batches)
+    compute_unit(spec, id)  →  pyarrow.Table    (pure; any process, same table)
+    merge_units(spec, {id: table}) → Certificate (order-independent)
+    write_certificate / read_certificate        (Parquet + job.toml, atomic, schema-checked)
+
+Modules: :mod:`.spec`, :mod:`.envelope`, :mod:`.sampling`, :mod:`.criteria`,
+:mod:`.verdict`, :mod:`.lmicells`, :mod:`.units`, :mod:`.merge`, :mod:`.certificate`,
+:mod:`.report` (figures, matplotlib imported lazily), :mod:`.verify`.
+"""
+
+from bpicert.shared.mc.pipeline import (
+    Certificate,
+    CertificateData,
+    JobSpec,
+    Unit,
+    compute_unit,
+    load_spec,
+    merge_units,
+    parse_spec,
+    plan_units,
+    read_certificate,
+    run_local,
+    tables_equal,
+    write_certificate,
+)
+
+__all__ = [
+    "Certificate",
+    "CertificateData",
+    "JobSpec",
+    "Unit",
+    "compute_unit",
+    "load_spec",
+    "merge_units",
+    "parse_spec",
+    "plan_units",
+    "read_certificate",
+    "run_local",
+    "tables_equal",
+    "write_certificate",
+]

@@ -1,0 +1,96 @@
+"""The pipeline with the real simulators and metrics: jobs/smoke.toml and quickstart.toml."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("bpicert.shared.metrics", reason="metrics module not built yet")
+
+from bpicert.shared.mc.envelope import PARAMETERS  # noqa: E402
+from bpicert.shared.mc.pipeline import (  # noqa: E402
+    compute_unit,
+    load_spec,
+    merge_units,
+    parse_spec,
+    plan_units,
+    read_certificate,
+    run_local,
+    tables_equal,
+    write_certificate,
+)
+
+JOBS = Path(__file__).parent.parent / "jobs"
+
+
+@pytest.fixture(scope="module")
+def smoke():  # noqa: ANN201
+    spec = load_spec(JOBS / "smoke.toml")
+    return spec, run_local(spec)
+
+
+def test_smoke_any_chunking_and_order_gives_the_same_certificate(smoke) -> None:  # noqa: ANN001
+    spec, ref = smoke
+    other = parse_spec(spec.text.replace("chunk = 4", "chunk = 3"))
+    ids = [u.unit_id for u in plan_units(other)][::-1]
+    cert = merge_units(other, {uid: compute_unit(other, uid) for uid in ids})
+    assert tables_equal(cert, ref)
+
+
+def test_samples_match_a_direct_simulation(smoke) -> None:  # noqa: ANN001
+    """Each stored metric is what simulate + compute_metrics give for the stored parameters."""
+    from bpicert.shared.metrics import compute_metrics
+    from bpicert.shared.simulation import Batch, SimOptions, simulate
+
+    spec, cert = smoke
+    df = cert.samples.to_pandas()
+    for ctrl in spec.controller:
+        rows = df[df.controller == ctrl].iloc[::5]
+        p = {n: rows[PARAMETERS[n].column].to_numpy() for n in PARAMETERS}
+        g = p["gain_scale"]
+        batch = Batch(rop=p["rop"], kdls=p["kdls"], drop=p["drop"], turn=p["turn"],
+                      delay=p["delay"], inc0=p["inc0"], azi0=p["azi0"], step_inc=p["step_inc"],
+                      step_azi=p["step_azi"], kpi=p["kpi"] * g, kii=p["kii"] * g,
+                      kpa=p["kpa"] * g, kia=p["kia"] * g)  # fmt: skip
+        np.testing.assert_allclose(p["delay"], p["sensor_offset"] / p["rop"])
+        opts = SimOptions(controller=ctrl, saturate=True, horizon=300.0, dt_out=1.0,
+                          divergence_bound=0.1)  # fmt: skip
+        m = compute_metrics(simulate("lfm", batch, opts), settle_band=0.1).as_columns()
+        for name in ("max_abs_err_rad", "settle_min", "overshoot"):
+            np.testing.assert_array_equal(rows[name].to_numpy(), np.asarray(m[name], float))
+        # the criteria, evaluated here by hand from the job's [criteria]
+        ok = (
+            (np.asarray(m["status"]) == 0)
+            & (np.asarray(m["max_abs_err_rad"]) <= 0.1)
+            & (np.asarray(m["settle_min"]) <= 250.0)
+            & (np.asarray(m["overshoot"]) <= 0.75)
+        )
+        np.testing.assert_array_equal(rows["passed"].to_numpy(), ok)
+
+
+def test_smoke_verdicts_are_consistent(smoke) -> None:  # noqa: ANN001
+    spec, cert = smoke
+    reg = cert.regions.to_pandas()
+    assert len(reg) == 2 * 2 and (reg.n == 8).all()
+    # 8 samples never certify eps = 0.05 at delta_cell = 5e-3
+    assert set(reg.verdict) <= {"violated", "inconclusive"}
+    assert ((reg.failures > 0) == (reg.verdict == "violated")).all()
+
+
+@pytest.mark.slow
+def test_quickstart_certificate_and_report(tmp_path: Path) -> None:
+    from bpicert.services.cli import main
+
+    spec = load_spec(JOBS / "quickstart.toml")
+    out = write_certificate(run_local(spec), tmp_path / "quickstart", job_id="test")
+    data = read_certificate(out)
+    reg = data.regions
+    assert len(reg) == 8 * 2 and (reg.n == spec.samples_per_cell).all()
+    # the envelope contains the safe region's boundary
+    assert (reg.verdict == "certified").any() and (reg.verdict == "violated").any()
+    assert main(["report", str(out)]) == 0
+    for ctrl in ("bpi", "pi"):
+        assert (out / f"map_lfm_{ctrl}.png").stat().st_size > 10_000
+    assert (out / "summary.md").is_file()
