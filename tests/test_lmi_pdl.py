@@ -1,0 +1,49 @@
+"""pdl-affine: the paper's pdlstab number, its relation to quadratic stability, and a dense
+independent check of the returned Q(p) = Q₀ + pQ₁ over the whole (p, ṗ) box."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from bpicert.shared.lmi import PAPER_TABLE2_LOOP, AzimuthLoop, LmiStatus, certify
+
+
+def _definite_exact(m: np.ndarray, sign: int) -> bool:
+    a = [[Fraction(float(sign * m[i, j])) for j in range(2)] for i in range(2)]
+    off = (a[0][1] + a[1][0]) / 2
+    return a[0][0] > 0 and a[0][0] * a[1][1] - off * off > 0
+
+
+def test_table2_pdl_affine() -> None:
+    res = certify("pdl-affine", PAPER_TABLE2_LOOP)
+    assert res.status is LmiStatus.CERTIFIED
+    assert res.beta_max_rad == pytest.approx(1.1464, abs=1e-12)  # MATLAB pdlstab's value
+    assert res.p_bar == pytest.approx(1.2041, abs=5e-5)
+
+
+@pytest.mark.parametrize(
+    ("a", "kpa", "kia", "controller"),
+    [(4.6533e-3, 0.13, 0.01, "pi"), (1e-3, 0.13, 0.01, "bpi"), (4.6533e-3, 0.05, 0.02, "bpi")],
+)
+def test_pdl_is_never_below_quadratic(a: float, kpa: float, kia: float, controller: str) -> None:
+    # Q₁ = 0 turns the PDL conditions into the quadratic ones (Q = P⁻¹)
+    loop = AzimuthLoop(build_rate=a, kpa=kpa, kia=kia, controller=controller)
+    quad = certify("quadratic-polytope", loop)
+    pdl = certify("pdl-affine", loop)
+    assert pdl.beta_max_rad >= quad.beta_max_rad - 1e-4 - 1e-12
+
+
+def test_pdl_certificate_holds_on_a_dense_box() -> None:
+    loop = PAPER_TABLE2_LOOP
+    res = certify("pdl-affine", loop)
+    q0, q1 = res.matrices["Q0"], res.matrices["Q1"]
+    p_lo, p_hi, pdot = loop.parameter_range(res.beta_max_rad)
+    for p in np.linspace(p_lo, p_hi, 101):
+        a = loop.A(p)
+        q = q0 + p * q1
+        assert _definite_exact(q, +1)
+        for r in (-pdot, 0.0, pdot):
+            g = a @ q + q @ a.T - r * q1
+            assert _definite_exact(g / np.abs(g).max(), -1), (p, r)
