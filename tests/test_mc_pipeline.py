@@ -313,3 +313,28 @@ def test_tables_equal_sees_a_changed_value(reference) -> None:  # noqa: ANN001
         reference, samples=reference.samples.set_column(i, "max_abs_err_rad", pa.array(col))
     )
     assert not tables_equal(changed, reference)
+
+
+def test_a_failed_write_leaves_no_partial_certificate(reference, tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    import pyarrow.parquet as pq
+
+    real = pq.write_table
+
+    def failing(table, where, **kw):  # noqa: ANN001, ANN202
+        if str(where).endswith("lmi.parquet"):
+            raise OSError("disk full")
+        return real(table, where, **kw)
+
+    monkeypatch.setattr(pq, "write_table", failing)
+    with pytest.raises(OSError, match="disk full"):
+        write_certificate(reference, tmp_path / "cert", job_id="j")
+    assert list(tmp_path.iterdir()) == []
+    # an existing certificate survives a failed replacement untouched
+    monkeypatch.setattr(pq, "write_table", real)
+    out = write_certificate(reference, tmp_path / "cert", job_id="old")
+    monkeypatch.setattr(pq, "write_table", failing)
+    with pytest.raises(OSError):
+        write_certificate(reference, out, job_id="new")
+    monkeypatch.setattr(pq, "write_table", real)
+    assert read_certificate(out).metadata["job_id"] == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cert"]

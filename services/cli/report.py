@@ -65,19 +65,16 @@ def report(directory: Path, out: Path | None, no_figures: bool) -> int:
         )
     console.print(t)
     if summary["lmi"]:
-        lt = Table(title="LMI bounds (per cell worst corner)")
-        for col in (
-            "notion",
-            "ctrl",
-            "certified",
-            "min β̄ [rad]",
-            "max θ_inc,min [deg]",
-            "min delay margin [min]",
-        ):
-            lt.add_column(col)
+        from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
+
+        lt = Table(title="LMI bounds (each cell checked at its worst corner)")
+        lt.add_column("notion", no_wrap=True)
+        for col in ("ctrl", "certified", "min β̄ [rad]", "θ_inc ≥ [deg]", "delay margin ≥ [min]"):
+            lt.add_column(col, justify="right")
         for r in summary["lmi"]:
+            name = r["notion"] + (" (not a proof)" if r["notion"] in NOT_CERTIFICATES else "")
             lt.add_row(
-                r["notion"],
+                name,
                 r["controller"],
                 f"{r['certified']}/{r['problems']}",
                 _num(r["beta_max_rad_min"]),

@@ -312,6 +312,10 @@ def _fmt_extent(ext: dict[str, Any], axes: list[str]) -> str:
     return "; ".join(out) if out else "the whole envelope"
 
 
+def _dash(x: float) -> str:
+    return "—" if x is None or math.isnan(x) else f"{x:.3g}"
+
+
 def write_markdown(
     data: CertificateData, summary: dict[str, Any], figures: list[Path], out: Path, notes: list[str]
 ) -> Path:
@@ -343,10 +347,13 @@ def write_markdown(
             "|---|---|---|---|---|---|",
         ]
         for r in summary["lmi"]:
+            name = r["notion"] + (
+                " (not a proof, SPEC §7)" if r["notion"] in NOT_CERTIFICATES else ""
+            )
             lines.append(
-                f"| {r['notion']} | {r['controller']} | {r['certified']}/{r['problems']} | "
+                f"| {name} | {r['controller']} | {r['certified']}/{r['problems']} | "
                 f"{r['beta_max_rad_min']:.4f} | {r['inclination_min_deg_max']:.2f} | "
-                f"{r.get('delay_max_min_min', math.nan):.3g} |"
+                f"{_dash(r.get('delay_max_min_min', math.nan))} |"
             )
     lines += ["", "## Figures", ""]
     for p in figures:
