@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -53,21 +54,22 @@ def _issue(ca: Any, cn: str, out: Path, name: str) -> None:
 
 
 def make_pki(out: Path) -> Pki:
-    """A CA, one certificate per role (CN bpicert-<role>), a rogue CA's worker cert, users file."""
-    out.mkdir(parents=True, exist_ok=True)
+    """An /etc/bpicert-like tree: tls/ with a CA, one certificate per role (CN bpicert-<role>)
+    and a rogue CA's worker certificate; zenoh-users.txt with fresh passwords."""
+    (out / "tls").mkdir(parents=True, exist_ok=True)
     ca = trustme.CA()
-    ca.cert_pem.write_to_path(str(out / "ca.pem"))
+    ca.cert_pem.write_to_path(str(out / "tls" / "ca.pem"))
     for role in ROLES:
-        _issue(ca, f"bpicert-{role}", out, role)
-    _issue(trustme.CA(), "bpicert-worker", out, "rogue-worker")
+        _issue(ca, f"bpicert-{role}", out / "tls", role)
+    _issue(trustme.CA(), "bpicert-worker", out / "tls", "rogue-worker")
     passwords = {role: f"{role}-{os.urandom(6).hex()}" for role in ROLES}
     (out / "zenoh-users.txt").write_text("".join(f"{r}:{p}\n" for r, p in passwords.items()))
     return Pki(out, passwords)
 
 
-def committed(name: str) -> dict[str, Any]:
+def committed(name: str, zdir: Path = ZDIR) -> dict[str, Any]:
     """The committed config as zenoh parsed it (every key, defaults filled in)."""
-    return json.loads(str(zenoh.Config.from_file(str(ZDIR / name))))
+    return json.loads(str(zenoh.Config.from_file(str(zdir / name))))
 
 
 # values zenoh may hold either as a list or as a per-mode dict: compared whole
@@ -107,21 +109,19 @@ def materialize(
     connect: list[str] | None = None,
     password: str | None = None,
     edits: dict[str, Any] | None = None,
+    zdir: Path = ZDIR,
 ) -> tuple[dict[str, Any], set[str]]:
     """Load ``name``, point it at ``pki`` and loopback; return the config and the keys changed."""
-    conf = committed(name)
+    conf = committed(name, zdir)
     flat = flatten(conf)
     changed: set[str] = set()
-    for path in TLS_PATHS:
+    for path in [*TLS_PATHS, "transport/auth/usrpwd/dictionary_file"]:
         value = flat.get(path)
         if isinstance(value, str):
-            assert value.startswith("/etc/bpicert/tls/"), (name, path, value)
-            _set(conf, path, str(pki.dir / Path(value).name))
+            # /etc/bpicert/X as deployed -> the test's tree
+            assert value.startswith("/etc/bpicert/"), (name, path, value)
+            _set(conf, path, str(pki.dir / value.removeprefix("/etc/bpicert/")))
             changed.add(path)
-    dict_path = "transport/auth/usrpwd/dictionary_file"
-    if isinstance(flat.get(dict_path), str):
-        _set(conf, dict_path, str(pki.dir / "zenoh-users.txt"))
-        changed.add(dict_path)
     user = flat.get("transport/auth/usrpwd/user")
     if isinstance(user, str):
         _set(conf, "transport/auth/usrpwd/password", password or pki.passwords[user])
@@ -528,8 +528,8 @@ def test_missing_client_certificate_is_refused(secure: Secure, service: Service)
 def test_certificate_from_another_ca_is_refused(secure: Secure, service: Service) -> None:
     conf = secure.client("worker")
     tls = conf["transport"]["link"]["tls"]
-    tls["connect_private_key"] = str(secure.pki.dir / "rogue-worker.key")
-    tls["connect_certificate"] = str(secure.pki.dir / "rogue-worker.pem")
+    tls["connect_private_key"] = str(secure.pki.dir / "tls" / "rogue-worker.key")
+    tls["connect_certificate"] = str(secure.pki.dir / "tls" / "rogue-worker.pem")
     refused(conf)
 
 
@@ -545,8 +545,8 @@ def test_credentials_of_one_role_with_the_certificate_of_another_get_nothing(
     # operator's user and password, worker's certificate: authenticated, but no subject matches
     conf = secure.client("operator")
     tls = conf["transport"]["link"]["tls"]
-    tls["connect_private_key"] = str(secure.pki.dir / "worker.key")
-    tls["connect_certificate"] = str(secure.pki.dir / "worker.pem")
+    tls["connect_private_key"] = str(secure.pki.dir / "tls" / "worker.key")
+    tls["connect_certificate"] = str(secure.pki.dir / "tls" / "worker.pem")
     with open_client(conf) as mixed:
         assert get_once(mixed, KEYS.submit) == [] and get_once(mixed, KEYS.lease) == []
     assert service.seen == []
@@ -584,6 +584,57 @@ def test_two_sites_a_worker_at_site_b_reaches_the_coordinator_at_site_a(tmp_path
     finally:
         stop(rb)
         stop(ra)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
+def test_the_provisioning_script_makes_a_working_tree(tmp_path: Path) -> None:
+    """deploy/pki/provision.sh (openssl, no trustme): its tree runs the production router."""
+    etc = tmp_path / "etc-bpicert"
+    res = subprocess.run(
+        ["bash", str(ROOT / "deploy" / "pki" / "provision.sh"), str(etc), "localhost", "127.0.0.1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    users = dict(line.split(":", 1) for line in (etc / "zenoh-users.txt").read_text().split())
+    assert set(users) == set(ROLES) and len(set(users.values())) == len(ROLES)
+    for role in ("worker", "operator", "service"):
+        conf = committed(f"client-{role}.json5", etc / "zenoh")
+        assert conf["transport"]["auth"]["usrpwd"]["password"] == users[role]
+    assert not any("CHANGE-ME" in p.read_text() for p in (etc / "zenoh").glob("*.json5"))
+    assert oct((etc / "tls" / "worker.key").stat().st_mode & 0o777) == "0o600"
+    # a second run must not overwrite live credentials
+    again = subprocess.run(
+        ["bash", str(ROOT / "deploy" / "pki" / "provision.sh"), str(etc), "localhost"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert again.returncode == 2 and "refusing" in again.stderr
+
+    pki = Pki(etc, users)
+    port = free_port()
+    ep = f"tls/localhost:{port}"
+    router_conf, _ = materialize("router-secure.json5", pki, listen=[ep], zdir=etc / "zenoh")
+    router = start_router(write_config(router_conf, tmp_path / "router.json5"))
+    try:
+
+        def client(role: str) -> dict[str, Any]:
+            return materialize(f"client-{role}.json5", pki, connect=[ep], zdir=etc / "zenoh")[0]
+
+        svc = Service(client("service"))
+        try:
+            with open_client(client("worker")) as worker:
+                assert get_until(worker, KEYS.lease) == [b"ok"]
+                assert get_once(worker, KEYS.submit) == []
+            with open_client(client("operator")) as op:
+                assert get_until(op, KEYS.submit) == [b"ok"]
+        finally:
+            svc.close()
+    finally:
+        stop(router)
 
 
 # ---------------------------------------------------------------------------------------------
