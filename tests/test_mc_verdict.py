@@ -59,3 +59,33 @@ def test_cell_verdicts() -> None:
     assert cell_verdict(1374, 0, 0.01, 1e-6) is Verdict.INCONCLUSIVE
     # union bound: 8 cells at delta = 1e-2 need the count for delta / 8
     assert required_samples(0.05, 1e-2 / 8) == math.ceil(math.log(800) / -math.log(0.95))
+
+
+def test_criteria_first_failure_and_severity() -> None:
+    import numpy as np
+    from bpicert.shared.mc.criteria import evaluate
+    from bpicert.shared.mc.spec import Criteria
+
+    crit = Criteria(
+        settle_band=0.1, settle_within=300.0, max_overshoot=0.5, max_abs_err=0.1, max_saturated=10.0
+    )
+    m = {
+        "status": np.array([0, 1, 0, 0, 0, 0], np.int8),
+        "max_abs_err_rad": np.array([0.015, np.nan, 0.2, 0.015, 0.015, 0.015]),
+        "settle_min": np.array([100.0, np.nan, 100.0, np.inf, 100.0, 100.0]),
+        "overshoot": np.array([0.2, np.nan, 0.2, 0.6, 0.6, 0.2]),
+        "saturated_min": np.array([0.0, 0.0, 0.0, 0.0, 0.0, 30.0]),
+    }
+    passed, first, severity = evaluate(m, crit)
+    assert passed.tolist() == [True, False, False, False, False, False]
+    assert first == [
+        None,
+        "diverged",
+        "max_abs_err",
+        "settle_within",
+        "max_overshoot",
+        "max_saturated",
+    ]
+    # severity: the worst metric / limit ratio; > 1 exactly on failures
+    np.testing.assert_allclose(severity[[0, 2, 4, 5]], [0.4, 2.0, 1.2, 3.0])
+    assert np.isinf(severity[1]) and np.isinf(severity[3])

@@ -11,8 +11,10 @@ Criteria are checked in a fixed order and the first one that fails is recorded:
 5. ``max_saturated``  D saturated for longer than allowed.
 
 The *severity* of a trajectory orders counterexamples: ``inf`` for a non-OK status,
-else max_abs_err_rad / max_abs_err (> 1 means beyond the divergence bound), so the
-worst counterexample is the failed sample that strays furthest from its reference.
+else the largest ratio metric / limit over the criteria that have a limit (max_abs_err,
+settle_within, max_overshoot, max_saturated; a trajectory that never settles counts as
+``inf``). It is > 1 exactly when a criterion failed, so the worst counterexample is the
+failed sample that misses its limits by the largest factor.
 """
 
 from __future__ import annotations
@@ -49,8 +51,18 @@ def evaluate(
             ~(over <= criteria.max_overshoot),
             ~(sat <= criteria.max_saturated),
         ]
-        severity = np.where(status != 0, np.inf, err / criteria.max_abs_err)
-    severity = np.where(np.isnan(severity), np.inf, severity)
+        ratios = [err / criteria.max_abs_err]
+        for value, limit in (
+            (settle, criteria.settle_within),
+            (over, criteria.max_overshoot),
+            (sat, criteria.max_saturated),
+        ):
+            if np.isfinite(limit) and limit > 0:
+                ratios.append(value / limit)
+            elif limit == 0:
+                ratios.append(np.where(value > 0, np.inf, 0.0))
+        r = np.stack([np.where(np.isnan(x), np.inf, x) for x in ratios])
+        severity = np.where(status != 0, np.inf, r.max(axis=0))
     first: list[str | None] = [None] * status.shape[0]
     for name, mask in zip(CRITERIA, fails, strict=True):
         for i in np.flatnonzero(mask):
