@@ -283,7 +283,24 @@ class Worker:
             self.log.info("stopped", units=self.done)
 
 
+#: one worker process per core: numeric libraries must not start their own thread pools
+#: on top (oversubscription halves throughput on a 2-core machine). setdefault, so an
+#: operator can still choose otherwise.
+_SINGLE_THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+)
+
+
+def _single_threaded_numerics() -> None:
+    for var in _SINGLE_THREAD_ENV:
+        os.environ.setdefault(var, "1")
+
+
 def _one_process(settings_json: dict[str, Any], options_json: dict[str, Any]) -> int:
+    _single_threaded_numerics()  # before numpy is first imported (by the compute target)
     die_with_parent()
     settings = Settings.from_json(settings_json)
     options = WorkerOptions(**options_json)
@@ -313,7 +330,7 @@ def run_workers(settings: Settings, options: WorkerOptions) -> int:
     if options.concurrency <= 1:
         return _one_process(settings.to_json(), asdict(options))
     die_with_parent()
-    load_compute(options.compute)
+    _single_threaded_numerics()  # inherited by the spawned children
     ctx = multiprocessing.get_context("spawn")
     os.environ[PDEATHSIG_ENV] = str(os.getpid())
     child_opts = asdict(options) | {"concurrency": 1}
