@@ -60,6 +60,9 @@ F = NDArray[np.float64]
 #: |wrap(φ_ref − φ)| below which the toolface counts as having reached its reference (5°)
 REACH_TOLERANCE_RAD = math.radians(5.0)
 _STEP_MAX_MIN = 0.25 / 60.0  # 0.25 s
+#: step sizes after a switch of ω_ref, as fractions of ``step``: the fast actuator mode
+#: (≈ 25 s⁻¹ with Table 4) decays over the short steps before the full ones take over
+_GRADING = np.array([0.125, 0.25, 0.5, 1.0])
 _COND_MAX = 1e6  # eigenvector condition number beyond which the modal solution is refused
 
 #: per-cycle extras, each (n, n_cycles), in the order the kernel fills them
@@ -108,14 +111,16 @@ def _actuator_tables(act: Actuator, step: float) -> tuple[NDArray, ...]:
     """Eigen-decompositions and step transition matrices of the three regimes.
 
     Returns ``lam`` (3, 3) complex, ``vec``/``vinv`` (3, 3, 3) complex, ``vb`` (3, 3) complex
-    (V⁻¹b), ``pre`` (3, 5, 3, 4): [Φ | γ] for the four Gauss nodes c_k·step and the full step.
+    (V⁻¹b), ``pre`` (3, n_levels, 5, 3, 4): [Φ | γ] for the four Gauss nodes and the end of
+    each graded step size.
     """
     c, _, _ = _gauss4()
     lam = np.empty((3, 3), complex)
     vec = np.empty((3, 3, 3), complex)
     vinv = np.empty((3, 3, 3), complex)
     vb = np.empty((3, 3), complex)
-    pre = np.empty((3, c.size + 1, 3, 4))
+    hs = step * _GRADING
+    pre = np.empty((3, hs.size, c.size + 1, 3, 4))
     for r, (a, b) in enumerate(_regimes(act)):
         bal, scale = matrix_balance(a, permute=False, separate=True)
         sc = scale[0]
@@ -135,15 +140,16 @@ def _actuator_tables(act: Actuator, step: float) -> tuple[NDArray, ...]:
         aug = np.zeros((4, 4))
         aug[:3, :3] = a
         aug[:3, 3] = b
-        for k, tau in enumerate([*(c * step), step]):
-            pre[r, k] = expm(aug * tau)[:3]
+        for lev, hl in enumerate(hs):
+            for k, tau in enumerate([*(c * hl), hl]):
+                pre[r, lev, k] = expm(aug * tau)[:3]
         # the two exact solutions must agree (guards the modal one used for partial steps)
         x0 = np.array([0.3, act.w_tf, act.w_tf])
         z = lr * step
         safe = np.where(z == 0, 1.0, z)
         phi1 = np.where(z == 0, 1.0, np.expm1(z) / safe)
         modal = (vec[r] @ (np.exp(z) * (vinv[r] @ x0) + step * phi1 * vb[r])).real
-        ref = pre[r, -1] @ np.append(x0, 1.0)
+        ref = pre[r, -1, -1] @ np.append(x0, 1.0)
         if not np.allclose(modal, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()):
             raise SpecError("actuator", act, "constants for which the modal solution is accurate")
     return lam, vec, vinv, vb, pre
@@ -226,6 +232,8 @@ def simulate_hfm(
     if not (0 < reach_tolerance < math.pi):
         raise SpecError("reach_tolerance", reach_tolerance, "an angle in (0, π) rad")
     lam, vec, vinv, vb, pre = _actuator_tables(act, h)
+    amat = np.array([a for a, _ in _regimes(act)])
+    bvec = np.array([b for _, b in _regimes(act)])
     gl_c, gl_b, gl_a = _gauss4()
 
     n = batch.n
@@ -246,8 +254,8 @@ def simulate_hfm(
     coef = np.array([float(s) for s in sec_coefficients(options.compensator_terms)])
     b_sw = act.w_tf / act.k_p  # |e| beyond which the position loop hits the rate limit
     run_batch(
-        prm, coef, options.controller == "bpi", bool(options.saturate), t_cycle, n_cyc, h,
-        lam, vec, vinv, vb, pre, act.w_tf, b_sw, b_sw < math.pi, gl_c, gl_b, gl_a, t_out,
+        prm, coef, options.controller == "bpi", bool(options.saturate), t_cycle, n_cyc, h * _GRADING,
+        lam, vec, vinv, vb, amat, bvec, pre, act.w_tf, b_sw, b_sw < math.pi, gl_c, gl_b, gl_a, t_out,
         float(options.min_inclination), float(options.divergence_bound), float(reach_tolerance),
         out, cyc, status,
     )  # fmt: skip

@@ -111,34 +111,32 @@ def _apply(pm, x0, out):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _locate(reg, x0, ta, tb, fa, target, lam, vec, vinv, vb, tmp):  # noqa: ANN001, ANN202
-    """First τ in (ta, tb] with e(τ) = target, given the sign change on [ta, tb].
+def _locate(comp, reg, x0, ta, tb, fa, target, ftol, lam, vec, vinv, vb, amat, bvec, tmp):  # noqa: ANN001, ANN202, E501
+    """τ in (ta, tb] with |x_comp(τ) − target| ≤ ftol, given the sign change on [ta, tb].
 
-    Safeguarded Newton on e(τ) − target with e' = −ω; returns the end of the final bracket
-    on the far side of the crossing (so the state there lies in the next regime).
+    Safeguarded Newton on x_comp(τ) − target with ẋ = A x + b; bisection whenever Newton
+    would leave the bracket. The event slack ``_EV_TOL`` absorbs the 1e-13 rad left.
     """
     sa = fa > 0.0
     tau = 0.5 * (ta + tb)
-    for _ in range(80):
+    for _ in range(100):
         _eval(reg, x0, tau, lam, vec, vinv, vb, tmp)
-        f = tmp[0] - target
+        f = tmp[comp] - target
+        if abs(f) <= ftol:
+            return tau
         if (f > 0.0) == sa:
             ta = tau
         else:
             tb = tau
-        if tb - ta <= 1e-15 * (1.0 + tb):
-            break
-        df = -tmp[1]
+        if tb - ta <= 1e-16 * (1.0 + tb):
+            return tb
+        df = amat[reg, comp, 0] * tmp[0] + amat[reg, comp, 1] * tmp[1] + amat[reg, comp, 2] * tmp[2]
+        df += bvec[reg, comp]
         tn = tau - f / df if df != 0.0 else 0.5 * (ta + tb)
         if not (ta < tn < tb):
             tn = 0.5 * (ta + tb)
-        if abs(f) < 1e-14:
-            # land just past the root, inside the far side
-            tn = min(tb, tau + 1e-15 * (1.0 + tau))
-            if tn <= ta:
-                break
         tau = tn
-    return tb
+    return tau
 
 
 @numba.njit(cache=True)
@@ -150,7 +148,7 @@ def _sin_near(d, sb, cb):  # noqa: ANN001, ANN202
 
 @numba.njit(cache=True)
 def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
-    p, coef, bpi, saturate, t_cycle, n_cyc, h, lam, vec, vinv, vb, pre, w_tf, b_sw, clip,
+    p, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf, b_sw, clip,
     gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
     o_inc, o_azi, o_uinc, o_uazi, o_duty, o_tf, o_tfa,
     c_duty, c_tfref, c_tfact, c_reach, c_eff, c_lat,
@@ -180,12 +178,14 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
     phi = 0.0
     pts = np.empty((ns + 1, 3))
     tmp = np.empty(3)
+    tmp2 = np.empty(3)
     cs = np.empty(ns)
     sn = np.empty(ns)
     fi = np.empty(ns)
     fa = np.empty(ns)
     stg = np.empty(ns)
     t_pts = np.empty(ns + 2)
+    n_lev = hs.shape[0]
     e_pts = np.empty(ns + 2)
 
     j_out = 0
@@ -252,6 +252,7 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                 reg = 2
         if steer_end <= 0.0:
             reg = 1
+        lev = 0
         recorded = s_rec == 0.0
         reached = False
         t_reach = steer_end
@@ -276,11 +277,12 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
             t = t_loc
             while t < nb:
                 rem = nb - t
-                last = rem <= h
-                r = rem if last else h
-                if r == h:
+                hl = hs[lev]
+                last = rem <= hl
+                r = rem if last else hl
+                if r == hl:
                     for k in range(ns + 1):
-                        _apply(pre[reg, k], x, pts[k])
+                        _apply(pre[reg, lev, k], x, pts[k])
                 else:
                     for k in range(ns):
                         _eval(reg, x, gl_c[k] * r, lam, vec, vinv, vb, pts[k])
@@ -296,15 +298,57 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                         hi = math.pi
                     t_in = 0.0
                     e_in = x[0]
+                    w_in = x[1]
                     for k in range(ns + 1):
                         ek = pts[k][0]
+                        wk = pts[k][1]
                         tk = gl_c[k] * r if k < ns else r
-                        if ek < lo - _EV_TOL or ek > hi + _EV_TOL:
+                        hit = ek < lo - _EV_TOL or ek > hi + _EV_TOL
+                        t_hit = tk
+                        if not hit and w_in != 0.0 and (wk > 0.0) != (w_in > 0.0):
+                            # e turns between the points: a crossing may hide in the dip
+                            tm = _locate(
+                                1,
+                                reg,
+                                x,
+                                t_in,
+                                tk,
+                                w_in,
+                                0.0,
+                                1e-9 * w_tf,
+                                lam,
+                                vec,
+                                vinv,
+                                vb,
+                                amat,
+                                bvec,
+                                tmp,
+                            )  # noqa: E501
+                            _eval(reg, x, tm, lam, vec, vinv, vb, tmp2)
+                            if tmp2[0] < lo - _EV_TOL or tmp2[0] > hi + _EV_TOL:
+                                hit = True
+                                ek = tmp2[0]
+                                t_hit = tm
+                        if hit:
                             up = ek > hi
                             target = hi if up else lo
                             tau = _locate(
-                                reg, x, t_in, tk, e_in - target, target, lam, vec, vinv, vb, tmp
-                            )
+                                0,
+                                reg,
+                                x,
+                                t_in,
+                                t_hit,
+                                e_in - target,
+                                target,
+                                1e-13,
+                                lam,
+                                vec,
+                                vinv,
+                                vb,
+                                amat,
+                                bvec,
+                                tmp,
+                            )  # noqa: E501
                             r = tau
                             last = False
                             for kk in range(ns):
@@ -330,6 +374,7 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                             break
                         t_in = tk
                         e_in = ek
+                        w_in = wk
                 # ---- borehole: Gauss collocation on the exact toolface -----------------------
                 if abs(inc - inc_b) > 1e-3:
                     inc_b = inc
@@ -385,16 +430,20 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                                 if abs(ek) <= reach_tol or (ek > 0.0) != (e_pts[k - 1] > 0.0):
                                     target = reach_tol if e_pts[k - 1] > 0.0 else -reach_tol
                                     tau = _locate(
+                                        0,
                                         reg,
                                         x,
                                         t_pts[k - 1],
                                         t_pts[k],
                                         e_pts[k - 1] - target,
                                         target,
+                                        1e-9,
                                         lam,
                                         vec,
                                         vinv,
                                         vb,
+                                        amat,
+                                        bvec,
                                         tmp,
                                     )  # noqa: E501
                                     reached = True
@@ -403,11 +452,16 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                 x[0] = pts[ns][0] + shift
                 x[1] = pts[ns][1]
                 x[2] = pts[ns][2]
+                if new_reg != reg or shift != 0.0:
+                    lev = 0  # ω_ref switched: resolve the fast actuator transient again
+                elif lev < n_lev - 1:
+                    lev += 1
                 reg = new_reg
                 t = nb if last else t + r
             t_loc = nb
-            if t_loc >= steer_end and reg != 1:
+            if steer and t_loc >= steer_end:
                 reg = 1  # neutral rotation: ω_ref = +ω̂_tf
+                lev = 0
             if not recorded and t_loc == s_rec:
                 rec_inc[c] = inc
                 rec_azi[c] = azi
@@ -434,13 +488,13 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
 
 @numba.njit(cache=True)
 def run_batch(  # noqa: ANN201
-    prm, coef, bpi, saturate, t_cycle, n_cyc, h, lam, vec, vinv, vb, pre, w_tf, b_sw, clip,
+    prm, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf, b_sw, clip,
     gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
 ):  # fmt: skip
     """Simulate every sample; ``out`` (7, n, n_t) and ``cyc`` (6, n, n_cyc) pre-filled with NaN."""
     for s in range(prm.shape[0]):
         status[s] = _run_sample(
-            prm[s], coef, bpi, saturate, t_cycle, n_cyc, h, lam, vec, vinv, vb, pre, w_tf, b_sw,
+            prm[s], coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf, b_sw,
             clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
             out[0, s], out[1, s], out[2, s], out[3, s], out[4, s], out[5, s], out[6, s],
             cyc[0, s], cyc[1, s], cyc[2, s], cyc[3, s], cyc[4, s], cyc[5, s],
