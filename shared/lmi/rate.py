@@ -41,13 +41,17 @@ from bpicert.shared.lmi.numerics import (
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus
 
 __all__ = ["rate_polytope_paper", "rate_polytope", "rate_vertex_matrix", "XI_GRID",
-           "PAPER_PAIRS", "ALL_PAIRS"]
+           "XI_GRID_VALID", "PAPER_PAIRS", "ALL_PAIRS"]
 
-#: ξ line search (1/min), increasing: a few small values (near its boundary the valid
-#: form is feasible only for small ξ, where its margin falls off a cliff instead of fading,
-#: which keeps β̄ insensitive to ε), the paper's 0.1 steps, then coarser up to 10.
+#: ξ line search of the printed theorem (1/min), increasing: a few small values, the paper's
+#: 0.1 steps, then coarser up to 10. The first feasible ξ is kept (paper's footnote 1).
 XI_GRID: tuple[float, ...] = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7,
                               0.8, 0.9, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0)
+#: ξ line search of the valid form: log-spaced, since most bisection steps of this notion
+#: are infeasible and try every value. Small ξ matter here: near its boundary the valid form
+#: is feasible only for small ξ, where its margin falls off a cliff instead of fading, which
+#: keeps β̄ insensitive to ε.
+XI_GRID_VALID: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 PAPER_PAIRS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1))
 ALL_PAIRS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (0, 1), (1, 0))
 _P_WIDEN = 1e-12
@@ -222,11 +226,11 @@ def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
 
 def rate_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                   eps: float = DEFAULT_EPS, balance: Any = True,
-                  xi_grid: tuple[float, ...] = XI_GRID, solver: str = "CLARABEL",
+                  xi_grid: tuple[float, ...] = XI_GRID_VALID, solver: str = "CLARABEL",
                   **_: Any) -> LmiResult:
     """Theorem 3 in its valid form: the LMI at every (λ-vertex i, λ̇-vertex k) pair.
 
-    Same parameters as :func:`rate_polytope_paper`.
+    Same parameters as :func:`rate_polytope_paper` (default ξ grid ``XI_GRID_VALID``).
     """
     return _run("rate-polytope", ALL_PAIRS, loop, beta_max, tol, eps, balance,
                 tuple(xi_grid), solver)
