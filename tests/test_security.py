@@ -390,31 +390,36 @@ def test_site_routers_share_the_production_acl_and_tls() -> None:
     assert b["connect"]["endpoints"] and b["transport"]["auth"]["usrpwd"]["user"] == "router"
 
 
+def _every_key(keys: Keys) -> dict[str, str]:
+    """Every key expression ``Keys`` can produce: properties, and methods called with "x"."""
+    import inspect
+
+    out = {}
+    for name, member in vars(Keys).items():
+        if name.startswith("_"):
+            continue
+        if isinstance(member, property):
+            value = getattr(keys, name)
+        elif inspect.isfunction(member):
+            n = len(inspect.signature(member).parameters) - 1
+            value = member(keys, *["x"] * n)
+        else:
+            continue
+        if isinstance(value, str) and value.startswith(keys.prefix + "/"):
+            out[name] = value
+    return out
+
+
 def test_acl_covers_every_key_the_services_use() -> None:
     """Each key in services/keys.py is allowed to some role: a new key needs an ACL decision."""
     acl = committed("router-secure.json5")["access_control"]
-    granted = {ke for rule in acl["rules"] for ke in rule["key_exprs"]}
-    k = Keys("ns")
-    used = [
-        k.submit,
-        k.cancel,
-        k.status,
-        k.lease,
-        k.renew,
-        k.done,
-        k.result,
-        k.events("j1"),
-        k.worker_token("w1"),
-    ]
-    for attr in ("release",):
-        if hasattr(k, attr):
-            used.append(getattr(k, attr))
-    if hasattr(k, "service_token"):
-        used.append(k.service_token("coordinator", "c1"))
-    for key in used:
-        assert any(
-            zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted if ke != "bpicert/**"
-        ), key
+    granted = {
+        ke for rule in acl["rules"] if rule["id"] != "router-link" for ke in rule["key_exprs"]
+    }
+    used = _every_key(Keys("ns"))
+    assert {"submit", "lease", "result", "events", "worker_token"} <= set(used)
+    for name, key in used.items():
+        assert any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted), (name, key)
 
 
 # ---------------------------------------------------------------------------------------------
