@@ -139,3 +139,20 @@ def test_rows_are_flat_and_deterministic_apart_from_timing() -> None:
              for r in rows]
     assert strip[0] == strip[1]
     assert rows[0]["margin_P"] > 0 and rows[0]["margin_lyapunov"] > 0
+
+
+def test_unknown_option_is_a_spec_error_but_seed_is_common() -> None:
+    from bpicert.shared.errors import SpecError
+
+    with pytest.raises(SpecError, match="tolerance"):
+        certify("quadratic-polytope", PAPER_TABLE2_LOOP, tolerance=1e-3)
+    res = certify("quadratic-polytope", PAPER_TABLE2_LOOP, seed=3, beta_max=1.0)
+    assert res.status is LmiStatus.CERTIFIED and res.beta_max_rad == pytest.approx(1.0)
+
+
+def test_why_balancing_the_unscaled_loop_cannot_meet_a_fixed_margin() -> None:
+    # entries ~1e-5: the best margin with P ⪯ I is ~1e-10 in original units, below ε, so
+    # without balancing nothing certifies — not even β̄ = 0, a stable LTI loop
+    res = certify("quadratic-polytope", PAPER_TABLE2_LOOP, balance=False)
+    assert res.status is LmiStatus.NOT_CERTIFIED and math.isnan(res.beta_max_rad)
+    assert certify("quadratic-polytope", PAPER_TABLE2_LOOP).status is LmiStatus.CERTIFIED

@@ -22,7 +22,21 @@ from typing import Any
 import numpy as np
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
 
-__all__ = ["Step", "bisect_lattice", "beta_cap", "run_notion"]
+__all__ = ["Step", "bisect_lattice", "beta_cap", "run_notion", "reject_unknown"]
+
+#: options every notion accepts so one call can be made for all of them (a deterministic
+#: notion has no use for a seed and ignores it)
+_COMMON_IGNORED = frozenset({"seed"})
+
+
+def reject_unknown(notion: str, options: dict[str, Any]) -> None:
+    """Raise a SpecError for options the notion does not know (a typo must not pass)."""
+    from bpicert.shared.errors import SpecError
+
+    unknown = sorted(set(options) - _COMMON_IGNORED)
+    if unknown:
+        raise SpecError(f"{notion} options", unknown,
+                        "see the notion's docstring (common: beta_max, tol, eps, balance, solver)")
 
 
 @dataclass(slots=True)

@@ -26,7 +26,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
-from bpicert.shared.lmi.bisect import Step, beta_cap, run_notion
+from bpicert.shared.lmi.bisect import Step, beta_cap, reject_unknown, run_notion
 from bpicert.shared.lmi.numerics import (
     DEFAULT_EPS,
     balance_for,
@@ -101,7 +101,7 @@ def _project_q1(q1: np.ndarray, a1: Fraction, a2: Fraction) -> np.ndarray:
 
 def pdl_affine(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                eps: float = DEFAULT_EPS, balance: Any = True, solver: str = "CLARABEL",
-               **_: Any) -> LmiResult:
+               **unknown: Any) -> LmiResult:
     """Largest β̄ with an affine Q(p) = Q₀ + pQ₁ certificate over p ∈ [p_min, p_max],
     |ṗ| ≤ ṗ_max (rate bound from the build rate: |β̇| ≤ a).
 
@@ -112,6 +112,7 @@ def pdl_affine(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float =
     eps : strictness margin in balanced coordinates (Q(p) ⪯ I normalisation).
     balance : see :func:`numerics.balance_for`.
     """
+    reject_unknown("pdl-affine", unknown)
     start = time.perf_counter()
     loop.validate()
     prob = _problem()

@@ -20,7 +20,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
-from bpicert.shared.lmi.bisect import Step, beta_cap, run_notion
+from bpicert.shared.lmi.bisect import Step, beta_cap, reject_unknown, run_notion
 from bpicert.shared.lmi.numerics import (
     DEFAULT_EPS,
     balance_for,
@@ -151,7 +151,7 @@ def _widened(loop: AzimuthLoop, beta_bar: float) -> tuple[float, float]:
 
 def quadratic_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                        eps: float = DEFAULT_EPS, balance: Any = True,
-                       solver: str = "CLARABEL", **_: Any) -> LmiResult:
+                       solver: str = "CLARABEL", **unknown: Any) -> LmiResult:
     """Largest β̄ with one P ≻ 0, AᵢᵀP + PAᵢ ≺ 0 at A(p_min), A(p_max) (paper Thm 2).
 
     Parameters
@@ -162,6 +162,7 @@ def quadratic_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol:
     eps : strictness margin t ≥ ε in balanced coordinates (with P ⪯ I).
     balance : True (default balancing), False, or an (s, d) pair; see :mod:`numerics`.
     """
+    reject_unknown("quadratic-polytope", unknown)
     start = time.perf_counter()
     loop.validate()
     prob = _common_p(2)
@@ -182,12 +183,13 @@ def quadratic_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol:
 
 def quadratic_affine(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                      eps: float = DEFAULT_EPS, balance: Any = True,
-                     solver: str = "CLARABEL", **_: Any) -> LmiResult:
+                     solver: str = "CLARABEL", **unknown: Any) -> LmiResult:
     """Largest β̄ with one P for A_f0 + p·A_f1 on [p_min, p_max] (quadstab's question).
 
     Same parameters as :func:`quadratic_polytope`; the LMI is assembled from the affine
     decomposition A_f0 = [[0, −1], [0, 0]], A_f1 = [[0, 0], [a₁, −a₂]] (paper eq. 34).
     """
+    reject_unknown("quadratic-affine", unknown)
     start = time.perf_counter()
     loop.validate()
     prob = _affine_p()
@@ -211,7 +213,7 @@ def quadratic_affine(loop: AzimuthLoop, *, beta_max: float | None = None, tol: f
 
 def quadratic_grid(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                    eps: float = DEFAULT_EPS, balance: Any = True, grid_step: float = GRID_STEP,
-                   solver: str = "CLARABEL", **_: Any) -> LmiResult:
+                   solver: str = "CLARABEL", **unknown: Any) -> LmiResult:
     """Largest grid value β̄ = k·h with one P for A(f(β_j)), β_j = j·h, j ≤ k (paper Thm 1).
 
     ``tol`` is accepted for a uniform interface but the resolution is the grid step h
@@ -222,6 +224,7 @@ def quadratic_grid(loop: AzimuthLoop, *, beta_max: float | None = None, tol: flo
     the 2-vertex one at those two grid values — the same set of certificates P as the
     k + 1 grid LMIs, at the cost of two.
     """
+    reject_unknown("quadratic-grid", unknown)
     start = time.perf_counter()
     loop.validate()
     prob = _common_p(2)

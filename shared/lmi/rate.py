@@ -28,7 +28,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
-from bpicert.shared.lmi.bisect import Step, beta_cap, run_notion
+from bpicert.shared.lmi.bisect import Step, beta_cap, reject_unknown, run_notion
 from bpicert.shared.lmi.numerics import (
     DEFAULT_EPS,
     balance_for,
@@ -209,7 +209,7 @@ def _frac_rate(bal: Any, L: np.ndarray) -> np.ndarray:
 def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
                         tol: float = 1e-4, eps: float = DEFAULT_EPS, balance: Any = True,
                         xi_grid: tuple[float, ...] = XI_GRID,
-                        solver: str = "CLARABEL", **_: Any) -> LmiResult:
+                        solver: str = "CLARABEL", **unknown: Any) -> LmiResult:
     """Theorem 3 exactly as printed (eq. 59, vertex i with rate column i only).
 
     Parameters
@@ -220,6 +220,7 @@ def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
     xi_grid : increasing ξ values (1/min) for the line search; the first feasible is kept
         and reported as ``extra["xi"]``.
     """
+    reject_unknown("rate-polytope-paper", unknown)
     return _run("rate-polytope-paper", PAPER_PAIRS, loop, beta_max, tol, eps, balance,
                 tuple(xi_grid), solver)
 
@@ -227,10 +228,11 @@ def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
 def rate_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                   eps: float = DEFAULT_EPS, balance: Any = True,
                   xi_grid: tuple[float, ...] = XI_GRID_VALID, solver: str = "CLARABEL",
-                  **_: Any) -> LmiResult:
+                  **unknown: Any) -> LmiResult:
     """Theorem 3 in its valid form: the LMI at every (λ-vertex i, λ̇-vertex k) pair.
 
     Same parameters as :func:`rate_polytope_paper` (default ξ grid ``XI_GRID_VALID``).
     """
+    reject_unknown("rate-polytope", unknown)
     return _run("rate-polytope", ALL_PAIRS, loop, beta_max, tol, eps, balance,
                 tuple(xi_grid), solver)
