@@ -1,0 +1,176 @@
+"""The batched LFM against an independent solve_ivp method-of-steps reference, and its contract."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from bpicert.shared.errors import ModelError
+from bpicert.shared.lfm import simulate_lfm
+from bpicert.shared.reference import reference_lfm
+from bpicert.shared.simulation import (
+    DEG,
+    DEG_PER_100FT,
+    FT,
+    Batch,
+    SampleStatus,
+    SimOptions,
+    simulate,
+)
+
+CONTRACT_RAD = 1e-6
+DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)
+
+
+def _max_err(a, b) -> float:
+    return float(max(np.max(np.abs(a.inc - b.inc)), np.max(np.abs(a.azi - b.azi))))
+
+
+@pytest.mark.parametrize("controller", ["bpi", "pi"])
+@pytest.mark.parametrize("gain_scale", [1.0, DEG_GAINS])
+def test_paper_scenario_matches_reference(controller: str, gain_scale: float) -> None:
+    g = gain_scale
+    batch = Batch.from_scalars(1, kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g)
+    options = SimOptions(controller=controller)
+    lfm, ref = simulate_lfm(batch, options), reference_lfm(batch, options)
+    assert lfm.status[0] == SampleStatus.OK
+    assert _max_err(lfm, ref) < CONTRACT_RAD
+    # the controls come from the same law on the same states: they agree as well
+    assert np.max(np.abs(lfm.u_azi - ref.u_azi)) < 1e3 * CONTRACT_RAD
+    # and the step was actually followed (the comparison is not between two flat lines)
+    assert abs(ref.azi[0, -1] - ref.azi[0, 0]) > 0.01
+
+
+def test_zero_delay_is_a_plain_ode_and_matches_reference() -> None:
+    batch = Batch.from_scalars(1, delay=0.0, kpi=2.0, kii=0.3, kpa=2.0, kia=0.3, inc0=1.0)
+    options = SimOptions()
+    assert _max_err(simulate_lfm(batch, options), reference_lfm(batch, options)) < CONTRACT_RAD
+
+
+def _random_batch(rng: np.random.Generator, n: int) -> Batch:
+    """Draws across the envelope of the design notes: ROP 20–400 ft/h, delay 0–15 min,
+    gains ×1 … ×57 (log-uniform), inclinations 8°–172°, disturbances and steps of both signs."""
+    g = np.exp(rng.uniform(0.0, math.log(DEG_GAINS), n))
+    return Batch.from_scalars(
+        n,
+        rop=rng.uniform(20, 400, n) * FT / 60,
+        kdls=rng.uniform(4, 12, n) * DEG_PER_100FT,
+        delay=rng.uniform(0, 15, n),
+        inc0=rng.uniform(8, 172, n) * DEG,
+        azi0=rng.uniform(0, 2 * math.pi, n),
+        drop=rng.uniform(0, 2, n) * DEG_PER_100FT,
+        turn=rng.uniform(-1, 1, n) * DEG_PER_100FT,
+        step_inc=rng.uniform(-0.05, 0.05, n),
+        step_azi=rng.uniform(-0.05, 0.05, n),
+        kpi=0.15 * g,
+        kii=0.01 * g,
+        kpa=0.13 * g,
+        kia=0.01 * g,
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("seed", "options"),
+    [
+        (11, SimOptions()),
+        (12, SimOptions(controller="pi")),
+        (13, SimOptions(init="zero", compensator_terms=5)),
+    ],
+)
+def test_random_draws_match_reference(seed: int, options: SimOptions) -> None:
+    batch = _random_batch(np.random.default_rng(seed), 6)
+    lfm, ref = simulate_lfm(batch, options), reference_lfm(batch, options)
+    ok = lfm.status == SampleStatus.OK
+    assert ok.sum() >= 3  # most draws are stable; the check must not be vacuous
+    err = np.maximum(np.abs(lfm.inc - ref.inc).max(axis=1), np.abs(lfm.azi - ref.azi).max(axis=1))
+    assert np.all(err[ok] < CONTRACT_RAD), err
+
+
+@pytest.mark.parametrize("controller", ["bpi", "pi"])
+@pytest.mark.parametrize("inc0", [10 * DEG, math.pi / 6, math.pi / 2, 2.5])
+def test_equilibrium_start_without_step_stays_put(controller: str, inc0: float) -> None:
+    batch = Batch.from_scalars(1, inc0=inc0, step_inc=0.0, step_azi=0.0, drop=2 * DEG_PER_100FT)
+    res = simulate_lfm(batch, SimOptions(controller=controller))
+    assert np.max(np.abs(res.inc - inc0)) < 1e-12
+    assert np.max(np.abs(res.azi - batch.azi0[0])) < 1e-12
+    # the disturbances are really there: with zero integrators the attitude drifts
+    drift = simulate_lfm(batch, SimOptions(controller=controller, init="zero"))
+    assert np.max(np.abs(drift.inc - inc0)) > 1e-4
+
+
+def test_pi_and_bpi_coincide_at_horizontal() -> None:
+    # θ_inc stays at π/2 (no inclination step, no drop), where K_b(0) = 1
+    batch = Batch.from_scalars(1, inc0=math.pi / 2, step_inc=0.0, drop=0.0)
+    bpi = simulate_lfm(batch, SimOptions(controller="bpi"))
+    pi = simulate_lfm(batch, SimOptions(controller="pi"))
+    assert np.max(np.abs(bpi.azi - pi.azi)) < 1e-14
+    assert np.max(np.abs(bpi.u_azi - pi.u_azi)) < 1e-14
+    assert abs(bpi.azi[0, -1] - bpi.azi[0, 0]) > 0.01
+    # away from horizontal they differ
+    tilted = Batch.from_scalars(1, inc0=math.pi / 6, step_inc=0.0)
+    a = simulate_lfm(tilted, SimOptions(controller="bpi"))
+    b = simulate_lfm(tilted, SimOptions(controller="pi"))
+    assert np.max(np.abs(a.azi - b.azi)) > 1e-4
+
+
+def test_batch_equals_samples_run_one_by_one() -> None:
+    batch = _random_batch(np.random.default_rng(5), 7)
+    options = SimOptions()
+    whole = simulate_lfm(batch, options)
+    for s in range(batch.n):
+        one = simulate_lfm(batch.take([s]), options)
+        np.testing.assert_array_equal(one.inc[0], whole.inc[s])
+        np.testing.assert_array_equal(one.status[0], whole.status[s])
+
+
+def test_diverging_sample_is_a_status_with_nan_tail() -> None:
+    g = 100 * DEG_GAINS
+    batch = Batch.from_scalars(
+        2,
+        inc0=math.pi / 2,
+        delay=[4.5, 15.0],
+        kpi=[0.15, 0.15 * g],
+        kii=[0.01, 0.01 * g],
+        kpa=[0.13, 0.13 * g],
+        kia=[0.01, 0.01 * g],
+    )
+    res = simulate("lfm", batch, SimOptions())
+    assert res.status[0] == SampleStatus.OK
+    assert res.status[1] == SampleStatus.DIVERGED
+    assert np.isnan(res.inc[1, -1]) and np.isfinite(res.inc[1, 0])
+    assert np.all(np.isfinite(res.inc[0]))
+
+
+def test_leaving_the_inclination_domain_is_singular() -> None:
+    # an inclination loop that is unstable under the delay swings θ_inc below 5°
+    g = 20 * DEG_GAINS
+    batch = Batch.from_scalars(1, inc0=20 * DEG, delay=15.0, kpi=0.15 * g, kii=0.01 * g)
+    res = simulate_lfm(batch, SimOptions(divergence_bound=10.0))
+    assert res.status[0] == SampleStatus.SINGULAR
+
+
+def test_inclination_below_limit_is_refused() -> None:
+    batch = Batch.from_scalars(1, inc0=3 * DEG)
+    with pytest.raises(ModelError, match="5 deg"):
+        simulate_lfm(batch, SimOptions())
+    with pytest.raises(ModelError, match="5 deg"):
+        simulate_lfm(Batch.from_scalars(1, inc0=6 * DEG, step_inc=-2 * DEG), SimOptions())
+
+
+def test_saturation_clips_duty_and_freezes_integrators() -> None:
+    g = DEG_GAINS
+    batch = Batch.from_scalars(
+        1, step_inc=0.3, step_azi=-0.2, kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g
+    )
+    free = simulate_lfm(batch, SimOptions())
+    sat = simulate_lfm(batch, SimOptions(saturate=True))
+    assert free.duty.max() > 2.0
+    assert sat.duty.max() <= 1.0 + 1e-12
+    assert (sat.duty >= 1.0 - 1e-12).any()
+    # anti-windup: the integrators wind up far less than without saturation
+    assert np.abs(sat.extras["int_inc"]).max() < np.abs(free.extras["int_inc"]).max()
+    assert sat.status[0] == SampleStatus.OK
+    # the step is still reached
+    assert abs(sat.inc[0, -1] - sat.ref_inc[0]) < 1e-3
