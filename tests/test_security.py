@@ -647,6 +647,31 @@ def test_the_provisioning_script_makes_a_working_tree(tmp_path: Path) -> None:
 # from tests/conftest.py; the compute target is the one conftest writes to compute_dir)
 
 DAEMON_COMPUTE = "svc_test_compute:compute_unit"
+SYSTEMD = ROOT / "deploy" / "systemd"
+
+
+def unit_env(**overrides: str) -> dict[str, str]:
+    """deploy/systemd/bpicert.env with the given values replaced."""
+    env = {}
+    for line in (SYSTEMD / "bpicert.env").read_text().splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            key, _, value = line.partition("=")
+            env[key.strip()] = value.strip()
+    assert set(overrides) <= set(env), set(overrides) - set(env)
+    return {**env, **overrides}
+
+
+def unit_argv(unit: str, env: dict[str, str]) -> list[str]:
+    """A unit's ExecStart, ${VAR}s expanded, without the executable: bpicert's argv."""
+    import re
+    import shlex
+
+    (line,) = [
+        ln for ln in (SYSTEMD / unit).read_text().splitlines() if ln.startswith("ExecStart=")
+    ]
+    argv = shlex.split(line.removeprefix("ExecStart="))
+    assert argv[0].endswith("/bpicert"), argv
+    return [re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], a) for a in argv[1:]]
 
 
 def _ledger_jobs(state: Path) -> list[tuple[str, str]]:
@@ -668,6 +693,7 @@ def _ledger_jobs(state: Path) -> list[tuple[str, str]]:
 def test_daemons_behind_the_secure_router_refuse_bad_clients_and_complete_a_job(
     procs: Any, job_spec: Path, tmp_path: Path
 ) -> None:
+    """Router, coordinator, aggregator and worker started from the systemd units' ExecStart."""
     pki = make_pki(tmp_path / "pki")
     port = free_port()
     endpoint = f"tls/localhost:{port}"
@@ -680,14 +706,22 @@ def test_daemons_behind_the_secure_router_refuse_bad_clients_and_complete_a_job(
         c, _ = materialize(f"client-{role}.json5", pki, connect=[endpoint], **kw)
         return write_config(c, cfg / f"{name}.json5")
 
-    service_file = client_file("service", "service")
-    ns = ["--namespace", "sec"]
+    # the daemons run exactly as the systemd units start them, with this test's env file
     state, out = tmp_path / "state", tmp_path / "certificates"
-    procs.start("router", "router", "--config", str(router_file))
+    env = unit_env(
+        BPICERT_CONNECT=endpoint,
+        BPICERT_NAMESPACE="sec",
+        BPICERT_ROUTER_CONFIG=str(router_file),
+        BPICERT_SERVICE_CONFIG=str(client_file("service", "service")),
+        BPICERT_WORKER_CONFIG=str(client_file("worker", "worker")),
+        BPICERT_STATE=str(state),
+        BPICERT_CERTIFICATES=str(out),
+    )
+    ns = ["--namespace", "sec"]
+    procs.start("router", *unit_argv("bpicert-router.service", env))
     procs.wait_event("router", "ready")
-    common = ["--connect", endpoint, "--config", str(service_file), *ns]
-    procs.start("coordinator", "coordinator", *common, "--state", str(state))
-    procs.start("aggregator", "aggregator", *common, "--out", str(out))
+    procs.start("coordinator", *unit_argv("bpicert-coordinator.service", env))
+    procs.start("aggregator", *unit_argv("bpicert-aggregator.service", env))
     procs.wait_event("coordinator", "ready")
     procs.wait_event("aggregator", "ready")
 
@@ -726,17 +760,9 @@ def test_daemons_behind_the_secure_router_refuse_bad_clients_and_complete_a_job(
         assert _ledger_jobs(state) == [], f"{why}: the ledger changed"
 
     # a worker with valid credentials completes an operator's job
-    procs.start(
-        "worker-0",
-        "worker",
-        "--connect",
-        endpoint,
-        "--config",
-        str(client_file("worker", "worker")),
-        *ns,
-        "--compute",
-        DAEMON_COMPUTE,
-    )
+    # the documented --compute extension point gives the worker conftest's compute target
+    worker = unit_argv("bpicert-worker@.service", env)
+    procs.start("worker-0", *worker, "--compute", DAEMON_COMPUTE)
     res = submit(operator, "--wait")
     assert res.returncode == 0, res.stderr[-3000:]
     job_id, certificate = res.stdout.split()
