@@ -386,8 +386,11 @@ def falsify_rate(
         nonlocal n_searches
         rng = np.random.default_rng(np.random.SeedSequence([seed, n_searches]))
         n_searches += 1
+        # once a destabilising shape is known, continuation from it does most of the work
+        n_rand = n_random if warm is None else max(n_random // 4, 1)
+        n_ref = n_refine if warm is None else max(n_refine // 2, 1)
         traj, rho_grid = search_destabilising(
-            loop, beta_bar, rng=rng, n_random=n_random, n_refine=n_refine, warm=warm
+            loop, beta_bar, rng=rng, n_random=n_rand, n_refine=n_ref, warm=warm
         )
         if rho_grid <= 1.0 + rho_margin:
             return None
@@ -443,7 +446,7 @@ def falsify_rate(
         extra=extra,
         message=(
             f"destabilising admissible β(t) with max β = {best.traj.beta_hi:.4f} rad "
-            f"(period {best.traj.period:.4g} min, ρ = {best.rho:.6g})"
+            f"(period {best.traj.period:.4g} min, ρ − 1 = {best.rho - 1.0:.3g})"
             if best
             else f"no destabilising trajectory found for β̄ ≤ {top:.4f} rad (proves nothing)"
         ),
