@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from bpicert.shared.lmi import certify
 from bpicert.shared.lmi.falsify import (
     PAPER_BETA_MAX,
     RampGrid,
@@ -94,6 +95,11 @@ def test_paper_claim_and_bracket(paper_result) -> None:
     assert res.extra["paper_claim_refuted"]
     assert res.extra["beta_stable_rad"] == pytest.approx(QUADRATIC_BOUND, abs=2e-4)
     assert res.extra["spectral_radius"] > 1 + 1e-6
+    # the valid rate-polytope LMI (another engineer's code, a lower bound on the same margin)
+    # must not certify anything this search breaks
+    rate = certify("rate-polytope", PAPER)
+    assert rate.status is LmiStatus.CERTIFIED
+    assert rate.beta_max_rad < beta_u
 
 
 @pytest.mark.slow
