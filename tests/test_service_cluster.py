@@ -51,23 +51,33 @@ def test_separate_daemons_match_single_worker_run(cluster, procs, job_spec, refe
     assert len(workers) == 2
 
 
+def _leased_to(procs, wid: str) -> list[dict]:  # noqa: ANN001
+    return [
+        e
+        for e in procs.events("coordinator")
+        if e["event"] == "unit-leased" and e["worker_id"] == wid
+    ]
+
+
+def _catch_mid_unit(procs, name: str = "worker-0") -> tuple[str, dict]:  # noqa: ANN001
+    """Wait until the worker is into a unit after its first (warm) one; return its id and
+    that lease."""
+    wid = procs.wait_event(name, "ready")["worker_id"]
+    procs.wait_event(name, "unit-computed")
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 60:
+        leased = _leased_to(procs, wid)
+        computed = [e for e in procs.events(name) if e["event"] == "unit-computed"]
+        if len(leased) > len(computed):
+            return wid, leased[len(computed)]
+        time.sleep(0.01)
+    raise AssertionError(f"{name} got no further unit")
+
+
 def test_worker_sigkill_mid_unit(cluster, procs, job_spec, reference_certificate):
     _start(cluster, env=SLOW)
-    wid = procs.wait_event("worker-0", "ready")["worker_id"]
     job_id = cluster.submit(job_spec)
-    procs.wait_event("worker-0", "unit-computed")
-    # kill it right after it was granted another unit: it dies holding a lease
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 30:
-        leased = [
-            e
-            for e in procs.events("coordinator")
-            if e["event"] == "unit-leased" and e["worker_id"] == wid
-        ]
-        computed = [e for e in procs.events("worker-0") if e["event"] == "unit-computed"]
-        if len(leased) > len(computed):
-            break
-        time.sleep(0.02)
+    wid, _lease = _catch_mid_unit(procs)
     procs.kill("worker-0")
     gone = procs.wait_event("coordinator", "worker-gone", timeout=30, worker_id=wid)
     assert gone["requeued"] >= 1
@@ -77,21 +87,24 @@ def test_worker_sigkill_mid_unit(cluster, procs, job_spec, reference_certificate
 
 
 def test_worker_sigstop_past_lease_then_sigcont(cluster, procs, job_spec, reference_certificate):
-    _start(cluster, lease="1", env=SLOW)
+    _start(cluster, lease="2", env=SLOW)
     job_id = cluster.submit(job_spec)
-    procs.wait_event("worker-0", "unit-computed")
+    wid, lease = _catch_mid_unit(procs)
     procs.signal("worker-0", signal.SIGSTOP)
-    # its lease expires and the unit goes to worker-1
-    procs.wait_event("coordinator", "unit-requeued", timeout=30)
-    time.sleep(1.5)
+    unit = lease["unit_id"]
+    # its lease expires, the unit goes to worker-1, which delivers it first
+    procs.wait_event("coordinator", "unit-requeued", timeout=30, unit_id=unit, why="lease expired")
+    procs.wait_event("coordinator", "unit-done", timeout=30, unit_id=unit)
     procs.signal("worker-0", signal.SIGCONT)
     job = cluster.wait(job_id)
     assert job.state == "done", job.reason
     _assert_same_certificate(job.certificate, reference_certificate)
-    # the late result was dropped (by the aggregator) or abandoned (by the worker)
-    time.sleep(1.0)
-    abandoned = any(e["event"] == "result-abandoned" for e in procs.events("worker-0"))
-    assert _duplicates(procs) >= 1 or abandoned
+    # the stopped worker's late result reached the aggregator and was dropped
+    late = procs.wait_event(
+        "aggregator", "result-duplicate", timeout=30, unit_id=unit, lease_id=lease["lease_id"]
+    )
+    assert late["duplicates"] >= 1
+    assert procs.procs["worker-0"].poll() is None  # and the worker carried on
 
 
 def test_coordinator_sigkill_and_restart(cluster, procs, job_spec, reference_certificate):
