@@ -33,7 +33,7 @@ def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = N
         cons = [P >> t * eye, P << eye] + [-(ai.T @ P + P @ ai) >> t * eye for ai in a]
     else:  # Theorem 3 (eq. 59) at the given pairs
         L = bal.rate(rate_vertex_matrix(p_lo, p_hi, pdot))  # noqa: N806
-        xb = bal.rate(xi)
+        xb = xi  # ξ relative to the balancing time scale, i.e. ξ/s (as the compiled notion)
         Ps = [cp.Variable((2, 2), symmetric=True) for _ in range(2)]  # noqa: N806
         X = cp.Variable((2, 2))  # noqa: N806
         z = np.zeros((2, 2))
@@ -54,10 +54,10 @@ def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = N
 
 def _naive_notion(loop, kind: str, tol: float = 1e-4) -> tuple[float, int, float]:  # noqa: ANN001
     from bpicert.shared.lmi.bisect import Step, beta_cap, bisect_lattice
-    from bpicert.shared.lmi.rate import ALL_PAIRS, PAPER_PAIRS, XI_GRID, XI_GRID_VALID
+    from bpicert.shared.lmi.rate import ALL_PAIRS, PAPER_PAIRS, XI_RELATIVE
     from bpicert.shared.lmi.result import LmiStatus
 
-    xi_grid = XI_GRID if kind == "rate-polytope-paper" else XI_GRID_VALID
+    xi_grid = XI_RELATIVE
 
     n = 0
     start = time.perf_counter()

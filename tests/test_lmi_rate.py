@@ -88,8 +88,8 @@ def test_valid_form_is_never_above_the_paper_form() -> None:
     # all pairs ⊃ the paper's pairs: any valid certificate is a paper-form certificate
     for a, kpa in ((2e-3, 0.13), (1e-2, 0.5)):
         loop = AzimuthLoop(build_rate=a, kpa=kpa, kia=0.01)
-        valid = certify("rate-polytope", loop, beta_max=1.3, xi_grid=(0.03, 0.1, 0.5))
-        paper = certify("rate-polytope-paper", loop, beta_max=1.3, xi_grid=(0.03, 0.1, 0.5))
+        valid = certify("rate-polytope", loop, beta_max=1.3, xi_relative=(5.0, 10.0, 20.0))
+        paper = certify("rate-polytope-paper", loop, beta_max=1.3, xi_relative=(5.0, 10.0, 20.0))
         assert valid.beta_max_rad <= paper.beta_max_rad + 1e-12
 
 

@@ -16,9 +16,9 @@ derivative is negative only where the parameter moves towards the vertex it sits
 (decreasing at p_min, increasing at p_max), which is not a property of every admissible
 trajectory; its 1.5707 is therefore not a stability certificate for |β̇| ≤ a.
 
-ξ is found by a line search on an increasing grid (1/min), first feasible wins (paper's
-footnote 1). Under the balancing t' = s·t the LMI keeps its form with A/s, L/s and ξ/s, so
-the grid is in original units and the solver sees ξ/s.
+ξ is found by a line search on an increasing grid, first feasible wins (paper's footnote 1).
+Under the balancing t' = s·t the LMI keeps its form with A/s, L/s and ξ/s, so the default
+grid is relative to s (the same search for every build rate) and ξ is reported in 1/min.
 """
 
 from __future__ import annotations
@@ -40,18 +40,15 @@ from bpicert.shared.lmi.numerics import (
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus
 
-__all__ = ["rate_polytope_paper", "rate_polytope", "rate_vertex_matrix", "XI_GRID",
-           "XI_GRID_VALID", "PAPER_PAIRS", "ALL_PAIRS"]
+__all__ = ["rate_polytope_paper", "rate_polytope", "rate_vertex_matrix", "XI_RELATIVE",
+           "PAPER_PAIRS", "ALL_PAIRS"]
 
-#: ξ line search of the printed theorem (1/min), increasing: a few small values, the paper's
-#: 0.1 steps, then coarser up to 10. The first feasible ξ is kept (paper's footnote 1).
-XI_GRID: tuple[float, ...] = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7,
-                              0.8, 0.9, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0)
-#: ξ line search of the valid form: log-spaced, since most bisection steps of this notion
-#: are infeasible and try every value. Small ξ matter here: near its boundary the valid form
-#: is feasible only for small ξ, where its margin falls off a cliff instead of fading, which
-#: keeps β̄ insensitive to ε.
-XI_GRID_VALID: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+#: ξ line search, relative to the balancing time scale s (ξ = r·s, reported in 1/min),
+#: increasing and log-spaced; the first feasible ξ is kept (paper's footnote 1). Small r
+#: matter for the valid form: near its boundary it is feasible only for small ξ, where its
+#: margin falls off a cliff instead of fading, which keeps β̄ insensitive to ε; large r
+#: matter for fast loops, where the theorem needs its "sufficiently large ξ".
+XI_RELATIVE: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0)
 PAPER_PAIRS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1))
 ALL_PAIRS: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (0, 1), (1, 0))
 _P_WIDEN = 1e-12
@@ -122,7 +119,8 @@ def _problem(pairs: tuple[tuple[int, int], ...]) -> _RateProblem:
 
 def _run(notion: str, pairs: tuple[tuple[int, int], ...], loop: AzimuthLoop,
          beta_max: float | None, tol: float, eps: float, balance: Any,
-         xi_grid: tuple[float, ...], solver: str) -> LmiResult:
+         xi_grid: tuple[float, ...] | None, xi_rel: tuple[float, ...],
+         solver: str) -> LmiResult:
     start = time.perf_counter()
     loop.validate()
     prob = _problem(pairs)
@@ -139,7 +137,10 @@ def _run(notion: str, pairs: tuple[tuple[int, int], ...], loop: AzimuthLoop,
             param.value = value
         prob.L.value = bal.rate(L)
         agg = Step(status=LmiStatus.NOT_CERTIFIED)
-        for xi in xi_grid:
+        # ξ has units 1/min and scales with the loop's time scale (t' = s·t maps ξ to ξ/s),
+        # so the default grid is relative to s: the same line search for every build rate
+        xis = tuple(xi_grid) if xi_grid is not None else tuple(r * bal.s for r in xi_rel)
+        for xi in xis:
             xi_bal = bal.rate(xi)
             prob.xi.value, prob.inv_xi.value = xi_bal, 1.0 / xi_bal
             prob.scale.value = np.array([1.0, 1.0, xi_bal, xi_bal, 1.0 / xi_bal, 1.0 / xi_bal])
@@ -188,7 +189,7 @@ def _run(notion: str, pairs: tuple[tuple[int, int], ...], loop: AzimuthLoop,
                 agg.extra[f"xi_{xi}"] = status.value
         # no ξ worked: not certified unless every ξ was trouble
         trouble = [v for key, v in agg.extra.items() if key.startswith("xi_")]
-        if len(trouble) == len(xi_grid):
+        if len(trouble) == len(xis):
             agg.status = (LmiStatus.SOLVER_ERROR if "solver-error" in trouble
                           else LmiStatus.INACCURATE)
         agg.extra = {"pdot_max": pdot}
@@ -208,7 +209,8 @@ def _frac_rate(bal: Any, L: np.ndarray) -> np.ndarray:
 
 def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
                         tol: float = 1e-4, eps: float = DEFAULT_EPS, balance: Any = True,
-                        xi_grid: tuple[float, ...] = XI_GRID,
+                        xi_grid: tuple[float, ...] | None = None,
+                        xi_relative: tuple[float, ...] = XI_RELATIVE,
                         solver: str = "CLARABEL", **unknown: Any) -> LmiResult:
     """Theorem 3 exactly as printed (eq. 59, vertex i with rate column i only).
 
@@ -217,22 +219,25 @@ def rate_polytope_paper(loop: AzimuthLoop, *, beta_max: float | None = None,
     loop : the azimuth loop; ṗ_max = max df/dβ over [0, β̄] times a = max |β̇| (rad/min).
     beta_max, tol : search range and resolution (rad).
     eps : strictness margin in balanced coordinates.
-    xi_grid : increasing ξ values (1/min) for the line search; the first feasible is kept
-        and reported as ``extra["xi"]``.
+    xi_grid : increasing ξ values in 1/min for the line search, used as given.
+    xi_relative : when ``xi_grid`` is None (default), the line search tries ξ = r·s for r in
+        this increasing tuple, s the balancing time scale (1/min) at each β̄. The first
+        feasible ξ is kept and reported (1/min) as ``extra["xi"]``.
     """
     reject_unknown("rate-polytope-paper", unknown)
     return _run("rate-polytope-paper", PAPER_PAIRS, loop, beta_max, tol, eps, balance,
-                tuple(xi_grid), solver)
+                xi_grid, tuple(xi_relative), solver)
 
 
 def rate_polytope(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float = 1e-4,
                   eps: float = DEFAULT_EPS, balance: Any = True,
-                  xi_grid: tuple[float, ...] = XI_GRID_VALID, solver: str = "CLARABEL",
+                  xi_grid: tuple[float, ...] | None = None,
+                  xi_relative: tuple[float, ...] = XI_RELATIVE, solver: str = "CLARABEL",
                   **unknown: Any) -> LmiResult:
     """Theorem 3 in its valid form: the LMI at every (λ-vertex i, λ̇-vertex k) pair.
 
-    Same parameters as :func:`rate_polytope_paper` (default ξ grid ``XI_GRID_VALID``).
+    Same parameters as :func:`rate_polytope_paper`.
     """
     reject_unknown("rate-polytope", unknown)
     return _run("rate-polytope", ALL_PAIRS, loop, beta_max, tol, eps, balance,
-                tuple(xi_grid), solver)
+                xi_grid, tuple(xi_relative), solver)
