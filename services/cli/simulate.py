@@ -1,0 +1,192 @@
+"""``bpicert simulate``: one trajectory (LFM or HFM) with explicit flags, to Parquet."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import click
+
+# flag -> (Batch field, dimension, default); defaults are the paper's Table 3
+_QUANTITIES: dict[str, tuple[str, str, str]] = {
+    "--rop": ("rop", "speed", "200 ft/h"),
+    "--kdls": ("kdls", "curvature", "8 deg/100ft"),
+    "--drop": ("drop", "curvature", "1 deg/100ft"),
+    "--turn": ("turn", "curvature", "0.5 deg/100ft"),
+    "--delay": ("delay", "time", "4.5 min"),
+    "--inc0": ("inc0", "angle", "30 deg"),
+    "--azi0": ("azi0", "angle", "30 deg"),
+    "--step-inc": ("step_inc", "angle", "0.015 rad"),
+    "--step-azi": ("step_azi", "angle", "0.015 rad"),
+}
+_SI_UNITS = {
+    "rop": "m_per_min",
+    "kdls": "rad_per_m",
+    "drop": "rad_per_m",
+    "turn": "rad_per_m",
+    "delay": "min",
+    "inc0": "rad",
+    "azi0": "rad",
+    "step_inc": "rad",
+    "step_azi": "rad",
+}
+
+
+def _quantity_options(func: Any) -> Any:
+    for flag, (_, dim, default) in reversed(_QUANTITIES.items()):
+        func = click.option(
+            flag,
+            default=default,
+            show_default=True,
+            help=f"{dim.replace('_', ' ')} with its unit",
+        )(func)
+    return func
+
+
+def _write_parquet(result: Any, path: str, metadata: dict[str, str]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = {
+        "t_min": result.t,
+        "inc_rad": result.inc[0],
+        "azi_rad": result.azi[0],
+        "ref_inc_rad": [float(result.ref_inc[0])] * result.t.size,
+        "ref_azi_rad": [float(result.ref_azi[0])] * result.t.size,
+        "u_inc": result.u_inc[0],
+        "u_azi": result.u_azi[0],
+        "duty": result.duty[0],
+        "toolface_rad": result.toolface[0],
+    }
+    for name, value in sorted(result.extras.items()):
+        if getattr(value, "shape", None) == result.inc.shape and name not in cols:
+            cols[name] = value[0]
+    table = pa.table(cols).replace_schema_metadata({k: v for k, v in metadata.items()})
+    pq.write_table(table, path)
+
+
+def _summary(result: Any, settle_band: float) -> list[str]:
+    from bpicert.shared.metrics import compute_metrics
+    from bpicert.shared.simulation import SampleStatus
+
+    m = compute_metrics(result, settle_band=settle_band)
+    status = SampleStatus(int(result.status[0]))
+    lines = [f"status: {status.name}"]
+    if status != SampleStatus.OK:
+        import numpy as np
+
+        finite = result.t[np.isfinite(result.inc[0])]
+        lines.append(f"  stopped after t = {finite[-1]:.4g} min; later outputs are NaN")
+    for ch, settle, over, theta, ref in (
+        ("inclination", m.settle_inc_min, m.overshoot_inc, result.inc, result.ref_inc),
+        ("azimuth", m.settle_azi_min, m.overshoot_azi, result.azi, result.ref_azi),
+    ):
+        final = abs(float(ref[0] - theta[0, -1]))
+        s = "not settled" if not math.isfinite(settle[0]) else f"{settle[0]:.4g} min"
+        lines.append(
+            f"{ch:12s} settle ({settle_band:.0%} band): {s:>12s}   overshoot: {over[0]:7.2%}"
+            f"   final error: {final:.3e} rad"
+        )
+    if result.duty[0].size and float(m.saturated_min[0]) > 0:
+        lines.append(f"saturated for {float(m.saturated_min[0]):.4g} min")
+    return lines
+
+
+@click.command("simulate")
+@click.option("--fidelity", type=click.Choice(["lfm", "hfm"]), default="lfm", show_default=True)
+@click.option("--controller", type=click.Choice(["bpi", "pi"]), default="bpi", show_default=True)
+@_quantity_options
+@click.option("--horizon", default="400 min", show_default=True, help="time with its unit")
+@click.option("--dt-out", default="1 min", show_default=True, help="output step, time with unit")
+@click.option("--kpi", type=float, default=0.15, show_default=True, help="acts on errors in rad")
+@click.option("--kii", type=float, default=0.01, show_default=True)
+@click.option("--kpa", type=float, default=0.13, show_default=True)
+@click.option("--kia", type=float, default=0.01, show_default=True)
+@click.option("--compensator-terms", type=int, default=3, show_default=True, help="BPI N_c")
+@click.option("--saturate/--no-saturate", default=False, show_default=True)
+@click.option(
+    "--init", type=click.Choice(["equilibrium", "zero"]), default="equilibrium", show_default=True
+)
+@click.option("--settle-band", type=float, default=0.1, show_default=True,
+              help="settling band for the summary, fraction of the step")  # fmt: skip
+@click.option("--out", "out", default="trajectory.parquet", show_default=True,
+              type=click.Path(dir_okay=False), help="Parquet file to write")  # fmt: skip
+@click.option("--plot", "plot", default=None, type=click.Path(dir_okay=False),
+              help="also write a PNG: attitude, duty cycle, toolface")  # fmt: skip
+def simulate(**kw: Any) -> None:
+    """Simulate one trajectory: a set-point step from (inc0, azi0) by (step-inc, step-azi).
+
+    Every flag with a unit takes a quantity string, e.g. --rop "150 ft/h", --delay "3 min".
+    Defaults are the paper's Table 3 (LFM scenario), saturation off, equilibrium start.
+    """
+    import json
+
+    from bpicert.shared import __version__
+    from bpicert.shared.errors import SpecError
+    from bpicert.shared.simulation import Batch, SimOptions
+    from bpicert.shared.simulation import simulate as run
+    from bpicert.shared.units import parse_quantity
+
+    values: dict[str, float] = {}
+    for flag, (name, dim, _) in _QUANTITIES.items():
+        values[name] = parse_quantity(kw[flag[2:].replace("-", "_")], dim, field=flag)
+    horizon = parse_quantity(kw["horizon"], "time", field="--horizon")
+    dt_out = parse_quantity(kw["dt_out"], "time", field="--dt-out")
+    if values["rop"] <= 0:
+        raise SpecError("--rop", kw["rop"], "a positive rate of penetration")
+    if values["kdls"] <= 0:
+        raise SpecError("--kdls", kw["kdls"], "a positive curvature capability")
+    if values["delay"] < 0:
+        raise SpecError("--delay", kw["delay"], "a delay >= 0")
+    gains = {k: float(kw[k]) for k in ("kpi", "kii", "kpa", "kia")}
+    for k, v in gains.items():
+        if not math.isfinite(v):
+            raise SpecError(f"--{k}", v, "a finite gain")
+    try:
+        options = SimOptions(
+            controller=kw["controller"],
+            compensator_terms=kw["compensator_terms"],
+            saturate=kw["saturate"],
+            init=kw["init"],
+            horizon=horizon,
+            dt_out=dt_out,
+        )
+    except SpecError as exc:  # name the flag, not the dataclass field
+        raise SpecError(f"--{exc.field.replace('_', '-')}", exc.value, exc.allowed) from None
+    batch = Batch.from_scalars(1, **values, **gains)
+    try:
+        result = run(kw["fidelity"], batch, options)
+    except ModuleNotFoundError as exc:
+        if exc.name != "bpicert.shared.hfm":
+            raise
+        raise SpecError(
+            "--fidelity", "hfm", "the HFM is not available in this build; use lfm"
+        ) from None
+
+    params = {f"{k}_{_SI_UNITS[k]}": v for k, v in values.items()}
+    params.update(gains)
+    params.update(horizon_min=horizon, dt_out_min=dt_out)
+    metadata = {
+        "bpicert.version": __version__,
+        "bpicert.fidelity": kw["fidelity"],
+        "bpicert.controller": kw["controller"],
+        "bpicert.compensator_terms": str(kw["compensator_terms"]),
+        "bpicert.saturate": str(bool(kw["saturate"])).lower(),
+        "bpicert.init": kw["init"],
+        "bpicert.status": str(int(result.status[0])),
+        "bpicert.parameters": json.dumps(params, sort_keys=True),
+    }
+    _write_parquet(result, kw["out"], metadata)
+    label = f"{kw['fidelity'].upper()} {kw['controller'].upper()}"
+    click.echo(f"{label}: wrote {result.t.size} rows to {kw['out']}")
+    for line in _summary(result, kw["settle_band"]):
+        click.echo(line)
+    if kw["plot"]:
+        from bpicert.shared.plotting import plot_trajectory
+
+        title = (
+            f"{label}, ROP {kw['rop']}, delay {kw['delay']}, "
+            f"inc0 {kw['inc0']}, step ({kw['step_inc']}, {kw['step_azi']})"
+        )
+        plot_trajectory(result, kw["plot"], title=title)
+        click.echo(f"plot: {kw['plot']}")
