@@ -1,7 +1,7 @@
 """The nightly certification workflow (deploy/ci/nightly.yml) and its commands, run for real.
 
-The workflow is parsed; the ``run:`` commands of its certify, report, verify and
-baseline-candidate steps are executed verbatim, with the workflow's env and shell, in a
+The workflow is parsed; the ``run:`` commands of its certify, report, verify,
+baseline-candidate and summary steps are executed verbatim, with the workflow's env and shell, in a
 scratch checkout that holds a reduced copy of jobs/nightly.toml (fewer cells, samples,
 fidelities). The baseline is made the documented way (a manual run with
 REFRESH_BASELINE=true, the candidate committed to jobs/baselines/nightly); a fresh run then
@@ -17,7 +17,6 @@ import re
 import shutil
 import subprocess
 import sys
-import textwrap
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -99,7 +98,7 @@ def test_artifacts_are_uploaded_whatever_the_outcome() -> None:
 
 
 def test_run_commands_of_the_executed_steps_use_no_expressions() -> None:
-    for sid in ("certify", "report", "verify", "baseline-candidate"):
+    for sid in ("certify", "report", "verify", "baseline-candidate", "summary"):
         assert "${{" not in _steps()[sid]["run"], sid
 
 
@@ -165,31 +164,6 @@ def _missing_commands() -> list[str]:
     return missing
 
 
-# While bpicert.shared.metrics (the simulator's metrics) is not on main, every process
-# started below (the embedded cluster's workers included) loads this stand-in through
-# sitecustomize, so the workflow's commands still run the real run/report/verify path. It
-# depends on the gains like the real loop does: weaker gains, larger error.
-_STANDIN = """
-import numpy as np
-from bpicert.shared.mc import units as _units
-
-def _standin(spec, fidelity, controller, params):
-    d = np.asarray(params["delay"])
-    k = 2.0 if controller == "bpi" else 1.0
-    weak = 7.448451 / (np.asarray(params["kpa"]) * np.asarray(params["gain_scale"]))
-    err = 0.015 * (1 + d / k) * weak
-    n = d.shape[0]
-    return {"status": np.zeros(n, np.int8), "max_abs_err_rad": err,
-            "settle_min": 20 * d * weak, "overshoot": d / 10, "saturated_min": np.zeros(n)}
-
-_units.simulate_metrics = _standin
-"""
-
-
-def _real_simulator() -> bool:
-    return importlib.util.find_spec("bpicert.shared.metrics") is not None
-
-
 class Checkout:
     """A scratch working tree laid out like the repository for the workflow's commands."""
 
@@ -203,13 +177,6 @@ class Checkout:
         self.env.pop("BPICERT_PARENT_PID", None)
         self.env.update({str(k): str(v) for k, v in _job()["env"].items() if "${{" not in str(v)})
         self.env["GITHUB_STEP_SUMMARY"] = str(root / "step-summary.md")
-        if not _real_simulator():
-            site = root / "standin"
-            site.mkdir()
-            (site / "sitecustomize.py").write_text(textwrap.dedent(_STANDIN))
-            self.env["PYTHONPATH"] = os.pathsep.join(
-                [str(site), *filter(None, [os.environ.get("PYTHONPATH")])]
-            )
 
     def write_job(self, text: str) -> None:
         (self.root / "jobs" / "nightly.toml").write_text(text)
@@ -280,3 +247,7 @@ def test_nightly_commands_on_a_reduced_job(tmp_path: Path) -> None:
     items = [ln.strip() for ln in lines[1:] if ln.strip()]
     assert items and all(ln.startswith("- ") for ln in items), lines
     assert any("certified in the baseline" in ln for ln in items), items
+    # and the job summary shows the report and the list
+    assert co.step("summary").returncode == 0
+    summary = (co.root / "step-summary.md").read_text()
+    assert "## Nightly certification" in summary and lines[0] in summary

@@ -80,6 +80,7 @@ jobs:
           fi
 
       - name: Summary
+        id: summary
         if: always()
         run: |
           {
