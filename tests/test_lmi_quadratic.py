@@ -154,3 +154,15 @@ def test_bad_loop_is_a_spec_error() -> None:
         certify("quadratic-polytope", AzimuthLoop(build_rate=-1.0))
     with pytest.raises(SpecError, match="notion"):
         certify("no-such-notion", PAPER_TABLE2_LOOP)
+
+
+def test_exact_check_catches_solver_false_positives_beyond_the_boundary() -> None:
+    """With a margin below the solver's own accuracy (ε = 1e-12) Clarabel reports t ≥ ε at
+    β̄ beyond the closed-form boundary; the exact a-posteriori check rejects those steps
+    (inaccurate, never a pass), so β̄ still respects the Shorten–Narendra boundary."""
+    p_star = critical_p(PAPER_TABLE2_LOOP)
+    beta_star = brentq(lambda b: PAPER_TABLE2_LOOP.p_of_beta(b) - p_star, 0.5, 1.5, xtol=1e-13)
+    res = certify("quadratic-polytope", PAPER_TABLE2_LOOP, eps=1e-12)
+    assert res.status is LmiStatus.CERTIFIED
+    assert res.beta_max_rad <= beta_star
+    assert res.extra["n_inaccurate_steps"] > 0  # the solver did claim too much (observed)
