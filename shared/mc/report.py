@@ -148,6 +148,17 @@ def _grid(data: CertificateData, fid: str, ctrl: str) -> dict[str, Any]:
     return {"axes": axes, "edges": edges, "verdict": verdict, "k": k, "n": n, "lmi": lmi_ok}
 
 
+def _inset(
+    lo: float, hi: float, lo_all: float, hi_all: float, frac: float, log: bool
+) -> tuple[float, float]:
+    """[lo, hi] pulled inwards by ``frac`` of the whole axis (geometrically on a log axis)."""
+    if log:
+        f = (hi_all / lo_all) ** frac
+        return lo * f, hi / f
+    d = frac * (hi_all - lo_all)
+    return lo + d, hi - d
+
+
 def plot_map(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path:
     """The verdict map of one fidelity × controller as a PNG."""
     import matplotlib
@@ -184,40 +195,36 @@ def plot_map(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path:
                 fontsize=8,
             )
     handles: list[Any] = [Patch(facecolor=COLOURS[v], label=v) for v in COLOURS]
+    axes = g["axes"]
+    logs = [d < len(axes) and data.spec.envelope[axes[d]].kind == "log_uniform" for d in (0, 1)]
     for s, (notion, ok) in enumerate(g["lmi"].items()):
         style = _STYLES[s % len(_STYLES)]
+        # each notion's boundary is pulled a little into its cells so coinciding ones stay visible
+        frac = 0.006 * (2 * s + 1)
         drew = False
         nx, ny = ok.shape
         for i in range(nx):
             for j in range(ny):
                 if not ok[i, j]:
                     continue
+                x0, x1 = _inset(ex[i], ex[i + 1], ex[0], ex[-1], frac, logs[0])
+                y0, y1 = _inset(ey[j], ey[j + 1], ey[0], ey[-1], frac * 1.4, logs[1])
                 sides = [
-                    (i == 0 or not ok[i - 1, j], [ex[i], ex[i]], [ey[j], ey[j + 1]]),
-                    (i == nx - 1 or not ok[i + 1, j], [ex[i + 1], ex[i + 1]], [ey[j], ey[j + 1]]),
-                    (j == 0 or not ok[i, j - 1], [ex[i], ex[i + 1]], [ey[j], ey[j]]),
-                    (j == ny - 1 or not ok[i, j + 1], [ex[i], ex[i + 1]], [ey[j + 1], ey[j + 1]]),
+                    (i == 0 or not ok[i - 1, j], [x0, x0], [ey[j], ey[j + 1]]),
+                    (i == nx - 1 or not ok[i + 1, j], [x1, x1], [ey[j], ey[j + 1]]),
+                    (j == 0 or not ok[i, j - 1], [ex[i], ex[i + 1]], [y0, y0]),
+                    (j == ny - 1 or not ok[i, j + 1], [ex[i], ex[i + 1]], [y1, y1]),
                 ]
                 for edge, xs, ys in sides:
                     if edge:
-                        ax.plot(
-                            xs,
-                            ys,
-                            color=_LMI_COLOUR,
-                            lw=3.0,
-                            ls=style,
-                            clip_on=False,
-                            solid_capstyle="butt",
-                            zorder=5,
-                        )
+                        ax.plot(xs, ys, color=_LMI_COLOUR, lw=2.2, ls=style, zorder=5)
                         drew = True
         label = f"LMI-certified ({notion})" + ("" if drew else ": no cell")
-        handles.append(Line2D([], [], color=_LMI_COLOUR, lw=3.0, ls=style, label=label))
+        handles.append(Line2D([], [], color=_LMI_COLOUR, lw=2.2, ls=style, label=label))
     ax.set_xlim(ex[0], ex[-1])
     ax.set_ylim(ey[0], ey[-1])
-    axes = g["axes"]
     for d, setter in enumerate((ax.set_xscale, ax.set_yscale)):
-        if d < len(axes) and data.spec.envelope[axes[d]].kind == "log_uniform":
+        if logs[d]:
             setter("log")
     ax.set_xlabel(_label(axes[0]) if axes else "(no region axis)")
     ax.set_ylabel(_label(axes[1]) if len(axes) > 1 else "")
