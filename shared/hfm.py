@@ -77,8 +77,9 @@ CYCLE_EXTRAS = (
 
 
 def default_step(actuator: Actuator) -> float:
-    """The quadrature step, min: 0.25 s, and at most a quarter of the cycle."""
-    return min(_STEP_MAX_MIN, actuator.t_cycle / 4.0)
+    """The quadrature step, min: 0.25 s, at most a quarter of the cycle and a quarter turn
+    of the free rotation (π/2)/ω̂_tf (0.25 s with Table 4)."""
+    return min(_STEP_MAX_MIN, actuator.t_cycle / 4.0, 0.5 * math.pi / actuator.w_tf)
 
 
 def _check_actuator(act: Actuator) -> None:
@@ -254,8 +255,9 @@ def simulate_hfm(
     coef = np.array([float(s) for s in sec_coefficients(options.compensator_terms)])
     b_sw = act.w_tf / act.k_p  # |e| beyond which the position loop hits the rate limit
     run_batch(
-        prm, coef, options.controller == "bpi", bool(options.saturate), t_cycle, n_cyc, h * _GRADING,
-        lam, vec, vinv, vb, amat, bvec, pre, act.w_tf, b_sw, b_sw < math.pi, gl_c, gl_b, gl_a, t_out,
+        prm, coef, options.controller == "bpi", bool(options.saturate), t_cycle, n_cyc,
+        h * _GRADING, lam, vec, vinv, vb, amat, bvec, pre, act.w_tf, b_sw, b_sw < math.pi,
+        gl_c, gl_b, gl_a, t_out,
         float(options.min_inclination), float(options.divergence_bound), float(reach_tolerance),
         out, cyc, status,
     )  # fmt: skip

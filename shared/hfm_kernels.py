@@ -148,8 +148,8 @@ def _sin_near(d, sb, cb):  # noqa: ANN001, ANN202
 
 @numba.njit(cache=True)
 def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
-    p, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf, b_sw, clip,
-    gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
+    p, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf,
+    b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
     o_inc, o_azi, o_uinc, o_uazi, o_duty, o_tf, o_tfa,
     c_duty, c_tfref, c_tfact, c_reach, c_eff, c_lat,
 ):  # fmt: skip
@@ -488,14 +488,14 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
 
 @numba.njit(cache=True)
 def run_batch(  # noqa: ANN201
-    prm, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf, b_sw, clip,
-    gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
+    prm, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf,
+    b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
 ):  # fmt: skip
     """Simulate every sample; ``out`` (7, n, n_t) and ``cyc`` (6, n, n_cyc) pre-filled with NaN."""
     for s in range(prm.shape[0]):
         status[s] = _run_sample(
-            prm[s], coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf, b_sw,
-            clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
+            prm[s], coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre,
+            w_tf, b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
             out[0, s], out[1, s], out[2, s], out[3, s], out[4, s], out[5, s], out[6, s],
             cyc[0, s], cyc[1, s], cyc[2, s], cyc[3, s], cyc[4, s], cyc[5, s],
         )  # fmt: skip
