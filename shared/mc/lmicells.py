@@ -11,9 +11,13 @@ does not depend on the build rate (time scaling); rate and delay notions get wor
 with a faster loop, which is why the upper corner is the one checked. Delay notions are
 asked for their margin over exactly the cell's β range (``beta_max`` = the cell's need).
 
-Notions that are not certificates of the true loop are reported but never count in
-the aggregate ``lmi_certified``: ``rate-polytope-paper`` (eq. 59 as printed certifies one
-rate profile only, SPEC §7) and ``falsify-rate`` (a search for instability).
+The aggregate ``lmi_certified`` of a cell is true when some notion that proves
+stability of the cell's loop certifies it: a delay notion, or a delay-free notion when
+the cell has no delay at all (a delay-free certificate says nothing about a delayed
+loop). ``rate-polytope-paper`` (eq. 59 as printed certifies one rate profile only,
+SPEC §7) and ``falsify-rate`` (a search for instability) never count. Note that
+``delay-margin`` is exact for the *frozen* loop at every p of the range, not for p varying
+in time; the per-notion columns keep each notion's own answer.
 """
 
 from __future__ import annotations
@@ -24,7 +28,15 @@ from dataclasses import dataclass
 from bpicert.shared.mc.envelope import Cell
 from bpicert.shared.mc.spec import JobSpec
 
-__all__ = ["LmiProblem", "NOT_CERTIFICATES", "cell_problem", "lmi_problems", "cell_geometry"]
+__all__ = [
+    "LmiProblem",
+    "NOT_CERTIFICATES",
+    "cell_problem",
+    "lmi_problems",
+    "cell_geometry",
+    "cell_lmi_verdict",
+    "is_delay_notion",
+]
 
 NOT_CERTIFICATES = frozenset({"rate-polytope-paper", "falsify-rate"})
 

@@ -19,6 +19,7 @@ from bpicert.shared.mc.lmicells import (
     cell_geometry,
     cell_lmi_verdict,
     cell_problem,
+    is_delay_notion,
 )
 from bpicert.shared.mc.spec import JobSpec
 from bpicert.shared.mc.units import cells_of, plan_units, problems_of, rows_to_table
@@ -166,7 +167,9 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
                     row[f"{key}_certified"] = ok
                     row[f"{key}_beta_max_rad"] = beta
                     row[f"{key}_delay_max_min"] = delay
-                    if notion not in NOT_CERTIFICATES:
+                    # a delay-free notion proves nothing about a loop with delay
+                    counts = is_delay_notion(notion) or geo.delay_hi == 0
+                    if notion not in NOT_CERTIFICATES and counts:
                         any_ok = any_ok or ok
                 row["lmi_certified"] = any_ok if spec.lmi.notions else None
                 out.append(row)
