@@ -47,3 +47,10 @@ def test_pdl_certificate_holds_on_a_dense_box() -> None:
         for r in (-pdot, 0.0, pdot):
             g = a @ q + q @ a.T - r * q1
             assert _definite_exact(g / np.abs(g).max(), -1), (p, r)
+
+
+def test_scs_cross_check() -> None:
+    scs = certify("pdl-affine", PAPER_TABLE2_LOOP, solver="SCS")
+    ref = certify("pdl-affine", PAPER_TABLE2_LOOP)
+    assert scs.status is LmiStatus.CERTIFIED
+    assert ref.beta_max_rad - 2e-3 <= scs.beta_max_rad <= ref.beta_max_rad + 1e-12

@@ -98,3 +98,9 @@ def test_rate_margin_choice() -> None:
     hi = certify("rate-polytope", PAPER_TABLE2_LOOP, eps=1e-6, beta_max=1.3)
     lo = certify("rate-polytope", PAPER_TABLE2_LOOP, eps=1e-8, beta_max=1.3)
     assert abs(hi.beta_max_rad - lo.beta_max_rad) <= 1e-4 + 1e-12
+
+
+def test_scs_cross_check_of_the_printed_theorem() -> None:
+    scs = certify("rate-polytope-paper", PAPER_TABLE2_LOOP, solver="SCS")
+    assert scs.status is LmiStatus.CERTIFIED
+    assert scs.beta_max_rad == pytest.approx(1.5707, abs=1e-12)

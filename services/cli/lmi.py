@@ -106,7 +106,7 @@ def _table(loop: Any, rows: list[dict[str, Any]], incl: list[Any]) -> str:
     for r in rows:
         notes = []
         if r.get("xi") is not None:
-            notes.append(f"ξ = {r['xi']:g}")
+            notes.append(f"ξ = {r['xi']:.4g} /min")
         if "delay_max_min" in r:
             notes.append(f"delay_max = {_fmt(r['delay_max_min'], '.4g')} min over β ≤ "
                          f"{_fmt(r.get('delay_beta_bar_rad'), '.4f')}")
