@@ -411,3 +411,30 @@ def test_k8s_containers_parse_and_mount_what_their_config_reads(kind: str, name:
         (endpoint,) = params["connect"]
         host, port = endpoint.removeprefix("tls/").rsplit(":", 1)
         assert host == "bpicert-router" and int(port) in ports
+
+
+# ---------------------------------------------------------------------------------------------
+# the documentation's command lines
+
+
+def _readme_commands() -> list[list[str]]:
+    text = (DEPLOY / "README.md").read_text()
+    cmds = []
+    for block in re.findall(r"```sh\n(.*?)```", text, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            argv = shlex.split(line, comments=True)
+            if argv and PurePosixPath(argv[0]).name == "bpicert" and "…" not in line:
+                cmds.append(argv[1:])
+    return cmds
+
+
+def test_readme_bpicert_commands_parse_with_the_real_cli() -> None:
+    cmds = _readme_commands()
+    assert {c[0] for c in cmds} >= {"router", "coordinator", "aggregator", "worker", "submit"}
+    for argv in cmds:
+        params = parse_cli(argv)
+        config = params.get("config_file")
+        if config and config.startswith("/etc/bpicert/zenoh/"):
+            _deployed_config(config)
+        elif config:
+            assert PurePosixPath(config).name in {p.name for p in ZDIR.glob("*.json5")}, config
