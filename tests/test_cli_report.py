@@ -137,3 +137,38 @@ def test_bad_spec_in_certificate_is_one_line_per_problem(
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "Traceback" not in "\n".join(err)
     assert {e.split(":")[1].strip() for e in err} == {"seed", "envelope.rop.uniform[0]"}
+
+
+BAD_CASES = {
+    "unknown key": ("[tool]\n", "[tool]\ncolour = 1\n", "tool.colour"),
+    "missing unit": ('"100 ft/h"', '"100"', "envelope.rop.uniform[0]"),
+    "wrong dimension": ('"100 ft/h"', '"100 min"', "envelope.rop.uniform[0]"),
+    "negative rop": ('"100 ft/h"', '"-100 ft/h"', "envelope.rop"),
+    "nan": ("epsilon = 0.3", "epsilon = nan", "certify.epsilon"),
+    "inclination below 5 deg": (
+        "[tool]\n",
+        '[scenario]\ninc0 = "3 deg"\n[tool]\n',
+        "scenario.inc0",
+    ),
+    "empty envelope": ('["0 min", "8 min"]', '["8 min", "0 min"]', "envelope.delay"),
+    "region axis not in envelope": ("rop = 2\n", "rop = 2\nturn = 2\n", "regions.turn"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_job_is_refused_in_one_line_without_a_certificate(
+    case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`bpicert run` validates the spec before it starts anything."""
+    old, new, field = BAD_CASES[case]
+    text = SPEC.replace("[envelope]", "[tool]\n[envelope]")
+    assert old in text
+    job = tmp_path / "bad.toml"
+    job.write_text(text.replace(old, new, 1))
+    out = tmp_path / "out"
+    assert main(["run", str(job), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"error: {field}: got ")
+    assert not out.exists()
