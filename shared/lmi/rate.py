@@ -11,10 +11,11 @@ columns of L = [V; 1ᵀ; 0]⁺ [D; 0; 1ᵀ] (eq. 58, Moore–Penrose) are the ve
 ``rate-polytope-paper`` imposes it for k = i only, exactly as eq. 59 is printed: p_min is
 paired only with ṗ_min and p_max only with ṗ_max. The LMI is affine in λ and, separately,
 in λ̇, so a certificate for *every* trajectory with |ṗ| ≤ ṗ_max needs all (i, k) pairs —
-``rate-polytope`` imposes the four. The paper's form certifies a Lyapunov function whose
-derivative is negative only where the parameter moves towards the vertex it sits at
-(decreasing at p_min, increasing at p_max), which is not a property of every admissible
-trajectory; its 1.5707 is therefore not a stability certificate for |β̇| ≤ a.
+``rate-polytope`` imposes the four. The paper's form checks the Lyapunov derivative at
+p_min only for ṗ = −ṗ_max and at p_max only for ṗ = +ṗ_max — motions that cannot even occur
+at those vertices — and never for p leaving p_min upwards or p_max downwards, which every
+non-constant admissible trajectory does. At 1.5707 its certificate indeed lets V grow
+there (tests/test_lmi_rate.py), so 1.5707 is not a stability certificate for |β̇| ≤ a.
 
 ξ is found by a line search on an increasing grid, first feasible wins (paper's footnote 1).
 Under the balancing t' = s·t the LMI keeps its form with A/s, L/s and ξ/s, so the default
