@@ -24,6 +24,9 @@ output is within 1e-6 rad of a tight-tolerance method-of-steps reference
 on the paper scenario and on random draws. With saturation on, the right-hand side switches
 and the grid does not land on the switching times; accuracy there is ~1e-5 rad, not 1e-6.
 
+The control law is compiled into the kernel (:func:`_controls`); it must stay the law of
+:mod:`bpicert.shared.controllers`, which ``tests/test_lfm.py`` checks on the outputs.
+
 The kernel is compiled by numba (``cache=True``: the first call of a fresh install compiles
 for a few seconds, later processes load it from the cache). It loops over samples serially;
 run several processes for more cores.
@@ -35,7 +38,7 @@ import math
 
 import numba
 import numpy as np
-from bpicert.shared.controllers import control_law, equilibrium_integrators, toolface_duty
+from bpicert.shared.controllers import equilibrium_integrators
 from bpicert.shared.series import sec_coefficients
 from bpicert.shared.simulation import Batch, SimOptions, SimResult
 from numpy.typing import NDArray
@@ -90,8 +93,9 @@ def _grid(batch: Batch, options: SimOptions) -> tuple[F, NDArray[np.int64]]:
 
 
 @numba.njit(cache=True, inline="always")
-def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
-    rop, kdls, drop, turn = prm[0], prm[1], prm[2], prm[3]
+def _controls(mi, ma, ii, ia, prm, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+    """(U_inc, U_azi, d∫e_inc/dt, d∫e_azi/dt) from the measured attitude and the integrators:
+    the law of :func:`bpicert.shared.controllers.control_law` and ``integrator_rates``."""
     e_i = prm[6] - mi
     e_a = prm[7] - ma
     ui = prm[8] * e_i + prm[9] * ii
@@ -110,9 +114,16 @@ def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):  # noqa: ANN001, ANN202 - 
                 di = 0.0
             if e_a * ua > 0.0:
                 da = 0.0
+    return ui, ua, di, da
+
+
+@numba.njit(cache=True, inline="always")
+def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+    ui, ua, di, da = _controls(mi, ma, ii, ia, prm, coef, sat)
+    rop = prm[0]
     return (
-        rop * (kdls * ui - drop * math.sin(th_i)),
-        rop * (kdls * ua - turn) / math.sin(th_i),
+        rop * (prm[1] * ui - prm[2] * math.sin(th_i)),
+        rop * (prm[1] * ua - prm[3]) / math.sin(th_i),
         di,
         da,
     )
@@ -131,10 +142,19 @@ def _herm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
     )
 
 
+@numba.njit(cache=True, inline="always")
+def _record_controls(out, s, k, p, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+    ui, ua, _, _ = _controls(out[4, s, k], out[5, s, k], out[2, s, k], out[3, s, k], p, coef, sat)
+    out[6, s, k] = ui
+    out[7, s, k] = ua
+    out[8, s, k] = math.sqrt(ui * ui + ua * ua)
+    out[9, s, k] = math.atan2(ua, ui)
+
+
 @numba.njit(cache=True)
 def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status):  # noqa: ANN001, ANN202, C901
-    """Integrate every sample; ``out`` (n, 6, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
-    θ_meas,inc, θ_meas,azi at ``t_out`` (pre-filled with NaN)."""
+    """Integrate every sample; ``out`` (10, n, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
+    θ_meas,inc, θ_meas,azi, U_inc, U_azi, D, U_tf at ``t_out`` (pre-filled with NaN)."""
     n = prm.shape[0]
     n_t = t_out.size
     horizon = t_out[n_t - 1]
@@ -152,8 +172,9 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
         y0, y1, y2, y3 = th0_i, th0_a, p[12], p[13]
         k1 = _rhs(y0, y1, y2, y3, th0_i, th0_a, p, coef, sat)
         yb_i[0], yb_a[0], fb_i[0], fb_a[0] = y0, y1, k1[0], k1[1]
-        out[s, 0, 0], out[s, 1, 0], out[s, 2, 0], out[s, 3, 0] = y0, y1, y2, y3
-        out[s, 4, 0], out[s, 5, 0] = th0_i, th0_a
+        out[0, s, 0], out[1, s, 0], out[2, s, 0], out[3, s, 0] = y0, y1, y2, y3
+        out[4, s, 0], out[5, s, 0] = th0_i, th0_a
+        _record_controls(out, s, 0, p, coef, sat)
         k_out = 1
         n_steps = int(math.ceil(horizon / h - 1e-9))
         st = 0
@@ -216,23 +237,24 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
             while k_out < n_t and t_out[k_out] <= t1 + 1e-9 * h:
                 to = t_out[k_out]
                 sf = min((to - t0) / h, 1.0)
-                out[s, 0, k_out] = _herm(y0, z0, k1[0], q[0], h, sf)
-                out[s, 1, k_out] = _herm(y1, z1, k1[1], q[1], h, sf)
-                out[s, 2, k_out] = _herm(y2, z2, k1[2], q[2], h, sf)
-                out[s, 3, k_out] = _herm(y3, z3, k1[3], q[3], h, sf)
+                out[0, s, k_out] = _herm(y0, z0, k1[0], q[0], h, sf)
+                out[1, s, k_out] = _herm(y1, z1, k1[1], q[1], h, sf)
+                out[2, s, k_out] = _herm(y2, z2, k1[2], q[2], h, sf)
+                out[3, s, k_out] = _herm(y3, z3, k1[3], q[3], h, sf)
                 if m == 0:
-                    out[s, 4, k_out] = out[s, 0, k_out]
-                    out[s, 5, k_out] = out[s, 1, k_out]
+                    out[4, s, k_out] = out[0, s, k_out]
+                    out[5, s, k_out] = out[1, s, k_out]
                 else:
                     sd = to - tau
                     if sd <= 0.0:
-                        out[s, 4, k_out], out[s, 5, k_out] = th0_i, th0_a
+                        out[4, s, k_out], out[5, s, k_out] = th0_i, th0_a
                     else:
                         jd = min(int(sd / h), nn)
                         sj = min((sd - jd * h) / h, 1.0)
                         r0, r1 = jd % ring, (jd + 1) % ring
-                        out[s, 4, k_out] = _herm(yb_i[r0], yb_i[r1], fb_i[r0], fb_i[r1], h, sj)
-                        out[s, 5, k_out] = _herm(yb_a[r0], yb_a[r1], fb_a[r0], fb_a[r1], h, sj)
+                        out[4, s, k_out] = _herm(yb_i[r0], yb_i[r1], fb_i[r0], fb_i[r1], h, sj)
+                        out[5, s, k_out] = _herm(yb_a[r0], yb_a[r1], fb_a[r0], fb_a[r1], h, sj)
+                _record_controls(out, s, k_out, p, coef, sat)
                 k_out += 1
             y0, y1, y2, y3, k1 = z0, z1, z2, z3, q
         status[s] = st
@@ -292,7 +314,7 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
     else:
         coef = np.ones(1)
     h, m = _grid(batch, options)
-    out = np.full((n, 6, n_t), np.nan)
+    out = np.full((10, n, n_t), np.nan)
     status = np.zeros(n, dtype=np.int8)
     _kernel(
         prm,
@@ -307,37 +329,22 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
         out,
         status,
     )
-    r_inc, r_azi = prm[:, 6], prm[:, 7]
-    meas_i, meas_a = out[:, 4], out[:, 5]
-    # controls at the output times through the single definition of the control law;
-    # (n_t, n) so that the (n,) batch fields broadcast
-    with np.errstate(invalid="ignore"):
-        u_inc, u_azi, _ = control_law(
-            (r_inc[:, None] - meas_i).T,
-            (r_azi[:, None] - meas_a).T,
-            out[:, 2].T,
-            out[:, 3].T,
-            meas_i.T,
-            batch,
-            options,
-        )
-        tf, duty = toolface_duty(u_inc.T, u_azi.T)
     return SimResult(
         t=t_out,
-        inc=out[:, 0].copy(),
-        azi=out[:, 1].copy(),
-        ref_inc=r_inc.copy(),
-        ref_azi=r_azi.copy(),
-        u_inc=np.ascontiguousarray(u_inc.T),
-        u_azi=np.ascontiguousarray(u_azi.T),
-        duty=duty,
-        toolface=tf,
+        inc=out[0],
+        azi=out[1],
+        ref_inc=prm[:, 6].copy(),
+        ref_azi=prm[:, 7].copy(),
+        u_inc=out[6],
+        u_azi=out[7],
+        duty=out[8],
+        toolface=out[9],
         status=status,
         extras={
-            "int_inc": out[:, 2].copy(),
-            "int_azi": out[:, 3].copy(),
-            "inc_meas": meas_i.copy(),
-            "azi_meas": meas_a.copy(),
+            "int_inc": out[2],
+            "int_azi": out[3],
+            "inc_meas": out[4],
+            "azi_meas": out[5],
             "step_min": h,
         },
     )

@@ -174,3 +174,25 @@ def test_saturation_clips_duty_and_freezes_integrators() -> None:
     assert sat.status[0] == SampleStatus.OK
     # the step is still reached
     assert abs(sat.inc[0, -1] - sat.ref_inc[0]) < 1e-3
+
+
+@pytest.mark.parametrize("options", [SimOptions(), SimOptions(controller="pi", saturate=True)])
+def test_kernel_controls_are_the_shared_control_law(options: SimOptions) -> None:
+    from bpicert.shared.controllers import control_law, toolface_duty
+
+    g = DEG_GAINS
+    batch = Batch.from_scalars(
+        3, step_inc=[0.015, 0.3, -0.2], kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g
+    )
+    res = simulate_lfm(batch, options)
+    x = res.extras
+    e_i = (res.ref_inc[:, None] - x["inc_meas"]).T
+    e_a = (res.ref_azi[:, None] - x["azi_meas"]).T
+    u_i, u_a, _ = control_law(
+        e_i, e_a, x["int_inc"].T, x["int_azi"].T, x["inc_meas"].T, batch, options
+    )
+    np.testing.assert_allclose(res.u_inc, u_i.T, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(res.u_azi, u_a.T, rtol=1e-13, atol=1e-15)
+    tf, d = toolface_duty(u_i.T, u_a.T)
+    np.testing.assert_allclose(res.duty, d, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(res.toolface, tf, rtol=1e-13, atol=1e-15)
