@@ -7,7 +7,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from bpicert.shared.lmi import PAPER_TABLE2_LOOP, LmiStatus, certify
+from bpicert.shared.lmi import PAPER_TABLE2_LOOP, AzimuthLoop, LmiStatus, certify
 from bpicert.shared.lmi.bisect import Step, beta_cap, bisect_lattice, run_notion
 from bpicert.shared.lmi.numerics import (
     Balance,
@@ -156,3 +156,31 @@ def test_why_balancing_the_unscaled_loop_cannot_meet_a_fixed_margin() -> None:
     res = certify("quadratic-polytope", PAPER_TABLE2_LOOP, balance=False)
     assert res.status is LmiStatus.NOT_CERTIFIED and math.isnan(res.beta_max_rad)
     assert certify("quadratic-polytope", PAPER_TABLE2_LOOP).status is LmiStatus.CERTIFIED
+
+
+MY_NOTIONS = ["quadratic-grid", "quadratic-polytope", "quadratic-affine", "pdl-affine",
+              "rate-polytope-paper", "rate-polytope"]
+CONTRACT_LOOPS = [
+    PAPER_TABLE2_LOOP,
+    AzimuthLoop(build_rate=2e-2, kpa=0.3, kia=0.02, controller="pi"),
+    AzimuthLoop(build_rate=4.6533e-3, kpa=0.13, kia=0.0),  # no integral action: never stable
+]
+
+
+@pytest.mark.parametrize("name", MY_NOTIONS)
+def test_notion_contract(name: str) -> None:
+    for loop in CONTRACT_LOOPS:
+        res = certify(name, loop, beta_max=1.2)
+        assert res.notion == name and res.loop == loop
+        assert res.status in set(LmiStatus)
+        assert res.stats.n_solves > 0 and res.stats.solver == "CLARABEL"
+        if loop.kia == 0:  # A(p) singular: not Hurwitz, nothing may certify
+            assert res.status is LmiStatus.NOT_CERTIFIED and math.isnan(res.beta_max_rad)
+            continue
+        assert res.status is LmiStatus.CERTIFIED
+        assert 0.0 <= res.beta_max_rad <= 1.2
+        assert res.p_bar == pytest.approx(loop.parameter_range(res.beta_max_rad)[1])
+        assert res.matrices and all(np.all(np.isfinite(m)) for m in res.matrices.values())
+        assert all(v > 0 for k, v in res.margins.items() if k != "convexity")
+        row = res.to_row()
+        assert row["notion"] == name and row["status"] == "certified"
