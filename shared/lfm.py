@@ -39,11 +39,19 @@ import math
 import numba
 import numpy as np
 from bpicert.shared.controllers import equilibrium_integrators
+from bpicert.shared.errors import SpecError
 from bpicert.shared.series import sec_coefficients
 from bpicert.shared.simulation import Batch, SimOptions, SimResult
 from numpy.typing import NDArray
 
-__all__ = ["simulate_lfm", "step_size", "TINY_DELAY_MIN"]
+__all__ = [
+    "simulate_lfm",
+    "step_size",
+    "TINY_DELAY_MIN",
+    "INVARIANCE_INC0_RAD",
+    "invariance_study",
+    "azimuth_spread",
+]
 
 F = NDArray[np.float64]
 
@@ -288,6 +296,8 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
         If the batch's initial or reference inclination lies outside the model's domain.
     """
     batch.check_domain(options.min_inclination)
+    if np.any(batch.delay < 0):
+        raise SpecError("delay", float(batch.delay[batch.delay < 0][0]), "a delay >= 0 min")
     t_out = options.t_out
     n, n_t = batch.n, t_out.size
     i_inc0, i_azi0 = equilibrium_integrators(batch, options)
@@ -348,3 +358,29 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
             "step_min": h,
         },
     )
+
+
+#: the invariance study's initial inclinations (SPEC §5): π/18, π/9, π/6, π/3, π/2
+INVARIANCE_INC0_RAD = (math.pi / 18, math.pi / 9, math.pi / 6, math.pi / 3, math.pi / 2)
+
+
+def invariance_study(
+    options: SimOptions, *, inc0: tuple[float, ...] = INVARIANCE_INC0_RAD, **overrides: float
+) -> SimResult:
+    """The same set-point step started at each ``inc0`` (rad); other fields from Table 3
+    unless overridden (any :class:`Batch` field, scalar). One sample per inclination."""
+    batch = Batch.from_scalars(len(inc0), inc0=np.asarray(inc0, float), **overrides)
+    return simulate_lfm(batch, options)
+
+
+def azimuth_spread(result: SimResult) -> float:
+    """max_t (max − min over samples) of the azimuth response normalised by its step.
+
+    0 means the azimuth responses of all samples coincide (perfect invariance); a sample
+    that did not finish makes it +inf.
+    """
+    if not np.all(result.success):
+        return math.inf
+    step = result.ref_azi - result.azi[:, 0]
+    y = (result.azi - result.azi[:, :1]) / np.where(step != 0, step, 1.0)[:, None]
+    return float(np.max(y.max(axis=0) - y.min(axis=0)))

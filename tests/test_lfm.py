@@ -196,3 +196,24 @@ def test_kernel_controls_are_the_shared_control_law(options: SimOptions) -> None
     tf, d = toolface_duty(u_i.T, u_a.T)
     np.testing.assert_allclose(res.duty, d, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(res.toolface, tf, rtol=1e-13, atol=1e-15)
+
+
+def test_negative_delay_is_refused() -> None:
+    from bpicert.shared.errors import SpecError
+
+    with pytest.raises(SpecError, match="delay"):
+        simulate_lfm(Batch.from_scalars(1, delay=-1.0), SimOptions())
+
+
+@pytest.mark.parametrize("gain_scale", [1.0, DEG_GAINS])
+@pytest.mark.parametrize("delay", [0.0, 4.5])
+def test_bpi_azimuth_is_more_invariant_across_inclination_than_pi(gain_scale, delay) -> None:
+    # SPEC §8 asks to check, not assume, the paper's claim; it holds in this model for both
+    # gain readings, with and without the 4.5 min delay (Table 3 disturbances included)
+    from bpicert.shared.lfm import azimuth_spread, invariance_study
+
+    g = gain_scale
+    gains = dict(kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g, delay=delay)
+    bpi = azimuth_spread(invariance_study(SimOptions(controller="bpi"), **gains))
+    pi = azimuth_spread(invariance_study(SimOptions(controller="pi"), **gains))
+    assert bpi < pi
