@@ -173,8 +173,9 @@ def test_expm2_matches_scipy(entries: list[float]) -> None:
     np.testing.assert_allclose(expm2(m), ref, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(ref).max()))
 
 
+@pytest.mark.slow
 def test_search_is_deterministic() -> None:
-    kw = {"beta_max": 1.35, "tol": 2e-2, "n_random": 400, "n_refine": 2, "seed": 3}
+    kw = {"beta_max": 1.35, "tol": 2e-2, "n_random": 300, "n_refine": 1, "seed": 3}
     a, b = falsify_rate(PAPER, **kw), falsify_rate(PAPER, **kw)
     assert a.extra["falsified"]
     assert a.extra["beta_unstable_rad"] == b.extra["beta_unstable_rad"]

@@ -276,39 +276,71 @@ def search_destabilising(
     grid: RampGrid | None = None,
     warm: Trajectory | None = None,
 ) -> tuple[Trajectory, float]:
-    """The shape in the trapezoid family with the largest ρ(Φ(T)) found for β ∈ [0, β̄].
+    """The shape in the trapezoid family with the fastest growth log ρ(Φ(T))/T found, β ≤ β̄.
 
     ``warm``: a trajectory found for a larger β̄, clipped to this β̄ and added as a start, so
     a bisection on β̄ follows the destabilising shape continuously. Returns the trajectory
     (min, rad) and its grid spectral radius (not yet verified).
+    """
+    traj, rho, _, _ = _search(loop, beta_bar, rng, n_random, n_refine, grid, warm)
+    return traj, rho
+
+
+def _search(
+    loop: AzimuthLoop,
+    beta_bar: float,
+    rng: np.random.Generator,
+    n_random: int,
+    n_refine: int,
+    grid: RampGrid | None,
+    warm: Trajectory | None,
+) -> tuple[Trajectory, float, float, float]:
+    """As :func:`search_destabilising`; returns (trajectory, ρ, μ, μ of the refinement started
+    from ``warm`` (NaN without one)) with μ = log ρ / T the growth rate per unit (scaled) time.
+
+    The objective is μ, not ρ: ρ → 1 as the period shrinks to zero (Φ → I), so maximising ρ
+    below the boundary drifts into that degenerate shape, while μ tends to the (negative)
+    largest real part of A(p) there. μ > 0 iff ρ > 1, and μ crosses 0 smoothly at the
+    boundary, which the secant on β̄ uses.
     """
     grid = grid or RampGrid(loop, beta_bar)
     x = rng.normal(0.0, 1.2, size=(n_random, 4))
     x[: n_random // 2, 1] = 8.0  # half the candidates reach β̄ itself
     if warm is not None:
         x[0] = _pack(warm, grid, beta_bar)
-    rho = _rho(grid.monodromy(*_unpack(x, grid, beta_bar)))
-    best_x, best_rho = x[int(np.argmax(rho))], float(rho.max())
+
+    def rate(v: F) -> tuple[F, F]:
+        b_lo, b_hi, t_lo, t_hi = _unpack(v, grid, beta_bar)
+        rho = _rho(grid.monodromy(b_lo, b_hi, t_lo, t_hi))
+        period = t_lo + t_hi + 2.0 * (b_hi - b_lo) / grid.rate
+        return np.log(np.maximum(rho, 1e-300)) / np.maximum(period, 1e-6), rho
+
+    mu, _ = rate(x)
+    best_x, best_mu = x[int(np.argmax(mu))], float(mu.max())
+    warm_mu = math.nan
 
     def cost(v: F) -> float:
-        val = float(_rho(grid.monodromy(*_unpack(v[None, :], grid, beta_bar)))[0])
-        return -math.log(max(val, 1e-300))
+        return -float(rate(v[None, :])[0][0])
 
-    starts = list(np.argsort(rho)[::-1][:n_refine])
-    if warm is not None and 0 not in starts:
-        starts.append(0)
+    starts = [int(k) for k in np.argsort(mu)[::-1][:n_refine]]
+    if warm is not None:
+        starts = [0] + [k for k in starts if k != 0]
     for k in starts:
         res = minimize(
             cost,
             x[k],
             method="Nelder-Mead",
-            options={"xatol": 1e-6, "fatol": 1e-10, "maxiter": 600},
+            options={"xatol": 1e-7, "fatol": 1e-12, "maxiter": 600},
         )
-        if -res.fun > math.log(best_rho):
-            best_x, best_rho = res.x, math.exp(-res.fun)
+        if warm is not None and k == 0:
+            warm_mu = -float(res.fun)
+        if -res.fun > best_mu:
+            best_x, best_mu = res.x, -float(res.fun)
+    best_rho = float(rate(best_x[None, :])[1][0])
     b_lo, b_hi, t_lo, t_hi = (float(v) for v in _unpack(best_x, grid, beta_bar))
     r = grid.sqrt_a1
-    return Trajectory(b_lo, b_hi, t_lo / r, t_hi / r, loop.build_rate), best_rho
+    traj = Trajectory(b_lo, b_hi, t_lo / r, t_hi / r, loop.build_rate)
+    return traj, best_rho, best_mu, warm_mu
 
 
 @dataclass(frozen=True, slots=True)
@@ -382,33 +414,44 @@ def falsify_rate(
     stable, source = quadratic_bound(loop, tol=tol)
     n_searches = 0
 
-    def attempt(beta_bar: float, warm: Trajectory | None) -> _Verified | None:
+    def attempt(beta_bar: float, warm: Trajectory | None) -> tuple[_Verified | None, float, float]:
         nonlocal n_searches
         rng = np.random.default_rng(np.random.SeedSequence([seed, n_searches]))
         n_searches += 1
         # once a destabilising shape is known, continuation from it does most of the work
         n_rand = n_random if warm is None else max(n_random // 4, 1)
         n_ref = n_refine if warm is None else max(n_refine // 2, 1)
-        traj, rho_grid = search_destabilising(
-            loop, beta_bar, rng=rng, n_random=n_rand, n_refine=n_ref, warm=warm
-        )
+        traj, rho_grid, mu, warm_mu = _search(loop, beta_bar, rng, n_rand, n_ref, None, warm)
         if rho_grid <= 1.0 + rho_margin:
-            return None
+            return None, mu, warm_mu
         v = _verify(loop, traj, rho_grid)
-        return v if _destabilising(v, rho_margin) else None
+        return (v if _destabilising(v, rho_margin) else None), mu, warm_mu
 
-    found_top = attempt(top, None) if top > stable else None
+    found_top = attempt(top, None)[0] if top > stable else None
     best = found_top
     lo = stable
     if best is not None:
-        hi = best.traj.beta_hi
+        # Safeguarded secant on μ(β̄) (growth rate of the continued shape), probing just
+        # either side of the predicted zero; hi is always a verified destabilising β_hi, lo a
+        # β̄ where the search found nothing (bisection until μ is known on both sides;
+        # Illinois halving keeps regula falsi from creeping in from one side).
+        hi, g_hi, g_lo, side = best.traj.beta_hi, math.nan, math.nan, 1.0
         while hi - lo > tol:
-            mid = 0.5 * (lo + hi)
-            v = attempt(mid, best.traj)
-            if v is None:
-                lo = mid
+            w = hi - lo
+            if math.isfinite(g_lo) and math.isfinite(g_hi) and g_hi > 0.0 > g_lo:
+                x = lo - g_lo * w / (g_hi - g_lo) + side * 0.45 * tol
+                x = min(max(x, lo + 0.05 * w), hi - 0.05 * w)
             else:
-                best, hi = v, v.traj.beta_hi
+                x = lo + 0.5 * w
+            v, mu, _ = attempt(x, best.traj)
+            if v is None:
+                if side > 0:  # lo moved twice in a row: Illinois step, halve the stale g_hi
+                    g_hi *= 0.5
+                lo, side, g_lo = x, 1.0, mu
+            else:
+                if side < 0:
+                    g_lo *= 0.5
+                best, hi, g_hi, side = v, v.traj.beta_hi, mu, -1.0
     extra: dict[str, Any] = {
         "falsified": best is not None,
         "beta_unstable_rad": best.traj.beta_hi if best else math.nan,
