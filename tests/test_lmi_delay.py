@@ -227,3 +227,14 @@ def test_delay_notions_with_time_varying_p() -> None:
     # falsify-rate finds a destabilising admissible β(t) with max β ≈ 1.257 even without delay
     # (test_lmi_falsify); a valid rate certificate must therefore fail at 1.3
     assert delay_wirtinger(PAPER, beta_max=1.3, variation="rate").status is LmiStatus.NOT_CERTIFIED
+
+
+def test_frozen_certificate_curve_tracks_the_exact_margin() -> None:
+    res = delay_jensen(PAPER, beta_max=1.5, n_frozen=4)
+    cert, exact = res.matrices["frozen_h_max_curve_min"], res.matrices["frozen_h_exact_curve_min"]
+    betas = res.matrices["frozen_beta_rad"]
+    h_ref = frozen_delay_margin(PAPER, [PAPER.p_of_beta(b) for b in betas])[0]
+    np.testing.assert_allclose(exact, h_ref)
+    assert np.all(cert < exact) and np.all(cert > 0.5 * exact)
+    # the polytope certificate cannot beat any frozen point of the range
+    assert res.extra["delay_max_min"] <= cert.min()

@@ -18,16 +18,21 @@ eigenvalue, whose eigenvector grows by exactly ρ per period.
 
 Search: in balanced, time-scaled coordinates (z = diag(1, √a₁)⁻¹x, time unit 1/√a₁), the ramp
 propagators are precomputed on a β grid refined towards π/2 (where f blows up) with a
-4th-order Magnus step, so a candidate's Φ(T) costs a few 2×2 exponentials; a seeded random
-search over the shape is refined by Nelder–Mead on log ρ. Verification (a posteriori, not
-trusting the grid): Φ(T) is recomputed by ``solve_ivp`` DOP853 (rtol 1e-12) and Radau
-(rtol 1e-10) segment by segment; a trajectory is reported only when both give ρ > 1 +
-``rho_margin`` and the margin exceeds 10× their disagreement.
+4th-order Magnus step, so a candidate's Φ(T) costs a few 2×2 exponentials (closed form). The
+objective is the growth rate μ = log ρ / T (positive iff ρ > 1; unlike ρ it has no degenerate
+maximum ρ → 1 at zero period): a seeded random search over the shape, refined by Nelder–Mead.
+Verification (a posteriori, not trusting the grid): Φ(T) is recomputed by ``solve_ivp``
+DOP853 (rtol 1e-12) and Radau (rtol 1e-10) segment by segment; a trajectory is reported only
+when both give ρ > 1 + ``rho_margin`` and the margin exceeds 10× their disagreement.
 
 β̄ search: the interval starts at [quadratic bound, top] (top = 1.5707 rad by default, the
 paper's claim; a CQLF below the quadratic bound proves no destabilising trajectory exists
-there, so the search never looks below it) and is bisected to ``tol``: a found trajectory moves
-the top down to its own β_hi, a failed search moves the bottom up.
+there, so the search never looks below it). Each step searches at one β̄, warm-started from
+the best destabilising shape so far (continuation): a verified find moves the top down to its
+own β_hi, a failed search moves the bottom up. Steps are placed by a safeguarded Illinois
+secant on μ(β̄), just either side of its predicted zero, until the bracket is below ``tol``.
+The result is an upper bound on the true margin for this trajectory family; a failed search
+proves nothing.
 
 Status (documented for the lead; falsification never certifies): ``not-certified`` with
 ``extra["falsified"] = True`` when a destabilising admissible trajectory was found and verified;

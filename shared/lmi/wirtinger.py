@@ -351,6 +351,11 @@ def delay_lmi_hmax(
     )
 
 
+def _frozen_hmax(loop: AzimuthLoop, p: float, kw: dict[str, Any]) -> float:
+    a, ad = delay_matrices(loop, p)
+    return delay_lmi_hmax([a], [ad], **kw).h_max
+
+
 def _delay_notion(
     notion: str,
     method: str,
@@ -359,31 +364,41 @@ def _delay_notion(
     tol: float,
     variation: str = "frozen",
     solver: str = "CLARABEL",
+    n_frozen: int = 0,
     **opts: object,
 ) -> LmiResult:
     if opts:
-        raise SpecError("options", sorted(opts), f"{notion} takes beta_max, tol, variation, solver")
+        raise SpecError(
+            "options", sorted(opts), f"{notion} takes beta_max, tol, variation, solver, n_frozen"
+        )
     t0 = time.perf_counter()
     beta_user = check_beta_max(beta_max)
     if beta_user is None:
         beta_bar, source = quadratic_bound(loop, tol=tol)
     else:
         beta_bar, source = beta_user, "beta_max"
-    p_bar = loop.p_of_beta(beta_bar)
-    verts = [delay_matrices(loop, 1.0), delay_matrices(loop, p_bar)]
-    rate = 0.0
-    if variation == "rate" and p_bar > 1.0:
-        betas = np.linspace(0.0, beta_bar, 2001)
-        dpdb = np.gradient([loop.p_of_beta(b) for b in betas], betas)
-        rate = float(dpdb.max()) * loop.build_rate / (p_bar - 1.0)  # |λ̇₁| bound, 1/min
+    # the true extremes of f over [0, β̄] and max|df/dβ|·a (analytic derivative), shared with
+    # the rate notions so both speak about the same polytope
+    p_min, p_bar, pdot_max = loop.parameter_range(beta_bar)
+    verts = [delay_matrices(loop, p_min), delay_matrices(loop, p_bar)]
+    rate = pdot_max / (p_bar - p_min) if variation == "rate" and p_bar > p_min else 0.0
     kw = {"method": method, "rel_tol": tol, "solver": solver}
     frozen = [delay_lmi_hmax([a], [ad], **kw) for a, ad in verts]
-    if p_bar > 1.0:
+    if p_bar > p_min:
         poly = delay_lmi_hmax(
             [v[0] for v in verts], [v[1] for v in verts], variation=variation, rate=rate, **kw
         )
     else:
         poly = frozen[0]
+    curve: dict[str, np.ndarray] = {}
+    if n_frozen > 0:  # the frozen-p certificate along β, beside the exact margin curve
+        betas = np.linspace(0.0, beta_bar, int(n_frozen))
+        ps = np.array([loop.p_of_beta(b) for b in betas])
+        curve = {
+            "frozen_beta_rad": betas,
+            "frozen_h_max_curve_min": np.array([_frozen_hmax(loop, p, kw) for p in ps]),
+            "frozen_h_exact_curve_min": frozen_delay_margin(loop, ps)[0],
+        }
     h_exact = float(frozen_delay_margin(loop, [p_bar])[0][0])
     parts = [*frozen, poly]
     status = poly.status
@@ -408,7 +423,8 @@ def _delay_notion(
         stats=stats,
         matrices={
             **poly.matrices,
-            "p_vertices": np.array([1.0, p_bar]),
+            **curve,
+            "p_vertices": np.array([p_min, p_bar]),
             "frozen_h_max_min": np.array([b.h_max for b in frozen]),
             "frozen_h_exact_min": np.array([b.h_exact for b in frozen]),
         },
