@@ -21,8 +21,16 @@ the steps that contain them.
 The step is chosen per sample from its loop bandwidth (see :func:`step_size`) so that every
 output is within 1e-6 rad of a tight-tolerance method-of-steps reference
 (:mod:`bpicert.shared.reference`) across the envelope; ``tests/test_lfm.py`` checks this
-on the paper scenario and on random draws. With saturation on, the right-hand side switches
-and the grid does not land on the switching times; accuracy there is ~1e-5 rad, not 1e-6.
+on the paper scenario and on random draws.
+
+**With saturation on the 1e-6 rad contract does not hold.** The right-hand side then has
+kinks (D reaching 1) and jumps (conditional integration freezing or releasing an
+integrator, including a sliding mode at U = 0 while the other channel saturates), the grid
+does not land on them and RK4 drops to first order. Measured against the same kernel at a
+32× finer step (20 draws: degree gains ×0.4–1.6, steps up to 0.3 rad, ~6 % of the time
+saturated): max 1.0e-3 rad, median 5e-4 rad at the default step, halving with the step;
+clipping alone (no freezing) contributes 4e-5 rad. Good enough for settle/overshoot criteria
+on such steps, not for the contract; event location would be needed for more.
 
 The control law is compiled into the kernel (:func:`_controls`); it must stay the law of
 :mod:`bpicert.shared.controllers`, which ``tests/test_lfm.py`` checks on the outputs.
