@@ -191,17 +191,17 @@ def simulate_hfm_reference(
         steer_end = duty * T
         branch = _wrap_np(phi_ref - phi) - (phi_ref - phi)
         recorded = s_rec == 0.0
+        grid = np.append(np.arange(m) * dt, T)  # consecutive steps share their end points
         for step in range(m):
-            t0 = step * dt
-            tl = np.full(n, t0)
-            t1 = t0 + dt
+            tl = np.full(n, grid[step])
+            t1 = grid[step + 1]
             while True:
                 rem = t1 - tl
                 if not np.any(rem > 0.0):
                     break
                 inf = np.inf
-                cand_s = np.where((steer_end > tl) & (steer_end - tl < rem), steer_end - tl, inf)
-                cand_r = np.where(~recorded & (s_rec > tl) & (s_rec - tl < rem), s_rec - tl, inf)
+                cand_s = np.where((steer_end > tl) & (steer_end - tl <= rem), steer_end - tl, inf)
+                cand_r = np.where(~recorded & (s_rec > tl) & (s_rec - tl <= rem), s_rec - tl, inf)
                 h = np.minimum(rem, np.minimum(cand_s, cand_r))
                 hit_steer = cand_s == h
                 hit_rec = cand_r == h
