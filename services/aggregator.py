@@ -152,7 +152,11 @@ class Aggregator:
             except Rejected as exc:
                 self.log.error("done-rejected", job_id=job_id, error=str(exc)[:300])
                 continue
-            if isinstance(msg, m.JobDone) or reply.state in ("done", "failed", "canceled"):
+            if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in (
+                "done",
+                "failed",
+                "canceled",
+            ):
                 self._close_job(job_id, reply.state)
             elif reply.complete and reply.spec is not None:
                 with self.lock:
@@ -176,10 +180,12 @@ class Aggregator:
             job_id, spec_text = item
             try:
                 path = self._merge(job_id, spec_text)
-            except Exception as exc:  # the job stays "merging"; a restart retries
-                self.log.error("merge-failed", job_id=job_id, error=f"{type(exc).__name__}: {exc}")
-                with self.lock:
-                    self.merging.discard(job_id)
+            except Exception as exc:
+                # merging is deterministic: the same inputs fail again, so the job fails
+                # with the reason instead of waiting in "merging" forever
+                text = f"certificate merge failed: {type(exc).__name__}: {exc}"
+                self.log.error("merge-failed", job_id=job_id, error=text)
+                self.notices.put(m.JobFailed(job_id=job_id, error=text[: m.MAX_ERROR_CHARS]))
                 continue
             self.notices.put(m.JobDone(job_id=job_id, certificate=str(path)))
 

@@ -134,7 +134,12 @@ class Coordinator:
         return m.Ack(duplicate=out is None).to_bytes()
 
     def _done(self, data: bytes, query: Any) -> bytes:
-        msg = m.decode_any(data, (m.UnitDone, m.JobDone))
+        msg = m.decode_any(data, (m.UnitDone, m.JobDone, m.JobFailed))
+        if isinstance(msg, m.JobFailed):
+            state = self.ledger.fail_job(msg.job_id, msg.error)
+            self.log.error("job-failed", job_id=msg.job_id, why=msg.error[:500])
+            self._progress(msg.job_id)
+            return m.DoneReply(job_id=msg.job_id, state=state).to_bytes()
         if isinstance(msg, m.JobDone):
             state = self.ledger.job_done(msg.job_id, msg.certificate)
             self.log.info("job-done", job_id=msg.job_id, certificate=msg.certificate)

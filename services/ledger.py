@@ -407,6 +407,21 @@ class Ledger:
             self._rollback()
             raise
 
+    def fail_job(self, job_id: str, reason: str, *, now: float | None = None) -> str:
+        """The certificate cannot be produced (merge failed): the job fails with ``reason``."""
+        now = time.time() if now is None else now
+        self._tx()
+        try:
+            jstate = self._job_state(job_id)
+            if jstate in ("running", "merging"):
+                self._stop_job(job_id, "failed", reason, now)
+                jstate = "failed"
+            self._commit()
+            return jstate
+        except BaseException:
+            self._rollback()
+            raise
+
     def cancel(self, job_id: str, *, now: float | None = None) -> str:
         """Stop a job: its queued and leased units will never be handed out again."""
         now = time.time() if now is None else now

@@ -44,6 +44,7 @@ __all__ = [
     "Release",
     "UnitDone",
     "JobDone",
+    "JobFailed",
     "DoneReply",
     "Ack",
     "ErrorReply",
@@ -338,6 +339,15 @@ class JobDone(Message):
     TYPE: ClassVar[str] = "job-done"
     job_id: str = _f(job_id)
     certificate: str = _f(_str(4096))
+
+
+@dataclass(frozen=True)
+class JobFailed(Message):
+    """The aggregator could not merge or write the certificate (deterministic: fail)."""
+
+    TYPE: ClassVar[str] = "job-failed"
+    job_id: str = _f(job_id)
+    error: str = _f(_str(MAX_ERROR_CHARS))
 
 
 @dataclass(frozen=True)

@@ -191,3 +191,14 @@ def test_bad_transitions_are_errors(ledger: Ledger) -> None:
     with pytest.raises(LedgerError, match="at least one unit"):
         ledger.submit("c-00000000-000000", name="c", spec_text="", sha256="", units=[])
     assert ledger.release("w", "0" * 16) is None
+
+
+def test_merge_failure_fails_the_job(ledger: Ledger) -> None:
+    job = _submit(ledger, n=1)
+    (g,) = ledger.lease("w", 1, now=T0)
+    assert ledger.unit_done(job, g.unit_id, now=T0)[0] == "merging"
+    assert ledger.fail_job(job, "certificate merge failed: ValueError: x", now=T0) == "failed"
+    (row,) = ledger.jobs(job)
+    assert (row.state, row.reason) == ("failed", "certificate merge failed: ValueError: x")
+    assert ledger.fail_job(job, "again", now=T0) == "failed"  # idempotent, first reason kept
+    assert ledger.jobs(job)[0].reason == "certificate merge failed: ValueError: x"

@@ -146,3 +146,53 @@ def test_worker_started_before_router(cluster, procs, job_spec, reference_certif
     assert job.state == "done", job.reason
     _assert_same_certificate(job.certificate, reference_certificate)
     assert any(e["event"] == "router-unreachable" for e in procs.events("worker-0"))
+
+
+def test_sigterm_drains_a_worker(cluster, procs, job_spec, reference_certificate):
+    """SIGTERM mid-unit: the unit is finished and delivered, the rest handed back, exit 0."""
+    _start(cluster, workers=1, env=SLOW)
+    job_id = cluster.submit(job_spec)
+    _wid, lease = _catch_mid_unit(procs)
+    procs.signal("worker-0", signal.SIGTERM)
+    assert procs.procs["worker-0"].wait(30) == 0
+    acked = [e for e in procs.events("worker-0") if e["event"] == "result-acked"]
+    assert lease["lease_id"] in {e["lease_id"] for e in acked}  # finished, not dropped
+    failures = [
+        e
+        for e in procs.events("coordinator")
+        if e["event"] == "unit-requeued" and e["why"] != "released"
+    ]
+    assert failures == []  # a drain is not a failure
+    job = cluster.status(job_id)
+    assert job.state == "running" and job.leased == 0
+    cluster.worker(1)
+    job = cluster.wait(job_id)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+
+
+def test_worker_concurrency_spawns_processes(cluster, procs, job_spec, reference_certificate):
+    cluster.router()
+    cluster.coordinator()
+    cluster.aggregator()
+    cluster.worker(0, "--concurrency", "2")
+    events: list = []
+    sub = cluster.session.declare_subscriber(cluster.keys.events("*"), events.append)
+    try:
+        job = cluster.wait(cluster.submit(job_spec))
+        assert job.state == "done", job.reason
+        _assert_same_certificate(job.certificate, reference_certificate)
+        workers = {
+            e["worker_id"] for e in procs.events("coordinator") if e["event"] == "unit-leased"
+        }
+        assert len(workers) == 2  # two processes, two sessions, two tokens
+        time.sleep(0.5)
+    finally:
+        sub.undeclare()
+    import json
+
+    last = json.loads(events[-1].payload.to_bytes())
+    assert last["type"] == "progress" and last["state"] == "done"
+    assert last["units_done"] == last["units_total"] == job.units_total
+    procs.signal("worker-0", signal.SIGTERM)
+    assert procs.procs["worker-0"].wait(30) == 0
