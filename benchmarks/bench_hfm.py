@@ -68,8 +68,8 @@ def main() -> None:
     err = max(np.nanmax(np.abs(a.inc - b.inc)), np.nanmax(np.abs(a.azi - b.azi)))
 
     real_time = HORIZON * 60.0 / fast
-    print(f"HFM fast          : {fast * 1e3:8.2f} ms per 400-min trajectory per core "  # noqa: E501
-          f"({real_time:.2e} x real time; {N_SAMPLES} envelope draws, step {h * 60:.3g} s)")  # fmt: skip
+    print(f"HFM fast          : {fast * 1e3:8.2f} ms per 400-min trajectory per core "
+          f"({real_time:.2e} x real time; {N_SAMPLES} draws, step {h * 60:.3g} s)")  # fmt: skip
     print(f"  accuracy        : max |Δθ| vs 10x smaller step over 400 min = {err:.2e} rad "
           f"(contract 1e-5, 4 draws)")  # fmt: skip
     print(f"RK4 all states 5ms: {base * 1e3:8.0f} ms per 400-min trajectory per core "
