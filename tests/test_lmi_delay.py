@@ -24,6 +24,8 @@ from bpicert.shared.lmi.delay_margin import (
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiStatus
 from bpicert.shared.lmi.wirtinger import delay_jensen, delay_lmi_hmax, delay_wirtinger
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 PAPER = AzimuthLoop(build_rate=4.6533e-3, kpa=0.13, kia=0.01)
 BENCH_A = np.array([[-2.0, 0.0], [0.0, -0.9]])
@@ -238,3 +240,27 @@ def test_frozen_certificate_curve_tracks_the_exact_margin() -> None:
     assert np.all(cert < exact) and np.all(cert > 0.5 * exact)
     # the polytope certificate cannot beat any frozen point of the range
     assert res.extra["delay_max_min"] <= cert.min()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    a=st.floats(1e-4, 0.1),
+    kpa=st.floats(0.01, 5.0),
+    kia=st.floats(1e-3, 1.0),
+    p=st.floats(1.0, 1e3),
+)
+def test_closed_form_matches_matrix_method_for_any_gains(
+    a: float, kpa: float, kia: float, p: float
+) -> None:
+    loop = AzimuthLoop(build_rate=a, kpa=kpa, kia=kia)
+    h, wc, _ = frozen_delay_margin(loop, [p])
+    a0, ad = loop_dde(loop, p)
+    hm, wm = matrix_delay_margin(a0 / wc[0], ad / wc[0])
+    assert hm / wc[0] == pytest.approx(h[0], rel=1e-8)
+    assert wm == pytest.approx(1.0, rel=1e-8)
+
+
+def test_marginal_loop_without_proportional_gain_is_not_certified() -> None:
+    res = delay_margin(AzimuthLoop(build_rate=4.6533e-3, kpa=0.0, kia=0.01), beta_max=1.0)
+    assert res.status is LmiStatus.NOT_CERTIFIED
+    assert res.extra["delay_max_min"] == 0.0

@@ -277,13 +277,16 @@ def delay_margin(
     a0, ad = delay_matrices(loop, p_worst)
     h_mat_scaled, _ = matrix_delay_margin(a0 / w_min, ad / w_min)
     h_mat = h_mat_scaled / w_min
-    rel_dev = abs(h_mat - h_min) / h_min if math.isfinite(h_mat) else math.inf
+    rel_dev = abs(h_mat - h_min) / max(h_min, 1e-300) if math.isfinite(h_mat) else math.inf
     s = 1j * w_min
     resid = s * s + loop.build_rate * p_worst * (loop.kpa * s + loop.kia) * np.exp(-s * h_min)
     rel_resid = float(abs(resid) / w_min**2)
     margins = {"matrix_method_agreement": 1e-6 - rel_dev, "quasi_polynomial_root": 1e-9 - rel_resid}
     ok = all(v > 0 for v in margins.values()) and h_min > 0
-    status = LmiStatus.CERTIFIED if ok else LmiStatus.INACCURATE
+    if not h_min > 0:  # k_pa = 0: the undelayed loop is only marginally stable, nothing to certify
+        status = LmiStatus.NOT_CERTIFIED
+    else:
+        status = LmiStatus.CERTIFIED if ok else LmiStatus.INACCURATE
     elapsed = time.perf_counter() - t0
     return LmiResult(
         notion="delay-margin",
