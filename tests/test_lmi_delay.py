@@ -264,3 +264,14 @@ def test_marginal_loop_without_proportional_gain_is_not_certified() -> None:
     res = delay_margin(AzimuthLoop(build_rate=4.6533e-3, kpa=0.0, kia=0.01), beta_max=1.0)
     assert res.status is LmiStatus.NOT_CERTIFIED
     assert res.extra["delay_max_min"] == 0.0
+
+
+def test_benchmark_does_not_hinge_on_the_strictness_margin_or_the_solver() -> None:
+    ref = delay_lmi_hmax([BENCH_A], [BENCH_AD], method="wirtinger")
+    tighter = delay_lmi_hmax([BENCH_A], [BENCH_AD], method="wirtinger", min_margin=1e-8)
+    assert tighter.h_max <= ref.h_max
+    assert tighter.h_max == pytest.approx(ref.h_max, rel=2e-3)
+    # SCS (first order, less accurate near the boundary) as a cross-check: it can only lose
+    scs = delay_lmi_hmax([BENCH_A], [BENCH_AD], method="wirtinger", solver="SCS")
+    assert scs.status is LmiStatus.CERTIFIED
+    assert 0.95 * ref.h_max < scs.h_max <= ref.h_max * (1 + 1e-4)

@@ -241,8 +241,8 @@ class _Problem:
         return float(self.t.value), margins, mats
 
 
-def _ok(t: float, margins: dict[str, float]) -> bool:
-    return t > _FEASIBLE_T and bool(margins) and min(margins.values()) > 0.0
+def _ok(t: float, margins: dict[str, float], min_margin: float = _FEASIBLE_T) -> bool:
+    return t > min_margin and bool(margins) and min(margins.values()) > 0.0
 
 
 def delay_lmi_hmax(
@@ -254,6 +254,7 @@ def delay_lmi_hmax(
     rate: float = 0.0,
     rel_tol: float = 1e-4,
     solver: str = "CLARABEL",
+    min_margin: float = _FEASIBLE_T,
 ) -> DelayBound:
     """Largest delay certified by the Wirtinger or Jensen LKF over a vertex set.
 
@@ -269,6 +270,8 @@ def delay_lmi_hmax(
         Bound on |λ̇₁| (1/time) for ``variation="rate"``.
     rel_tol : float
         Bisection stops when the bracket is below rel_tol × the exact margin.
+    min_margin : float
+        Smallest optimised strictness margin t accepted (relative to P, S, R ≼ I).
 
     Returns
     -------
@@ -294,7 +297,7 @@ def delay_lmi_hmax(
     hi = h_exact if math.isfinite(h_exact) else 100.0
     lo = hi * 1e-3
     t, margins, mats = prob.solve(lo)
-    if not _ok(t, margins):
+    if not _ok(t, margins, min_margin):
         status = (
             LmiStatus.SOLVER_ERROR
             if prob.raw_status.startswith("solver")
@@ -313,7 +316,7 @@ def delay_lmi_hmax(
         )
     best = (lo, margins, mats)
     t_hi, m_hi, mats_hi = prob.solve(hi)
-    if _ok(t_hi, m_hi):
+    if _ok(t_hi, m_hi, min_margin):
         if math.isfinite(h_exact):  # a valid LKF cannot reach the exact margin
             return DelayBound(
                 hi * c,
@@ -331,7 +334,7 @@ def delay_lmi_hmax(
     while hi - lo > rel_tol * min(hi, h_exact):
         mid = 0.5 * (lo + hi)
         t, margins, mats = prob.solve(mid)
-        if _ok(t, margins):
+        if _ok(t, margins, min_margin):
             lo, best = mid, (mid, margins, mats)
         else:
             hi = mid
