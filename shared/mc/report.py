@@ -93,6 +93,8 @@ def summarize(data: CertificateData) -> dict[str, Any]:
     if len(lmi) and "notion" in lmi:
         for (notion, ctrl), g in lmi.groupby(["notion", "controller"], sort=True):
             beta = g["beta_max_rad"].astype(float)
+            if notion.startswith("delay-"):
+                beta = beta * np.nan  # asked about the cell's own β range: not a bound
             row = {
                 "notion": notion,
                 "controller": ctrl,
