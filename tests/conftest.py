@@ -31,6 +31,9 @@ def compute_unit(spec, unit_id):
     if poison and spec.name.startswith("poison") and unit_id == poison:
         raise RuntimeError(f"poisoned unit {unit_id} always raises")
     time.sleep(float(os.environ.get("BPICERT_TEST_UNIT_SLEEP", "0")))
+    if os.environ.get("BPICERT_TEST_BOGUS") and spec.name.startswith("bogus"):
+        import pyarrow as pa
+        return pa.table({"bogus": [1]})  # a valid Arrow table the merge cannot use
     return pipeline.compute_unit(spec, unit_id)
 """
 

@@ -47,3 +47,19 @@ def test_poison_unit_fails_its_job_and_others_keep_running(
     assert len(failed) == 2
     # the workers survived their unit's exception
     assert all(procs.procs[w].poll() is None for w in ("worker-0", "worker-1"))
+
+
+def test_unmergeable_results_fail_the_job_with_the_reason(cluster, procs, tmp_path, job_spec):
+    text = job_spec.read_text()
+    bogus = tmp_path / "bogus.toml"
+    bogus.write_text(re.sub(r'(?m)^name\s*=\s*".*"$', 'name = "bogus-job"', text, count=1))
+    cluster.router()
+    cluster.coordinator()
+    cluster.aggregator()
+    cluster.worker(0, env={"BPICERT_TEST_BOGUS": "1"})
+    job = cluster.wait(cluster.submit(bogus))
+    assert job.state == "failed"
+    assert job.reason.startswith("certificate merge failed: ")
+    assert job.units_done == job.units_total
+    assert not (cluster.out / job.job_id).exists()
+    assert procs.procs["aggregator"].poll() is None
