@@ -94,20 +94,25 @@ def _mode(reg, k, x0, tau, lam, vinv, vb):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _eval(reg, x0, tau, lam, vec, vinv, vb, out):  # noqa: ANN001, ANN202
-    """x(τ) in regime ``reg`` from x0 (exact, via the eigen-decomposition)."""
+def _eval(reg, x0, tau, lam, vec, vinv, vb, out, row):  # noqa: ANN001, ANN202
+    """out[row] = x(τ) in regime ``reg`` from x0 (exact, via the eigen-decomposition)."""
     y0 = _mode(reg, 0, x0, tau, lam, vinv, vb)
     y1 = _mode(reg, 1, x0, tau, lam, vinv, vb)
     y2 = _mode(reg, 2, x0, tau, lam, vinv, vb)
     for i in range(3):
-        out[i] = (vec[reg, i, 0] * y0 + vec[reg, i, 1] * y1 + vec[reg, i, 2] * y2).real
+        out[row, i] = (vec[reg, i, 0] * y0 + vec[reg, i, 1] * y1 + vec[reg, i, 2] * y2).real
 
 
 @numba.njit(cache=True)
-def _apply(pm, x0, out):  # noqa: ANN001, ANN202
-    """out = Φ x0 + γ for a precomputed augmented transition matrix ``pm`` (3, 4)."""
+def _apply(pre, reg, lev, k, x0, pts):  # noqa: ANN001, ANN202
+    """pts[k] = Φ x0 + γ for the precomputed augmented transition matrix pre[reg, lev, k]."""
     for i in range(3):
-        out[i] = pm[i, 0] * x0[0] + pm[i, 1] * x0[1] + pm[i, 2] * x0[2] + pm[i, 3]
+        pts[k, i] = (
+            pre[reg, lev, k, i, 0] * x0[0]
+            + pre[reg, lev, k, i, 1] * x0[1]
+            + pre[reg, lev, k, i, 2] * x0[2]
+            + pre[reg, lev, k, i, 3]
+        )
 
 
 @numba.njit(cache=True)
@@ -120,8 +125,8 @@ def _locate(comp, reg, x0, ta, tb, fa, target, ftol, lam, vec, vinv, vb, amat, b
     sa = fa > 0.0
     tau = 0.5 * (ta + tb)
     for _ in range(100):
-        _eval(reg, x0, tau, lam, vec, vinv, vb, tmp)
-        f = tmp[comp] - target
+        _eval(reg, x0, tau, lam, vec, vinv, vb, tmp, 0)
+        f = tmp[0, comp] - target
         if abs(f) <= ftol:
             return tau
         if (f > 0.0) == sa:
@@ -130,7 +135,11 @@ def _locate(comp, reg, x0, ta, tb, fa, target, ftol, lam, vec, vinv, vb, amat, b
             tb = tau
         if tb - ta <= 1e-16 * (1.0 + tb):
             return tb
-        df = amat[reg, comp, 0] * tmp[0] + amat[reg, comp, 1] * tmp[1] + amat[reg, comp, 2] * tmp[2]
+        df = (
+            amat[reg, comp, 0] * tmp[0, 0]
+            + amat[reg, comp, 1] * tmp[0, 1]
+            + amat[reg, comp, 2] * tmp[0, 2]
+        )
         df += bvec[reg, comp]
         tn = tau - f / df if df != 0.0 else 0.5 * (ta + tb)
         if not (ta < tn < tb):
@@ -177,8 +186,8 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
     x[2] = w_tf
     phi = 0.0
     pts = np.empty((ns + 1, 3))
-    tmp = np.empty(3)
-    tmp2 = np.empty(3)
+    tmp = np.empty((1, 3))
+    tmp2 = np.empty((1, 3))
     cs = np.empty(ns)
     sn = np.empty(ns)
     fi = np.empty(ns)
@@ -282,11 +291,11 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                 r = rem if last else hl
                 if r == hl:
                     for k in range(ns + 1):
-                        _apply(pre[reg, lev, k], x, pts[k])
+                        _apply(pre, reg, lev, k, x, pts)
                 else:
                     for k in range(ns):
-                        _eval(reg, x, gl_c[k] * r, lam, vec, vinv, vb, pts[k])
-                    _eval(reg, x, r, lam, vec, vinv, vb, pts[ns])
+                        _eval(reg, x, gl_c[k] * r, lam, vec, vinv, vb, pts, k)
+                    _eval(reg, x, r, lam, vec, vinv, vb, pts, ns)
                 new_reg = reg
                 shift = 0.0
                 if steer:
@@ -300,8 +309,8 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                     e_in = x[0]
                     w_in = x[1]
                     for k in range(ns + 1):
-                        ek = pts[k][0]
-                        wk = pts[k][1]
+                        ek = pts[k, 0]
+                        wk = pts[k, 1]
                         tk = gl_c[k] * r if k < ns else r
                         hit = ek < lo - _EV_TOL or ek > hi + _EV_TOL
                         t_hit = tk
@@ -324,10 +333,10 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                                 bvec,
                                 tmp,
                             )  # noqa: E501
-                            _eval(reg, x, tm, lam, vec, vinv, vb, tmp2)
-                            if tmp2[0] < lo - _EV_TOL or tmp2[0] > hi + _EV_TOL:
+                            _eval(reg, x, tm, lam, vec, vinv, vb, tmp2, 0)
+                            if tmp2[0, 0] < lo - _EV_TOL or tmp2[0, 0] > hi + _EV_TOL:
                                 hit = True
-                                ek = tmp2[0]
+                                ek = tmp2[0, 0]
                                 t_hit = tm
                         if hit:
                             up = ek > hi
@@ -352,8 +361,8 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                             r = tau
                             last = False
                             for kk in range(ns):
-                                _eval(reg, x, gl_c[kk] * r, lam, vec, vinv, vb, pts[kk])
-                            _eval(reg, x, r, lam, vec, vinv, vb, pts[ns])
+                                _eval(reg, x, gl_c[kk] * r, lam, vec, vinv, vb, pts, kk)
+                            _eval(reg, x, r, lam, vec, vinv, vb, pts, ns)
                             # which regime the crossing leads to
                             if not clip:
                                 shift = -_TWO_PI if up else _TWO_PI
@@ -382,7 +391,7 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                     cb = math.cos(inc)
                 s_k = _sin_near(inc - inc_b, sb, cb)
                 for k in range(ns):
-                    ph = phi_ref - pts[k][0]
+                    ph = phi_ref - pts[k, 0]
                     cs[k] = math.cos(ph)
                     sn[k] = math.sin(ph)
                     fi[k] = rop * (kdls * cs[k] - drop * s_k)
@@ -418,9 +427,9 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                         e_pts[0] = x[0]
                         for k in range(ns):
                             t_pts[k + 1] = gl_c[k] * r
-                            e_pts[k + 1] = pts[k][0]
+                            e_pts[k + 1] = pts[k, 0]
                         t_pts[ns + 1] = r
-                        e_pts[ns + 1] = pts[ns][0]
+                        e_pts[ns + 1] = pts[ns, 0]
                         if abs(e_pts[0]) <= reach_tol:
                             reached = True
                             t_reach = t
@@ -449,9 +458,9 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                                     reached = True
                                     t_reach = t + tau
                                     break
-                x[0] = pts[ns][0] + shift
-                x[1] = pts[ns][1]
-                x[2] = pts[ns][2]
+                x[0] = pts[ns, 0] + shift
+                x[1] = pts[ns, 1]
+                x[2] = pts[ns, 2]
                 if new_reg != reg or shift != 0.0:
                     lev = 0  # ω_ref switched: resolve the fast actuator transient again
                 elif lev < n_lev - 1:
