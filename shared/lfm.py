@@ -64,9 +64,10 @@ __all__ = [
 F = NDArray[np.float64]
 
 #: delays below this (min, 6 ms) are integrated as zero delay: a grid step would have to be
-#: that short, and the difference is far below the accuracy contract
+#: that short, and the difference is far below the accuracy contract (measured 9e-8 rad at
+#: τ = 1e-4 min, ROP 400 ft/h, degree gains)
 TINY_DELAY_MIN = 1e-4
-#: ω·h of the RK4 step at the reference amplitude (tuned against the reference, see tests)
+#: λ·h of the RK4 step at the reference amplitude (chosen against the reference, see step_size)
 _OMEGA_H = 0.15
 _H_MAX = 1.0  # min; bounds the step where the loop is very slow
 
@@ -75,18 +76,16 @@ def step_size(batch: Batch, options: SimOptions) -> F:
     """The RK4 target step per sample, shape ``(n,)``, min (before it is fitted to τ_d).
 
     The fastest closed-loop rate of either channel, λ = a k_p p + √(a k_i p) with
-    a = V_rop K_dls and p the largest loop-gain multiplier on the way (K_b/sin θ_inc for the
-    azimuth, 1 for the inclination), bounds how fast the trajectory turns; RK4's error scales
-    as (λh)⁴ times the size of the transient, so h = ω_h/λ · (0.015 rad / size)^¼.
+    a = V_rop K_dls and p the largest loop-gain multiplier on the way (1/sin θ_inc for the
+    azimuth — the BPI's K_b ≤ 1 only lowers it, so it is left out —, 1 for the inclination),
+    bounds how fast the trajectory turns; RK4's error scales as (λh)⁴ times the size of the
+    transient, so h = ω_h/λ · (0.015 rad / size)^¼, at most ``_H_MAX``. ω_h = 0.15 keeps
+    random draws over the envelope ~10× inside the 1e-6 rad contract (tests/test_lfm.py).
     """
     a = batch.rop * batch.kdls
     inc_lo = np.minimum(batch.inc0, batch.inc0 + batch.step_inc)
     s = np.sin(np.maximum(inc_lo, options.min_inclination))
     p_azi = 1.0 / s
-    if options.controller == "bpi":
-        from bpicert.shared.series import bpi_gain
-
-        p_azi = p_azi * np.maximum(bpi_gain(0.5 * math.pi - inc_lo, options.compensator_terms), 1.0)
     lam_inc = a * np.abs(batch.kpi) + np.sqrt(a * np.abs(batch.kii))
     lam_azi = a * np.abs(batch.kpa) * p_azi + np.sqrt(a * np.abs(batch.kia) * p_azi)
     lam = np.maximum(np.maximum(lam_inc, lam_azi), 1e-12)
