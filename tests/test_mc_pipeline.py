@@ -208,7 +208,9 @@ def test_verdicts_and_worst_counterexample(reference) -> None:  # noqa: ANN001
             assert r.verdict == "violated"
             worst = (
                 rows[~rows.passed]
-                .sort_values(["severity", "sample"], ascending=[False, True])
+                .sort_values(
+                    ["severity", "max_abs_err_rad", "sample"], ascending=[False, False, True]
+                )
                 .iloc[0]
             )
             assert r.worst_sample == worst["sample"]

@@ -87,5 +87,5 @@ def test_criteria_first_failure_and_severity() -> None:
         "max_saturated",
     ]
     # severity: the worst metric / limit ratio; > 1 exactly on failures
-    np.testing.assert_allclose(severity[[0, 2, 4, 5]], [0.4, 2.0, 1.2, 3.0])
-    assert np.isinf(severity[1]) and np.isinf(severity[3])
+    np.testing.assert_allclose(severity[[0, 2, 3, 4, 5]], [0.4, 2.0, 1e6, 1.2, 3.0])
+    assert np.isinf(severity[1])  # a non-OK status is worse than anything else

@@ -12,9 +12,11 @@ Criteria are checked in a fixed order and the first one that fails is recorded:
 
 The *severity* of a trajectory orders counterexamples: ``inf`` for a non-OK status,
 else the largest ratio metric / limit over the criteria that have a limit (max_abs_err,
-settle_within, max_overshoot, max_saturated; a trajectory that never settles counts as
-``inf``). It is > 1 exactly when a criterion failed, so the worst counterexample is the
-failed sample that misses its limits by the largest factor.
+settle_within, max_overshoot, max_saturated; a metric that is infinite or NaN, e.g. a
+trajectory that never settles, counts as :data:`NEVER` = 1e6 times its limit, so that a
+non-OK status stays the worst). It is > 1 exactly when a criterion failed, so the worst
+counterexample is the failed sample that misses its limits by the largest factor; ties
+are broken by the larger max_abs_err_rad (see :mod:`bpicert.shared.mc.merge`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ from bpicert.shared.mc.spec import Criteria
 from numpy.typing import NDArray
 
 __all__ = ["CRITERIA", "evaluate"]
+
+#: the ratio metric / limit given to a metric that is infinite or NaN (never settled, …)
+NEVER = 1e6
 
 CRITERIA = ("diverged", "max_abs_err", "settle_within", "max_overshoot", "max_saturated")
 
@@ -61,7 +66,7 @@ def evaluate(
                 ratios.append(value / limit)
             elif limit == 0:
                 ratios.append(np.where(value > 0, np.inf, 0.0))
-        r = np.stack([np.where(np.isnan(x), np.inf, x) for x in ratios])
+        r = np.stack([np.where(np.isfinite(x), x, NEVER) for x in ratios])
         severity = np.where(status != 0, np.inf, r.max(axis=0))
     first: list[str | None] = [None] * status.shape[0]
     for name, mask in zip(CRITERIA, fails, strict=True):

@@ -112,6 +112,11 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
     ctrl_col = np.asarray(samples.column("controller").to_pylist(), dtype=object)
     passed = samples.column("passed").to_numpy(zero_copy_only=False)
     severity = samples.column("severity").to_numpy()
+    max_err = (
+        samples.column("max_abs_err_rad").to_numpy()
+        if "max_abs_err_rad" in samples.column_names
+        else np.zeros(len(severity))
+    )
     failed = samples.column("failed_criterion").to_pylist()
     param_cols = [p.column for p in PARAMETERS.values()]
     params = {c: samples.column(c).to_numpy() for c in param_cols}
@@ -145,8 +150,9 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
                 worst = None
                 if k:
                     bad = idx[~passed[idx]]
-                    # largest severity, ties to the lowest sample index (bad is sorted)
-                    worst = int(bad[np.argmax(severity[bad])])
+                    # largest severity, then largest error, then lowest sample index
+                    e = np.where(np.isnan(max_err[bad]), np.inf, max_err[bad])
+                    worst = int(bad[np.lexsort((sample_col[bad], -e, -severity[bad]))[0]])
                 row["worst_sample"] = None if worst is None else int(sample_col[worst])
                 row["worst_failed_criterion"] = None if worst is None else failed[worst]
                 row["worst_severity"] = None if worst is None else float(severity[worst])
