@@ -129,6 +129,8 @@ def test_reported_trajectories_are_admissible_and_destabilise(paper_result, tag:
     growth = np.linalg.norm(lsoda_flow(PAPER, beta, n * period, x0, period)) / np.linalg.norm(x0)
     assert growth > 1.0 + 0.5 * n * (rho - 1.0)
     assert growth == pytest.approx(rho**n, rel=1e-7)
+    # the module's own LSODA re-simulation says the same
+    assert ex[f"{tag}resim_growth"] == pytest.approx(rho ** ex[f"{tag}resim_periods"], rel=1e-7)
 
 
 def test_no_destabilising_trajectory_below_the_quadratic_bound() -> None:

@@ -57,10 +57,19 @@ from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
 
-__all__ = ["Trajectory", "expm2", "monodromy", "RampGrid", "search_destabilising", "falsify_rate"]
+__all__ = [
+    "Trajectory",
+    "expm2",
+    "flow",
+    "monodromy",
+    "RampGrid",
+    "search_destabilising",
+    "falsify_rate",
+]
 
 F = NDArray[np.float64]
 PAPER_BETA_MAX = 1.5707  # the paper's rate-polytope claim (SPEC §7)
+RESIM_PERIODS = 20
 _G = math.sqrt(3.0) / 6.0  # Gauss–Legendre nodes at 1/2 ∓ √3/6
 
 
@@ -213,33 +222,52 @@ def _rho(phi: F) -> F:
     return np.max(np.abs(np.linalg.eigvals(phi)), axis=-1)
 
 
-def monodromy(
-    loop: AzimuthLoop, traj: Trajectory, *, method: str = "DOP853", rtol: float = 1e-12
+def flow(
+    loop: AzimuthLoop,
+    traj: Trajectory,
+    x0: F,
+    *,
+    periods: int = 1,
+    method: str = "DOP853",
+    rtol: float = 1e-12,
 ) -> F:
-    """Φ(T) in the loop's own coordinates x = [e_aa, θ_azi] by ``solve_ivp``, segment by segment.
+    """x(periods·T) of ẋ = A(f(β(t))) x from x(0) = x0 by ``solve_ivp``, split at every kink.
 
+    x0 has shape (2,) or (2, k) (several initial states at once), in x = [e_aa, θ_azi].
     Independent of :class:`RampGrid`; integrated in scaled time (1/√a₁) for conditioning.
-    Returns shape (2, 2).
     """
     r, kappa = _scale(loop)
-    bounds = np.cumsum([0.0, traj.dwell_lo, traj.ramp, traj.dwell_hi, traj.ramp]) * r
-    phi = np.eye(2)
+    d = np.diag([1.0, r])
+    z = np.linalg.solve(d, np.asarray(x0, float))
+    shape = z.shape
+    knots = np.cumsum([0.0, traj.dwell_lo, traj.ramp, traj.dwell_hi, traj.ramp]) * r
+    n_col = 1 if z.ndim == 1 else shape[1]
 
     def rhs(tau: float, y: F) -> F:
         p = float(
             lpv_parameter(traj.beta(np.array(tau / r)), loop.controller, loop.compensator_terms)
         )
-        return (_a_scaled(np.array(p), kappa) @ y.reshape(2, 2)).ravel()
+        return (_a_scaled(np.array(p), kappa) @ y.reshape(2, n_col)).ravel()
 
-    for t0, t1 in zip(bounds[:-1], bounds[1:], strict=True):
-        if t1 <= t0:
-            continue
-        sol = solve_ivp(rhs, (t0, t1), phi.ravel(), method=method, rtol=rtol, atol=rtol * 1e-2)
-        if not sol.success:
-            raise RuntimeError(f"solve_ivp {method} failed: {sol.message}")
-        phi = sol.y[:, -1].reshape(2, 2)
-    d = np.diag([1.0, r])
-    return d @ phi @ np.linalg.inv(d)
+    y = z.ravel()
+    for k in range(periods):
+        off = k * knots[-1]
+        for t0, t1 in zip(knots[:-1], knots[1:], strict=True):
+            if t1 <= t0:
+                continue
+            atol = rtol * 1e-2 * max(float(np.abs(y).max()), 1e-300)
+            sol = solve_ivp(rhs, (off + t0, off + t1), y, method=method, rtol=rtol, atol=atol)
+            if not sol.success:
+                raise RuntimeError(f"solve_ivp {method} failed: {sol.message}")
+            y = sol.y[:, -1]
+    return d @ y.reshape(shape)
+
+
+def monodromy(
+    loop: AzimuthLoop, traj: Trajectory, *, method: str = "DOP853", rtol: float = 1e-12
+) -> F:
+    """Φ(T) in the loop's own coordinates x = [e_aa, θ_azi], shape (2, 2) (see :func:`flow`)."""
+    return flow(loop, traj, np.eye(2), method=method, rtol=rtol)
 
 
 def _unpack(x: F, grid: RampGrid, beta_bar: float) -> tuple[F, F, F, F]:
@@ -479,6 +507,12 @@ def falsify_rate(
         t, b = v.traj.samples()
         matrices[f"{tag}trajectory_t_min"], matrices[f"{tag}trajectory_beta_rad"] = t, b
         matrices[f"{tag}monodromy"] = v.phi
+        # re-simulation with a third integrator from the growing eigenvector: x(kT) = ρᵏ x₀
+        lam, vec = np.linalg.eig(v.phi)
+        x0 = np.real(vec[:, int(np.argmax(np.abs(lam)))])
+        xk = flow(loop, v.traj, x0, periods=RESIM_PERIODS, method="LSODA", rtol=1e-11)
+        extra[f"{tag}resim_growth"] = float(np.linalg.norm(xk) / np.linalg.norm(x0))
+        extra[f"{tag}resim_periods"] = RESIM_PERIODS
     status = LmiStatus.NOT_CERTIFIED if best else LmiStatus.INACCURATE
     margins = {"spectral_radius_excess": best.rho - 1.0 - rho_margin} if best else {}
     return LmiResult(
@@ -496,6 +530,11 @@ def falsify_rate(
             f"destabilising admissible β(t) with max β = {best.traj.beta_hi:.4f} rad "
             f"(period {best.traj.period:.4g} min, ρ − 1 = {best.rho - 1.0:.3g})"
             if best
-            else f"no destabilising trajectory found for β̄ ≤ {top:.4f} rad (proves nothing)"
+            else (
+                f"β̄ = {top:.4f} rad is within the quadratic bound {stable:.4f} rad ({source}): "
+                "a common quadratic Lyapunov function rules out any destabilising β(t)"
+                if top <= stable
+                else f"no destabilising trajectory found for β̄ ≤ {top:.4f} rad (proves nothing)"
+            )
         ),
     )
