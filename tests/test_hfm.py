@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from dataclasses import replace
 
@@ -271,8 +270,6 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
     short of D·K_dls. Letting ω̂_tf·t_cycle and k_vi·t_cycle grow makes the actuator ideal on
     the cycle's time scale, which is what "approaches the LFM" needs.
     """
-    if importlib.util.find_spec("bpicert.shared.lfm") is None:  # pragma: no cover
-        pytest.skip("bpicert.shared.lfm has not landed yet")
     from bpicert.shared.lfm import simulate_lfm
 
     b = Batch.from_scalars(
@@ -301,5 +298,6 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
         h = simulate_hfm(b, replace(o, actuator=act))
         assert np.all(h.status == SampleStatus.OK)
         errs.append(max(np.max(np.abs(h.inc - lfm.inc)), np.max(np.abs(h.azi - lfm.azi))))
+    # measured: 4.5e-2, 3.2e-3, 1.1e-3, 3.9e-4 rad (with ω̂_tf, k_vi fixed: 4.5e-2, 3.1e-2, 4.2e-2, 7.1e-2)
     assert all(e1 < e0 for e0, e1 in zip(errs, errs[1:], strict=False)), errs
     assert errs[-1] < 0.2 * errs[0], errs
