@@ -298,6 +298,7 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
         h = simulate_hfm(b, replace(o, actuator=act))
         assert np.all(h.status == SampleStatus.OK)
         errs.append(max(np.max(np.abs(h.inc - lfm.inc)), np.max(np.abs(h.azi - lfm.azi))))
-    # measured: 4.5e-2, 3.2e-3, 1.1e-3, 3.9e-4 rad (with ω̂_tf, k_vi fixed: 4.5e-2, 3.1e-2, 4.2e-2, 7.1e-2)
+    # measured: 4.5e-2, 3.2e-3, 1.1e-3, 3.9e-4 rad
+    # (with ω̂_tf and k_vi held fixed instead: 4.5e-2, 3.1e-2, 4.2e-2, 7.1e-2 — no convergence)
     assert all(e1 < e0 for e0, e1 in zip(errs, errs[1:], strict=False)), errs
     assert errs[-1] < 0.2 * errs[0], errs
