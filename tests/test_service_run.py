@@ -97,7 +97,7 @@ def test_run_writes_certificate_and_replaces_it(procs, tmp_path, job_spec, refer
         assert res.returncode == 0, res.stderr[-2000:]
         lines = res.stdout.splitlines()
         assert lines[0] == str(out)
-        assert "regions:" in lines[1]
+        assert " certified, " in lines[1] and " violated, " in lines[1]
         assert tables_equal(read_certificate(out), read_certificate(reference_certificate))
     leftovers = [p.name for p in tmp_path.iterdir() if p.name != "cert" and p.name != "logs"]
     assert leftovers == []

@@ -292,12 +292,25 @@ def cancel(connect: tuple[str, ...], config_file: str | None, namespace: str, jo
 
 
 def _summary(cert_dir: Path) -> str:
-    import pandas as pd
+    """Verdict counts per fidelity x controller (the report's summary; no figures)."""
+    from bpicert.shared.mc.pipeline import read_certificate
 
-    regions = pd.read_parquet(cert_dir / "regions.parquet")
-    counts = regions["verdict"].value_counts()
-    parts = [f"{counts.get(v, 0)} {v}" for v in ("certified", "violated", "inconclusive")]
-    return f"{len(regions)} regions: " + ", ".join(parts)
+    data = read_certificate(cert_dir)
+    try:
+        from bpicert.shared.mc.report import summarize
+    except ImportError:
+        counts = data.regions["verdict"].value_counts()
+        return f"{len(data.regions)} regions: " + ", ".join(
+            f"{counts.get(v, 0)} {v}" for v in ("certified", "violated", "inconclusive")
+        )
+    lines = []
+    for c in summarize(data)["counts"]:
+        lines.append(
+            f"{c['fidelity']}/{c['controller']}: {c['certified']} certified, "
+            f"{c['violated']} violated, {c['inconclusive']} inconclusive of {c['cells']} "
+            f"cells; LMI certified {c['lmi_certified']}"
+        )
+    return "\n".join(lines)
 
 
 @click.command("run")
