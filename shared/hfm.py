@@ -21,23 +21,38 @@ does not depend on the scaling). With ``saturate=True`` the virtual control itse
 to |U| ≤ 1 (that is what ``u_inc``/``u_azi`` report) and the integrators use the
 conditional-integration anti-windup of :func:`~bpicert.shared.controllers.integrator_rates`;
 with ``saturate=False`` U is reported unscaled and the integrators always integrate. This
-is the "LFM with saturation on" that the HFM approaches as T_a → 0, k_p → ∞, t_cycle → 0.
+is the "LFM with saturation on" that the HFM approaches — provided the actuator becomes ideal
+on the cycle's time scale: besides T_a → 0, k_p → ∞, t_cycle → 0 (SPEC §6) that needs
+ω̂_tf·t_cycle → ∞ and k_vi·t_cycle → ∞, otherwise turning to φ_ref (up to π/ω̂_tf plus the
+velocity loop's slow mode (1 + k_vp)/k_vi) eats the shrinking steer phase and a neutral phase
+shorter than a turn stops averaging out (``tests/test_hfm.py`` shows both).
 
 Method (why it is fast, and exact where it matters)
 ---------------------------------------------------
-The actuator does not depend on the attitude. Between switches (phase change, entering or
-leaving the rate limit, the wrap of φ_ref − φ through ±π) it is a linear system with
-constant input, solved exactly (precomputed transition matrices for the standard step, the
-eigen-decomposition for any other duration, Newton on the exact solution for the switching
-times). The borehole is driven by cos φ(t), sin φ(t) and moves < 1e-3 rad per cycle; it is
-integrated by 4-stage Gauss–Legendre collocation (order 8) on the exact toolface, in steps
-of ``step`` (default 0.25 s, a quarter turn of the neutral rotation) whose ends land on
-every switch, on the measurement instant t − τ_d and on the output times. The only
-discretisation error is that quadrature's; ``tests/test_hfm_accuracy.py`` measures it
-against the same model at a 10× smaller step and against a straightforward fixed-step RK4
-of all states (:mod:`bpicert.shared.hfm_reference`).
+The actuator does not depend on the attitude. Between switches of ω_ref (phase change,
+entering or leaving the rate limit, the wrap of φ_ref − φ through ±π) it is a linear system
+with constant input, solved exactly: precomputed transition matrices for the standard
+steps, the eigen-decomposition for any other duration, safeguarded Newton on the exact
+solution for the switching times (also inside a dip of φ_ref − φ between two evaluation
+points, where a crossing could hide). The borehole is driven by cos φ(t), sin φ(t) and
+moves < 1e-3 rad per cycle; it is integrated by 4-stage Gauss–Legendre collocation (order 8,
+two fixed-point sweeps for the weak θ_inc dependence) on the exact toolface values, in steps
+of ``step`` (default 0.25 s, a quarter turn of the free rotation) graded ⅛, ¼, ½, 1 after
+every switch (the actuator's fast mode, ≈25 s⁻¹ with Table 4), with step ends on every
+switch, on the measurement instant t − τ_d and on the output times. The only discretisation
+error is that quadrature's.
 
-The kernel is compiled by numba (``cache=True``), one sample after another on one core.
+Measured (``tests/test_hfm_accuracy.py``): against the same model at a 10× smaller step,
+≤ 1e-8 rad over 400 min on the paper scenario and ≤ 4e-6 rad on random envelope draws with
+gains up to the degree reading; against the plain RK4 of all states
+(:mod:`bpicert.shared.hfm_reference`) ~1e-11 rad per cycle. Beyond that the closed loop
+itself amplifies differences: D moves φ at the next steer start by ω̂_tf·t_cycle·ΔD (63 rad
+per unit of D), so with gains far above the degree reading (≳ 10×) two runs that differ by
+1e-12 part after tens of minutes; no integrator can do better there.
+
+The kernel (:mod:`bpicert.shared.hfm_kernels`) is compiled by numba (``cache=True``), one
+sample after another on one core: ~25 ms per 400-min trajectory on the shared machine
+(``benchmarks/bench_hfm.py``).
 """
 
 from __future__ import annotations

@@ -12,8 +12,10 @@ Only what RK4 cannot do blindly is treated specially, per sample:
 - the wrap of φ_ref − φ through ±π (a jump of 2π k_p in ω_ref) is located inside the step
   on the step's cubic Hermite interpolant of φ − φ_ref and the step is redone up to it.
 
-The rate limit clip(·, ±ω̂_tf) is continuous and left to RK4. Output times must be
-multiples of ``dt``. Cost: about 100 numpy operations per step, whatever the batch size.
+The rate limit clip(·, ±ω̂_tf) is continuous and left to RK4. A wrap crossing is only seen
+at step ends, so one hidden in a dip of φ_ref − φ shorter than a step (depth ≲ 1e-5 rad at
+1 ms) is missed; the fast simulator looks inside such dips. Output times must be multiples of
+``dt``. Cost: about 100 numpy operations per step, whatever the batch size.
 """
 
 from __future__ import annotations
