@@ -151,6 +151,11 @@ class Aggregator:
                 return  # stopping; the restart re-announces from disk
             except Rejected as exc:
                 self.log.error("done-rejected", job_id=job_id, error=str(exc)[:300])
+                unknown = str(exc).startswith(("job_id: unknown job", "unit_id: job"))
+                if isinstance(msg, m.UnitDone) and unknown:
+                    # the coordinator does not know this job/unit: it can never count,
+                    # so it must not sit in .partial forever
+                    _unit_file(self.partial / job_id, msg.unit_id).unlink(missing_ok=True)
                 continue
             if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in (
                 "done",

@@ -106,12 +106,17 @@ class Worker:
 
     # -- leases --------------------------------------------------------------------------
     def _renew_loop(self) -> None:
-        # runs until the main loop has finished, so a draining worker keeps its lease
-        while not self.finished.wait(max(0.05, self.lease_seconds / 4)):
+        # runs until the main loop has finished, so a draining worker keeps its lease;
+        # ticks often so a lease granted just now (its length known only from the grant)
+        # is renewed at a quarter of its duration, never a stale longer period
+        last = 0.0
+        while not self.finished.wait(0.05):
             with self.lock:
                 ids = tuple(self.held)
-            if not ids:
+            now = time.monotonic()
+            if not ids or now - last < self.lease_seconds / 4:
                 continue
+            last = now
             try:
                 reply = request(
                     self.session,
