@@ -9,7 +9,7 @@ Two comparisons:
 2. The fast simulator against the straightforward fixed-step RK4 of *all* states
    (:mod:`bpicert.shared.hfm_reference`, an independent implementation of the same model),
    over a few minutes — RK4 at a few ms costs ~10 s per simulated minute — on the same kinds of
-   samples. The error per cycle it shows (≈1e-10 rad) is what accumulates in (1): 2400 cycles
+   samples. The error per cycle it shows (≈1e-12 rad) is what accumulates in (1): 2400 cycles
    of it stay far below 1e-5 rad unless the closed loop amplifies it, which (1) covers.
 """
 
@@ -98,7 +98,7 @@ def test_random_draws_against_a_10x_smaller_step(saturate: bool) -> None:
     assert np.all(np.abs(b.delay / (10 / 60) - np.rint(b.delay / (10 / 60))) > 1e-3)
     o = SimOptions(horizon=400.0, dt_out=1.0, saturate=saturate)
     err = _against_finer(b, o)
-    assert err < CONTRACT, err  # measured ≈1e-6 rad at worst
+    assert err < CONTRACT, err  # measured 5e-9 / 1.1e-8 rad (other draws: up to 4e-6)
 
 
 @pytest.mark.slow
@@ -135,9 +135,9 @@ def test_against_the_straightforward_rk4_of_all_states() -> None:
     assert d.min() < 0.01 and d.max() == 1.0 and np.any((d > 0.99) & (d < 1.0))
     err = _max_err(fast, ref)
     n_cycles = 12
-    assert err < 1e-7, err  # measured 2e-9 rad, i.e. ~2e-10 rad per cycle
+    assert err < 1e-9, err  # measured 1.4e-11 rad, i.e. ~1e-12 rad per cycle
     assert err / n_cycles * 2400 < CONTRACT
     # the controller saw the same measurements: duty and toolface per cycle agree
-    assert np.allclose(d, ref.extras["cycle_duty"], rtol=0, atol=1e-7)
+    assert np.allclose(d, ref.extras["cycle_duty"], rtol=0, atol=1e-8)  # measured 1.3e-10
     tf = np.angle(np.exp(1j * (fast.extras["toolface_actual"] - ref.extras["toolface_actual"])))
-    assert np.max(np.abs(tf)) < 1e-4
+    assert np.max(np.abs(tf)) < 1e-6  # measured 8e-9 rad
