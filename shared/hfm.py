@@ -45,7 +45,7 @@ error is that quadrature's.
 Measured (``tests/test_hfm_accuracy.py``): against the same model at a 10× smaller step,
 ≤ 1e-8 rad over 400 min on the paper scenario and ≤ 4e-6 rad on random envelope draws with
 gains up to the degree reading; against the plain RK4 of all states
-(:mod:`bpicert.shared.hfm_reference`) ~1e-11 rad per cycle. Beyond that the closed loop
+(:mod:`bpicert.shared.hfm_reference`) ~1e-12 rad per cycle. Beyond that the closed loop
 itself amplifies differences: D moves φ at the next steer start by ω̂_tf·t_cycle·ΔD (63 rad
 per unit of D), so with gains far above the degree reading (≳ 10×) two runs that differ by
 1e-12 part after tens of minutes; no integrator can do better there.
