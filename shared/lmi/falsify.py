@@ -455,7 +455,12 @@ def falsify_rate(
         n_rand = n_random if warm is None else max(n_random // 4, 1)
         n_ref = n_refine if warm is None else max(n_refine // 2, 1)
         traj, rho_grid, mu, warm_mu = _search(loop, beta_bar, rng, n_rand, n_ref, None, warm)
-        if rho_grid <= 1.0 + rho_margin:
+        admissible = (
+            0.0 <= traj.beta_lo <= traj.beta_hi <= beta_bar
+            and min(traj.dwell_lo, traj.dwell_hi) >= 0.0
+            and traj.rate <= loop.build_rate
+        )
+        if rho_grid <= 1.0 + rho_margin or not admissible:
             return None, mu, warm_mu
         v = _verify(loop, traj, rho_grid)
         return (v if _destabilising(v, rho_margin) else None), mu, warm_mu
