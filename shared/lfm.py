@@ -25,8 +25,9 @@ on the paper scenario and on random draws.
 
 **With saturation on the 1e-6 rad contract does not hold.** The right-hand side then has
 kinks (D reaching 1) and jumps (conditional integration freezing or releasing an
-integrator, including a sliding mode at U = 0 while the other channel saturates), the grid
-does not land on them and RK4 drops to first order. Measured against the same kernel at a
+integrator). Typically D = 1 becomes a sliding surface — below it the integrators run and
+push D up, above it they freeze — and a fixed-step method chatters across it, so RK4 drops
+to first order (substepping the steps where the branch changes did not help: measured). Measured against the same kernel at a
 32× finer step (20 draws: degree gains ×0.4–1.6, steps up to 0.3 rad, ~6 % of the time
 saturated): max 1.0e-3 rad, median 5e-4 rad at the default step, halving with the step;
 clipping alone (no freezing) contributes 4e-5 rad. Good enough for settle/overshoot criteria
