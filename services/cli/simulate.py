@@ -7,17 +7,17 @@ from typing import Any
 
 import click
 
-# flag -> (Batch field, dimension, default); defaults are the paper's Table 3
-_QUANTITIES: dict[str, tuple[str, str, str]] = {
-    "--rop": ("rop", "speed", "200 ft/h"),
-    "--kdls": ("kdls", "curvature", "8 deg/100ft"),
-    "--drop": ("drop", "curvature", "1 deg/100ft"),
-    "--turn": ("turn", "curvature", "0.5 deg/100ft"),
-    "--delay": ("delay", "time", "4.5 min"),
-    "--inc0": ("inc0", "angle", "30 deg"),
-    "--azi0": ("azi0", "angle", "30 deg"),
-    "--step-inc": ("step_inc", "angle", "0.015 rad"),
-    "--step-azi": ("step_azi", "angle", "0.015 rad"),
+# flag -> (Batch field, dimension, default, meaning); defaults are the paper's Table 3
+_QUANTITIES: dict[str, tuple[str, str, str, str]] = {
+    "--rop": ("rop", "speed", "200 ft/h", "V_rop, rate of penetration"),
+    "--kdls": ("kdls", "curvature", "8 deg/100ft", "K_dls, curvature capability"),
+    "--drop": ("drop", "curvature", "1 deg/100ft", "alpha, drop rate (V_dr = alpha sin inc)"),
+    "--turn": ("turn", "curvature", "0.5 deg/100ft", "V_tr, turn-rate bias"),
+    "--delay": ("delay", "time", "4.5 min", "tau_d, measurement delay"),
+    "--inc0": ("inc0", "angle", "30 deg", "initial inclination"),
+    "--azi0": ("azi0", "angle", "30 deg", "initial azimuth"),
+    "--step-inc": ("step_inc", "angle", "0.015 rad", "inclination set-point step at t = 0"),
+    "--step-azi": ("step_azi", "angle", "0.015 rad", "azimuth set-point step at t = 0"),
 }
 _SI_UNITS = {
     "rop": "m_per_min",
@@ -33,12 +33,12 @@ _SI_UNITS = {
 
 
 def _quantity_options(func: Any) -> Any:
-    for flag, (_, dim, default) in reversed(_QUANTITIES.items()):
+    for flag, (_, dim, default, meaning) in reversed(_QUANTITIES.items()):
         func = click.option(
             flag,
             default=default,
             show_default=True,
-            help=f"{dim.replace('_', ' ')} with its unit",
+            help=f"{meaning} ({dim.replace('_', ' ')} with its unit)",
         )(func)
     return func
 
@@ -98,10 +98,14 @@ def _summary(result: Any, settle_band: float) -> list[str]:
 @_quantity_options
 @click.option("--horizon", default="400 min", show_default=True, help="time with its unit")
 @click.option("--dt-out", default="1 min", show_default=True, help="output step, time with unit")
-@click.option("--kpi", type=float, default=0.15, show_default=True, help="acts on errors in rad")
-@click.option("--kii", type=float, default=0.01, show_default=True)
-@click.option("--kpa", type=float, default=0.13, show_default=True)
-@click.option("--kia", type=float, default=0.01, show_default=True)
+@click.option("--kpi", type=float, default=0.15, show_default=True,
+              help="inclination proportional gain (on errors in rad)")  # fmt: skip
+@click.option("--kii", type=float, default=0.01, show_default=True,
+              help="inclination integral gain, 1/min")  # fmt: skip
+@click.option("--kpa", type=float, default=0.13, show_default=True,
+              help="azimuth proportional gain")  # fmt: skip
+@click.option("--kia", type=float, default=0.01, show_default=True,
+              help="azimuth integral gain, 1/min")  # fmt: skip
 @click.option("--compensator-terms", type=int, default=3, show_default=True, help="BPI N_c")
 @click.option("--saturate/--no-saturate", default=False, show_default=True)
 @click.option(
@@ -128,7 +132,7 @@ def simulate(**kw: Any) -> None:
     from bpicert.shared.units import parse_quantity
 
     values: dict[str, float] = {}
-    for flag, (name, dim, _) in _QUANTITIES.items():
+    for flag, (name, dim, _, _) in _QUANTITIES.items():
         values[name] = parse_quantity(kw[flag[2:].replace("-", "_")], dim, field=flag)
     horizon = parse_quantity(kw["horizon"], "time", field="--horizon")
     dt_out = parse_quantity(kw["dt_out"], "time", field="--dt-out")
