@@ -3,8 +3,10 @@
 Both run in this process on one core, on the same 64 envelope draws. The fast simulator runs
 the full 400 min; the RK4 baseline (all states, 5 ms, numpy over the 64 samples) runs a
 shorter horizon and is scaled linearly (its cost per step does not depend on the state).
-The fast simulator's accuracy at the same settings is printed next to its cost: the largest
-deviation from the same model at a 10× smaller step, over 400 min, on a few of the draws.
+A compiled (numba) version of the same plain RK4, without event location, is timed too, so
+the ratio does not rest on numpy's per-call overhead. The fast simulator's accuracy at the
+same settings is printed next to its cost: the largest deviation from the same model at a
+10× smaller step, over 400 min, on a few of the draws.
 """
 
 from __future__ import annotations
@@ -39,6 +41,50 @@ def _draws(n: int):  # noqa: ANN202
     )
 
 
+def _compiled_rk4():  # noqa: ANN202
+    """The straightforward integration compiled: RK4 of all five states at a fixed step, the
+    controller once per cycle, wrap and clip evaluated inside the right-hand side (no event
+    location, no step splitting). Used for its cost only: one sample, one core."""
+    import numba
+
+    @numba.njit(cache=True)
+    def run(p, act, n_cyc, m):  # noqa: ANN001, ANN202
+        rop, kdls, drop, turn, kpi, kii, kpa, kia, r_inc, r_azi = p
+        ta, kvp, kvi, kp, w, t_c = act
+        h = t_c / m
+        y = np.array([r_inc - 0.015, r_azi - 0.015, 0.0, w, w / kvi])
+        k = np.empty((4, 5))
+        yy = np.empty(5)
+        i_inc = i_azi = 0.0
+        for _c in range(n_cyc):
+            e_inc, e_azi = r_inc - y[0], r_azi - y[1]
+            u_inc, u_azi = kpi * e_inc + kii * i_inc, kpa * e_azi + kia * i_azi
+            i_inc += e_inc * t_c
+            i_azi += e_azi * t_c
+            duty, phi_ref = min(1.0, math.hypot(u_inc, u_azi)), math.atan2(u_azi, u_inc)
+            for s in range(m):
+                for stage in range(4):
+                    f = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
+                    for q in range(5):
+                        yy[q] = y[q] + f * k[stage - 1, q] if stage > 0 else y[q]
+                    steer = (
+                        s + (0.0 if stage == 0 else 0.5 if stage < 3 else 1.0)
+                    ) * h < duty * t_c
+                    e = (phi_ref - yy[2] + math.pi) % (2 * math.pi) - math.pi
+                    w_ref = min(max(kp * e, -w), w) if steer else w
+                    sn = math.sin(yy[0])
+                    k[stage, 0] = rop * (kdls * math.cos(yy[2]) - drop * sn)
+                    k[stage, 1] = rop * (kdls * math.sin(yy[2]) - turn) / sn
+                    k[stage, 2] = yy[3]
+                    k[stage, 3] = (kvp * (w_ref - yy[3]) + kvi * yy[4] - yy[3]) / ta
+                    k[stage, 4] = w_ref - yy[3]
+                for q in range(5):
+                    y[q] += h / 6.0 * (k[0, q] + 2.0 * k[1, q] + 2.0 * k[2, q] + k[3, q])
+        return y
+
+    return run
+
+
 def _best(fn, repeat: int) -> float:  # noqa: ANN001
     best = math.inf
     for _ in range(repeat):
@@ -62,6 +108,17 @@ def main() -> None:
     base = _best(lambda: simulate_hfm_reference(batch, base_opts, dt=BASELINE_DT), repeat=1)
     base = base / N_SAMPLES * (HORIZON / BASELINE_HORIZON)
 
+    rk4 = _compiled_rk4()
+    act = opts.actuator
+    act_arr = np.array([act.t_a, act.k_vp, act.k_vi, act.k_p, act.w_tf, act.t_cycle])
+    m = int(round(act.t_cycle / BASELINE_DT))
+    names = ("rop", "kdls", "drop", "turn", "kpi", "kii", "kpa", "kia", "inc0", "azi0")
+    p0 = np.array([float(getattr(batch, k)[0]) for k in names])
+    p0[8:] += [batch.step_inc[0], batch.step_azi[0]]  # references
+    rk4(p0, act_arr, 1, m)  # compile
+    n_cyc = 60  # 10 min
+    comp = _best(lambda: rk4(p0, act_arr, n_cyc, m), repeat=2) * (HORIZON / (n_cyc * act.t_cycle))
+
     few = batch.take(np.arange(4))
     h = default_step(opts.actuator)
     a, b = simulate_hfm(few, opts), simulate_hfm(few, opts, step=h / 10)
@@ -75,7 +132,10 @@ def main() -> None:
     print(f"RK4 all states 5ms: {base * 1e3:8.0f} ms per 400-min trajectory per core "
           f"(measured over {BASELINE_HORIZON:g} min on the same {N_SAMPLES} draws, "
           f"scaled x{HORIZON / BASELINE_HORIZON:g})")  # fmt: skip
-    print(f"ratio             : {base / fast:8.1f}x  (target >= 20x, and <= 50 ms per trajectory)")
+    print(f"RK4 5ms compiled  : {comp * 1e3:8.0f} ms per 400-min trajectory per core "
+          f"(numba, one sample, no event location; measured over 10 min, scaled x40)")  # fmt: skip
+    print(f"ratio             : {base / fast:8.1f}x vs numpy RK4, {comp / fast:.1f}x vs compiled "
+          f"RK4  (target >= 20x, and <= 50 ms per trajectory)")  # fmt: skip
 
 
 if __name__ == "__main__":
