@@ -217,3 +217,26 @@ def test_bpi_azimuth_is_more_invariant_across_inclination_than_pi(gain_scale, de
     bpi = azimuth_spread(invariance_study(SimOptions(controller="bpi"), **gains))
     pi = azimuth_spread(invariance_study(SimOptions(controller="pi"), **gains))
     assert bpi < pi
+
+
+def test_saturated_proportional_loop_matches_reference() -> None:
+    # without integrators the saturated law is continuous (kinks where D reaches 1, no
+    # freezing and so no sliding along D = 1): the reference integrates it without trouble
+    g = 4 * DEG_GAINS
+    batch = Batch.from_scalars(
+        2,
+        step_inc=[0.3, -0.2],
+        step_azi=[-0.2, 0.25],
+        kpi=0.15 * g,
+        kii=0.0,
+        kpa=0.13 * g,
+        kia=0.0,
+        drop=0.0,
+        turn=0.0,
+        delay=[4.5, 0.0],
+    )
+    options = SimOptions(saturate=True, init="zero")
+    lfm, ref = simulate_lfm(batch, options), reference_lfm(batch, options)
+    assert np.all((lfm.duty >= 1 - 1e-12).mean(axis=1) > 0.05)  # really saturated
+    # kinks cost RK4 its order: not the 1e-6 contract, but far below any clipping mistake
+    assert _max_err(lfm, ref) < 5e-6
