@@ -36,7 +36,7 @@ steps, the eigen-decomposition for any other duration, safeguarded Newton on the
 solution for the switching times (also inside a dip of φ_ref − φ between two evaluation
 points, where a crossing could hide). The borehole is driven by cos φ(t), sin φ(t) and
 moves < 1e-3 rad per cycle; it is integrated by 4-stage Gauss–Legendre collocation (order 8,
-two fixed-point sweeps for the weak θ_inc dependence) on the exact toolface values, in steps
+one fixed-point sweep for the weak θ_inc dependence) on the exact toolface values, in steps
 of ``step`` (default 0.25 s, a quarter turn of the free rotation) graded ⅛, ¼, ½, 1 after
 every switch (the actuator's fast mode, ≈25 s⁻¹ with Table 4), with step ends on every
 switch, on the measurement instant t − τ_d and on the output times. The only discretisation

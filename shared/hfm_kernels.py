@@ -395,7 +395,9 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                     cs[k] = math.cos(ph)
                     sn[k] = math.sin(ph)
                     fi[k] = rop * (kdls * cs[k] - drop * s_k)
-                for _it in range(2):
+                # one fixed-point sweep: θ_inc moves ≲ 2e-5 rad per step and enters only through
+                # sin θ_inc, so the stage error left is ~1e-4 of that (two sweeps: same to 1e-12)
+                for _it in range(1):
                     for i in range(ns):
                         acc = 0.0
                         for k in range(ns):
