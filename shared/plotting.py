@@ -27,6 +27,11 @@ def _pyplot() -> Any:
     return plt
 
 
+def _wrap(angle: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Into (−π, π]."""
+    return np.pi - np.mod(np.pi - np.asarray(angle, float), 2 * np.pi)
+
+
 def plot_trajectory(
     result: SimResult, path: str | Path, *, sample: int = 0, title: str | None = None
 ) -> Path:
@@ -37,7 +42,8 @@ def plot_trajectory(
     result : SimResult
         From any simulator. ``inc``, ``azi``, ``duty``, ``toolface`` (n, n_t) on ``t`` (min);
         when ``extras["toolface_actual"]`` (n, n_t) exists (the HFM) it is drawn beside the
-        commanded toolface.
+        commanded toolface, and so is ``extras["cycle_toolface_actual"]`` (n, n_cycles) on
+        ``extras["cycle_t"]`` when present. Toolfaces are shown wrapped into (−180°, 180°].
     path : str or Path
         Where the PNG goes.
     sample : int
@@ -61,10 +67,16 @@ def plot_trajectory(
     axes[2].plot(t, result.duty[sample], color="tab:green")
     axes[2].set_ylabel("duty cycle D")
     axes[2].grid(alpha=0.3)
-    axes[3].plot(t, np.unwrap(result.toolface[sample]) * deg, label="commanded")
+    axes[3].plot(t, _wrap(result.toolface[sample]) * deg, label="commanded")
     actual = result.extras.get("toolface_actual")
     if actual is not None and np.shape(actual) == result.inc.shape:
-        axes[3].plot(t, actual[sample] * deg, ".", ms=2, label="actual")
+        axes[3].plot(t, _wrap(actual[sample]) * deg, ".", ms=2, label="actual (at output times)")
+    # the HFM also reports the direction of the curvature each steer phase delivered
+    cyc_t, cyc = result.extras.get("cycle_t"), result.extras.get("cycle_toolface_actual")
+    if cyc_t is not None and cyc is not None and np.shape(cyc) == (result.n, np.size(cyc_t)):
+        axes[3].plot(cyc_t, _wrap(cyc[sample]) * deg, ".", ms=1.5, color="tab:purple",
+                     alpha=0.6, label="delivered, per cycle")  # fmt: skip
+    axes[3].set_ylim(-185, 185)
     axes[3].set_ylabel("toolface (deg)")
     axes[3].set_xlabel("t (min)")
     axes[3].legend(loc="best", fontsize=8)
