@@ -172,3 +172,24 @@ def test_bad_job_is_refused_in_one_line_without_a_certificate(
     assert len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith(f"error: {field}: got ")
     assert not out.exists()
+
+
+def test_safe_region_text_is_exact_not_a_bounding_box() -> None:
+    import pandas as pd
+
+    from bpicert.shared.mc.report import describe_safe
+
+    fph = 0.3048 / 60  # 1 ft/h in m/min
+    cells = pd.DataFrame(
+        {
+            "rop_m_per_min_lo": [100 * fph, 100 * fph, 200 * fph, 200 * fph, 300 * fph],
+            "rop_m_per_min_hi": [200 * fph, 200 * fph, 300 * fph, 300 * fph, 400 * fph],
+            "delay_min_lo": [0.0, 3.0, 0.0, 3.0, 6.0],
+            "delay_min_hi": [3.0, 6.0, 3.0, 6.0, 9.0],
+        }
+    )
+    assert describe_safe(cells, ["rop", "delay"]) == (
+        "rop 100–300 ft/h: delay 0–6 min; rop 300–400 ft/h: delay 6–9 min"
+    )
+    assert describe_safe(cells.iloc[[0, 4]], ["rop"]) == "rop 100–200, 300–400 ft/h"
+    assert describe_safe(cells.iloc[:0], ["rop"]) == "no certified cell"

@@ -52,7 +52,7 @@ def report(directory: Path, out: Path | None, no_figures: bool) -> int:
     )
     for col in ("fidelity", "ctrl", "certified", "violated", "inconcl.", "LMI"):
         t.add_column(col, justify="left" if col in ("fidelity", "ctrl") else "right")
-    t.add_column("certified cells span", ratio=1)
+    t.add_column("certified cells", ratio=1)
     for c, e in zip(summary["counts"], summary["extents"], strict=True):
         t.add_row(
             c["fidelity"],

@@ -75,18 +75,13 @@ def summarize(data: CertificateData) -> dict[str, Any]:
         )
         counts.append(row)
         cert = r[r.verdict == "certified"]
-        ext = {"fidelity": fid, "controller": ctrl, "certified_cells": len(cert)}
-        for axis, _ in spec.regions:
-            col = PARAMETERS[axis].column
-            f, unit = field_factor(axis)
-            if len(cert):
-                ext[axis] = (
-                    float(cert[f"{col}_lo"].min()) / f,
-                    float(cert[f"{col}_hi"].max()) / f,
-                    unit,
-                )
-            else:
-                ext[axis] = None
+        axes = [a for a, _ in spec.regions]
+        ext = {
+            "fidelity": fid,
+            "controller": ctrl,
+            "certified_cells": len(cert),
+            "text": describe_safe(cert, axes),
+        }
         extents.append(ext)
     lmi_rows = []
     lmi = data.lmi
@@ -312,17 +307,59 @@ def plot_worst(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path |
 
 
 def _fmt_extent(ext: dict[str, Any], axes: list[str]) -> str:
-    if not ext["certified_cells"]:
+    return str(ext["text"])
+
+
+def _intervals(pairs: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Union of closed intervals, merged where they touch."""
+    out: list[list[float]] = []
+    for lo, hi in sorted(pairs):
+        if out and lo <= out[-1][1] * (1 + 1e-12) + 1e-300:
+            out[-1][1] = max(out[-1][1], hi)
+        else:
+            out.append([lo, hi])
+    return [(lo, hi) for lo, hi in out]
+
+
+def _span(name: str, ivs: list[tuple[float, float]]) -> str:
+    f, unit = field_factor(name)
+    u = f" {unit}" if unit else ""
+    return f"{name} " + ", ".join(f"{lo / f:.4g}–{hi / f:.4g}" for lo, hi in ivs) + u
+
+
+def describe_safe(cert: Any, axes: list[str]) -> str:
+    """The certified cells as text, exactly (no bounding box) for up to two region axes."""
+    if not len(cert):
         return "no certified cell"
-    out = []
-    for a in axes:
-        lo, hi, unit = ext[a]
-        out.append(f"{a} {lo:.4g}–{hi:.4g}{(' ' + unit) if unit else ''}")
-    return "; ".join(out) if out else "the whole envelope"
+    if not axes:
+        return "the whole envelope"
+    cols = [PARAMETERS[a].column for a in axes]
+    if len(axes) == 1:
+        pairs = list(zip(cert[f"{cols[0]}_lo"], cert[f"{cols[0]}_hi"], strict=True))
+        return _span(axes[0], _intervals(pairs))
+    if len(axes) > 2:
+        return "bounding box: " + "; ".join(
+            _span(a, [(float(cert[f"{c}_lo"].min()), float(cert[f"{c}_hi"].max()))])
+            for a, c in zip(axes, cols, strict=True)
+        )
+    rows: dict[tuple[float, float], list[tuple[float, float]]] = {}
+    for r in cert.to_dict("records"):
+        key = (r[f"{cols[0]}_lo"], r[f"{cols[0]}_hi"])
+        rows.setdefault(key, []).append((r[f"{cols[1]}_lo"], r[f"{cols[1]}_hi"]))
+    groups: list[tuple[list[tuple[float, float]], list[tuple[float, float]]]] = []
+    for key in sorted(rows):
+        ivs = _intervals(rows[key])
+        if groups and groups[-1][1] == ivs and groups[-1][0][-1][1] == key[0]:
+            groups[-1][0].append(key)  # same certified range as the neighbour: merge
+        else:
+            groups.append(([key], ivs))
+    return "; ".join(
+        f"{_span(axes[0], _intervals(keys))}: {_span(axes[1], ivs)}" for keys, ivs in groups
+    )
 
 
-def _dash(x: float) -> str:
-    return "—" if x is None or math.isnan(x) else f"{x:.3g}"
+def _dash(x: float, fmt: str = ".3g") -> str:
+    return "—" if x is None or math.isnan(x) else format(x, fmt)
 
 
 def write_markdown(
@@ -340,7 +377,7 @@ def write_markdown(
         f"{spec.n_required} needed to certify).",
         "",
         "| fidelity | controller | certified | violated | inconclusive | LMI-certified | "
-        "certified cells span |",
+        "certified cells |",
         "|---|---|---|---|---|---|---|",
     ]
     for c, e in zip(summary["counts"], summary["extents"], strict=True):
@@ -361,7 +398,8 @@ def write_markdown(
             )
             lines.append(
                 f"| {name} | {r['controller']} | {r['certified']}/{r['problems']} | "
-                f"{r['beta_max_rad_min']:.4f} | {r['inclination_min_deg_max']:.2f} | "
+                f"{_dash(r['beta_max_rad_min'], '.4f')} | "
+                f"{_dash(r['inclination_min_deg_max'], '.2f')} | "
                 f"{_dash(r.get('delay_max_min_min', math.nan))} |"
             )
     lines += ["", "## Figures", ""]
