@@ -176,7 +176,6 @@ def test_bad_job_is_refused_in_one_line_without_a_certificate(
 
 def test_safe_region_text_is_exact_not_a_bounding_box() -> None:
     import pandas as pd
-
     from bpicert.shared.mc.report import describe_safe
 
     fph = 0.3048 / 60  # 1 ft/h in m/min
