@@ -16,12 +16,20 @@ Two comparisons:
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from bpicert.shared.hfm import default_step, simulate_hfm
 from bpicert.shared.hfm_reference import simulate_hfm_reference
-from bpicert.shared.simulation import DEG_PER_100FT, FT, Batch, SampleStatus, SimOptions
+from bpicert.shared.simulation import (
+    DEG_PER_100FT,
+    FT,
+    Actuator,
+    Batch,
+    SampleStatus,
+    SimOptions,
+)
 
 DEG_GAINS = 180.0 / math.pi
 CONTRACT = 1e-5  # rad
@@ -141,3 +149,27 @@ def test_against_the_straightforward_rk4_of_all_states() -> None:
     assert np.allclose(d, ref.extras["cycle_duty"], rtol=0, atol=1e-8)  # measured 1.3e-10
     tf = np.angle(np.exp(1j * (fast.extras["toolface_actual"] - ref.extras["toolface_actual"])))
     assert np.max(np.abs(tf)) < 1e-6  # measured 8e-9 rad
+
+
+@pytest.mark.slow
+def test_rate_limited_position_loop_against_rk4_and_a_finer_step() -> None:
+    """k_p = 5 s⁻¹ > ω̂_tf/π: the position loop saturates at ±ω̂_tf for |φ_ref − φ| > 72°, so
+    the rate-limit regimes and their switching events are exercised (the RK4 reference just
+    clips inside its right-hand side)."""
+    b = Batch.from_scalars(
+        n=3,
+        inc0=[math.pi / 2, 1.0, 2.0],
+        azi0=math.pi / 2,
+        delay=[0.33, 0.05, 0.71],
+        kpi=0.15 * DEG_GAINS,
+        kii=0.01 * DEG_GAINS,
+        kpa=0.13 * DEG_GAINS,
+        kia=0.01 * DEG_GAINS,
+    )
+    act = replace(Actuator(), k_p=5.0 * 60.0)
+    o = SimOptions(horizon=2.0, dt_out=0.5, saturate=True, actuator=act)
+    fast = simulate_hfm(b, o)
+    finer = simulate_hfm(b, o, step=default_step(act) / 10)
+    ref = simulate_hfm_reference(b, o, dt=0.002 / 60.0)
+    assert _max_err(fast, finer) < 1e-9  # measured 4e-11 rad
+    assert _max_err(fast, ref) < 1e-8  # measured 1.2e-10 rad
