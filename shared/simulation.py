@@ -188,8 +188,8 @@ class SimOptions:
 
     @property
     def t_out(self) -> NDArray[np.float64]:
-        """Output times, shape ``(n_t,)``, min."""
-        n = int(round(self.horizon / self.dt_out))
+        """Output times 0, dt_out, … up to the horizon (never past it), shape ``(n_t,)``, min."""
+        n = int(math.floor(self.horizon / self.dt_out * (1.0 + 1e-12)))
         return np.linspace(0.0, n * self.dt_out, n + 1)
 
 
