@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+
 from bpicert.shared.errors import SchemaError, SpecError
 from bpicert.shared.mc.merge import Certificate
 from bpicert.shared.mc.spec import JobSpec, parse_spec

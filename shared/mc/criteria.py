@@ -24,8 +24,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
-from bpicert.shared.mc.spec import Criteria
 from numpy.typing import NDArray
+
+from bpicert.shared.mc.spec import Criteria
 
 __all__ = ["CRITERIA", "evaluate"]
 

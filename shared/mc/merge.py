@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+
 from bpicert.shared.errors import SchemaError, SpecError
 from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import (
@@ -108,8 +109,9 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
     by_problem = {problems[r["problem"]]: r for r in lmi_rows}
     sample_col = samples.column("sample").to_numpy()
     cell_col = samples.column("cell").to_numpy()
-    fid_col = np.asarray(samples.column("fidelity").to_pylist(), dtype=object)
-    ctrl_col = np.asarray(samples.column("controller").to_pylist(), dtype=object)
+    n_cell = spec.samples_per_cell
+    fid_col = samples.column("fidelity").to_pylist()
+    ctrl_col = samples.column("controller").to_pylist()
     passed = samples.column("passed").to_numpy(zero_copy_only=False)
     severity = samples.column("severity").to_numpy()
     max_err = (
@@ -122,12 +124,22 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
     params = {c: samples.column(c).to_numpy() for c in param_cols}
     level = 1.0 - spec.delta_cell
     out: list[dict] = []
+    block = 0
     for cell in cells:
         geo = cell_geometry(spec, cell)
-        in_cell = cell_col == cell.index
         for fid in spec.fidelity:
             for ctrl in spec.controller:
-                idx = np.flatnonzero(in_cell & (fid_col == fid) & (ctrl_col == ctrl))
+                # samples are concatenated in plan order: each cell × fidelity × controller
+                # is one contiguous block of n_cell rows
+                idx = np.arange(block * n_cell, (block + 1) * n_cell)
+                block += 1
+                if n_cell and not (
+                    (cell_col[idx] == cell.index).all()
+                    and fid_col[idx[0]] == fid == fid_col[idx[-1]]
+                    and ctrl_col[idx[0]] == ctrl == ctrl_col[idx[-1]]
+                ):
+                    where = f"{cell.cell_id}/{fid}/{ctrl}"
+                    raise SchemaError(f"samples of {where} are not in plan order")
                 k = int(np.count_nonzero(~passed[idx]))
                 lo, hi = clopper_pearson(k, len(idx), level)
                 row: dict = {"cell": cell.index, "fidelity": fid, "controller": ctrl}

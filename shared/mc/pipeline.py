@@ -17,6 +17,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pyarrow as pa
+
 from bpicert.shared.mc.certificate import CertificateData, read_certificate, write_certificate
 from bpicert.shared.mc.merge import Certificate, merge_units
 from bpicert.shared.mc.spec import JobSpec, load_spec, parse_spec

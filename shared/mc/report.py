@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from bpicert.shared.mc.certificate import CertificateData
 from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
@@ -259,6 +260,7 @@ def plot_worst(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path |
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from bpicert.shared.mc.sampling import to_batch
     from bpicert.shared.mc.units import sim_options
     from bpicert.shared.simulation import simulate

@@ -13,10 +13,11 @@ so BPI and PI are compared on the same trajectories).
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
+
 from bpicert.shared.mc.envelope import PARAMETERS, Cell
 from bpicert.shared.mc.spec import JobSpec
 from bpicert.shared.simulation import Batch
-from numpy.typing import NDArray
 
 __all__ = ["cell_samples", "to_batch", "parameter_columns"]
 

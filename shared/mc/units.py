@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+
 from bpicert.shared.errors import SolverFailure, SpecError
 from bpicert.shared.mc.criteria import evaluate
 from bpicert.shared.mc.envelope import Cell, region_cells
