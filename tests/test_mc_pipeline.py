@@ -11,10 +11,13 @@ import math
 import random
 from collections.abc import Iterator
 
-import bpicert.shared.mc.units as units_mod
 import numpy as np
 import pyarrow as pa
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import bpicert.shared.mc.units as units_mod
 from bpicert.shared.errors import SchemaError, SpecError
 from bpicert.shared.mc.pipeline import (
     compute_unit,
@@ -28,8 +31,6 @@ from bpicert.shared.mc.pipeline import (
 )
 from bpicert.shared.mc.sampling import cell_samples
 from bpicert.shared.mc.units import cells_of
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 SPEC = """
 name = "toy"
@@ -340,3 +341,33 @@ def test_a_failed_write_leaves_no_partial_certificate(reference, tmp_path, monke
     monkeypatch.setattr(pq, "write_table", real)
     assert read_certificate(out).metadata["job_id"] == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cert"]
+
+
+def test_committed_nightly_baseline_is_consistent_with_the_code() -> None:
+    """Split the baseline's own samples/lmi rows back into units and merge them again: the
+    regions (verdicts, intervals, worst counterexamples, LMI columns) must come out the same."""
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    from bpicert.shared.mc.units import problems_of
+
+    base = Path(__file__).parent.parent / "jobs" / "baselines" / "nightly"
+    data = read_certificate(base)
+    spec = data.spec
+    samples = pq.read_table(base / "samples.parquet").replace_schema_metadata(None)
+    lmi = pq.read_table(base / "lmi.parquet").to_pylist()
+    assert len(lmi) == len(problems_of(spec))
+    results = {}
+    offset = 0
+    for u in plan_units(spec):
+        if u.kind == "sim":
+            results[u.unit_id] = samples.slice(offset, u.n_samples)
+            offset += u.n_samples
+        else:
+            results[u.unit_id] = units_mod.rows_to_table([lmi[i] for i in u.problems])
+    assert offset == samples.num_rows
+    again = merge_units(spec, results)
+    import pandas as pd
+
+    pd.testing.assert_frame_equal(again.regions.to_pandas(), data.regions, check_exact=True)
