@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+
 from bpicert.shared.errors import SpecError, SpecErrors
 from bpicert.shared.mc.pipeline import load_spec, parse_spec
 

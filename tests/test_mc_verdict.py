@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 
 import pytest
-from bpicert.shared.mc.verdict import Verdict, cell_verdict, clopper_pearson, required_samples
 from scipy.stats import binomtest
+
+from bpicert.shared.mc.verdict import Verdict, cell_verdict, clopper_pearson, required_samples
 
 
 @pytest.mark.parametrize(
@@ -63,6 +64,7 @@ def test_cell_verdicts() -> None:
 
 def test_criteria_first_failure_and_severity() -> None:
     import numpy as np
+
     from bpicert.shared.mc.criteria import evaluate
     from bpicert.shared.mc.spec import Criteria
 

@@ -31,10 +31,11 @@ def _num(x: float, digits: int = 4) -> str:
 @click.option("--no-figures", is_flag=True, help="Only print the terminal summary.")
 def report(directory: Path, out: Path | None, no_figures: bool) -> int:
     """Summarise a certificate: verdict table, LMI bounds, PNG maps, summary.md."""
-    from bpicert.shared.mc.certificate import read_certificate
-    from bpicert.shared.mc.report import _fmt_extent, make_report, summarize
     from rich.console import Console
     from rich.table import Table
+
+    from bpicert.shared.mc.certificate import read_certificate
+    from bpicert.shared.mc.report import _fmt_extent, make_report, summarize
 
     data = read_certificate(directory)
     console = Console()
