@@ -61,12 +61,13 @@ import math
 from functools import lru_cache
 
 import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import expm, matrix_balance
+
 from bpicert.shared.controllers import equilibrium_integrators
 from bpicert.shared.errors import SpecError
 from bpicert.shared.series import sec_coefficients
 from bpicert.shared.simulation import Actuator, Batch, SimOptions, SimResult
-from numpy.typing import NDArray
-from scipy.linalg import expm, matrix_balance
 
 __all__ = ["simulate_hfm", "default_step", "REACH_TOLERANCE_RAD", "CYCLE_EXTRAS"]
 
@@ -271,7 +272,7 @@ def simulate_hfm(
     b_sw = act.w_tf / act.k_p  # |e| beyond which the position loop hits the rate limit
     run_batch(
         prm, coef, options.controller == "bpi", bool(options.saturate), t_cycle, n_cyc,
-        h * _GRADING, lam, vec, vinv, vb, amat, bvec, pre, act.w_tf, b_sw, b_sw < math.pi,
+        h * _GRADING, (lam, vec, vinv, vb, amat, bvec), pre, act.w_tf, b_sw, b_sw < math.pi,
         gl_c, gl_b, gl_a, t_out,
         float(options.min_inclination), float(options.divergence_bound), float(reach_tolerance),
         out, cyc, status,

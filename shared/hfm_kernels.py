@@ -80,7 +80,7 @@ def control_step(
     return u_inc, u_azi, duty, phi_ref, i_inc, i_azi, sat
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _mode(reg, k, x0, tau, lam, vinv, vb):  # noqa: ANN001, ANN202
     """Modal coordinate k of x(τ): e^{λτ}(V⁻¹x₀)_k + τ φ₁(λτ)(V⁻¹b)_k."""
     m = vinv[reg, k, 0] * x0[0] + vinv[reg, k, 1] * x0[1] + vinv[reg, k, 2] * x0[2]
@@ -93,9 +93,10 @@ def _mode(reg, k, x0, tau, lam, vinv, vb):  # noqa: ANN001, ANN202
     return ez * m + tau * phi1 * vb[reg, k]
 
 
-@numba.njit(cache=True)
-def _eval(reg, x0, tau, lam, vec, vinv, vb, out, row):  # noqa: ANN001, ANN202
+@numba.njit(cache=True, inline="always")
+def _eval(reg, x0, tau, tab, out, row):  # noqa: ANN001, ANN202
     """out[row] = x(τ) in regime ``reg`` from x0 (exact, via the eigen-decomposition)."""
+    lam, vec, vinv, vb = tab[0], tab[1], tab[2], tab[3]
     y0 = _mode(reg, 0, x0, tau, lam, vinv, vb)
     y1 = _mode(reg, 1, x0, tau, lam, vinv, vb)
     y2 = _mode(reg, 2, x0, tau, lam, vinv, vb)
@@ -116,16 +117,17 @@ def _apply(pre, reg, lev, k, x0, pts):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _locate(comp, reg, x0, ta, tb, fa, target, ftol, lam, vec, vinv, vb, amat, bvec, tmp):  # noqa: ANN001, ANN202, E501
+def _locate(comp, reg, x0, ta, tb, fa, target, ftol, tab, tmp):  # noqa: ANN001, ANN202
     """τ in (ta, tb] with |x_comp(τ) − target| ≤ ftol, given the sign change on [ta, tb].
 
     Safeguarded Newton on x_comp(τ) − target with ẋ = A x + b; bisection whenever Newton
     would leave the bracket. The event slack ``_EV_TOL`` absorbs the 1e-13 rad left.
     """
+    amat, bvec = tab[4], tab[5]
     sa = fa > 0.0
     tau = 0.5 * (ta + tb)
     for _ in range(100):
-        _eval(reg, x0, tau, lam, vec, vinv, vb, tmp, 0)
+        _eval(reg, x0, tau, tab, tmp, 0)
         f = tmp[0, comp] - target
         if abs(f) <= ftol:
             return tau
@@ -156,8 +158,92 @@ def _sin_near(d, sb, cb):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
+def _interval(reg, clip, b_sw):  # noqa: ANN001, ANN202
+    """The interval of e = wrap(φ_ref − φ) in which steer regime ``reg`` holds."""
+    if not clip:
+        return -math.pi, math.pi
+    if reg == 0:
+        return -b_sw, b_sw
+    if reg == 1:
+        return b_sw, math.pi
+    return -math.pi, -b_sw
+
+
+@numba.njit(cache=True)
+def _next_regime(reg, up, clip):  # noqa: ANN001, ANN202
+    """(regime, shift of e) after leaving ``reg`` through its upper (``up``) or lower bound.
+
+    Leaving through ±π is the wrap: e jumps by ∓2π and the far rate-limit regime (or the
+    linear one, without a rate limit) takes over.
+    """
+    if not clip:
+        return 0, (-_TWO_PI if up else _TWO_PI)
+    if reg == 0:
+        return (1 if up else 2), 0.0
+    if reg == 1:
+        return (2, -_TWO_PI) if up else (0, 0.0)
+    return (0, 0.0) if up else (1, _TWO_PI)
+
+
+@numba.njit(cache=True)
+def _first_exit(reg, x, r, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2):  # noqa: ANN001, ANN202
+    """First τ in (0, r] at which e leaves the regime's interval, and whether upwards.
+
+    Checked at the Gauss nodes and the step end (``pts``), and inside every dip of e between
+    them (where ω changes sign a crossing may hide between two points in range). Returns
+    (−1, False) when e stays inside.
+    """
+    ns = gl_c.shape[0]
+    lo, hi = _interval(reg, clip, b_sw)
+    t_in = 0.0
+    e_in = x[0]
+    w_in = x[1]
+    for k in range(ns + 1):
+        ek = pts[k, 0]
+        wk = pts[k, 1]
+        tk = gl_c[k] * r if k < ns else r
+        hit = ek < lo - _EV_TOL or ek > hi + _EV_TOL
+        t_hit = tk
+        if not hit and w_in != 0.0 and (wk > 0.0) != (w_in > 0.0):
+            tm = _locate(1, reg, x, t_in, tk, w_in, 0.0, 1e-9 * w_tf, tab, tmp)
+            _eval(reg, x, tm, tab, tmp2, 0)
+            if tmp2[0, 0] < lo - _EV_TOL or tmp2[0, 0] > hi + _EV_TOL:
+                hit = True
+                ek = tmp2[0, 0]
+                t_hit = tm
+        if hit:
+            up = ek > hi
+            target = hi if up else lo
+            return _locate(0, reg, x, t_in, t_hit, e_in - target, target, 1e-13, tab, tmp), up
+        t_in = tk
+        e_in = ek
+        w_in = wk
+    return -1.0, False
+
+
+@numba.njit(cache=True)
+def _reach_time(reg, x, r, pts, tol, gl_c, tab, tmp):  # noqa: ANN001, ANN202
+    """First τ in [0, r] with |e(τ)| ≤ tol, or −1: between consecutive points (step start,
+    Gauss nodes, step end) where |e| falls into the band or e changes sign across it."""
+    ns = gl_c.shape[0]
+    e_prev = x[0]
+    if abs(e_prev) <= tol:
+        return 0.0
+    t_prev = 0.0
+    for k in range(ns + 1):
+        ek = pts[k, 0]
+        tk = gl_c[k] * r if k < ns else r
+        if abs(ek) <= tol or (ek > 0.0) != (e_prev > 0.0):
+            target = tol if e_prev > 0.0 else -tol
+            return _locate(0, reg, x, t_prev, tk, e_prev - target, target, 1e-9, tab, tmp)
+        t_prev = tk
+        e_prev = ek
+    return -1.0
+
+
+@numba.njit(cache=True)
 def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
-    p, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf,
+    p, coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre, w_tf,
     b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
     o_inc, o_azi, o_uinc, o_uazi, o_duty, o_tf, o_tfa,
     c_duty, c_tfref, c_tfact, c_reach, c_eff, c_lat,
@@ -193,9 +279,7 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
     fi = np.empty(ns)
     fa = np.empty(ns)
     stg = np.empty(ns)
-    t_pts = np.empty(ns + 2)
     n_lev = hs.shape[0]
-    e_pts = np.empty(ns + 2)
 
     j_out = 0
     tol_t = 1e-9 * t_cycle
@@ -294,96 +378,19 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                         _apply(pre, reg, lev, k, x, pts)
                 else:
                     for k in range(ns):
-                        _eval(reg, x, gl_c[k] * r, lam, vec, vinv, vb, pts, k)
-                    _eval(reg, x, r, lam, vec, vinv, vb, pts, ns)
+                        _eval(reg, x, gl_c[k] * r, tab, pts, k)
+                    _eval(reg, x, r, tab, pts, ns)
                 new_reg = reg
                 shift = 0.0
                 if steer:
-                    if clip:
-                        lo = -math.pi if reg == 2 else (b_sw if reg == 1 else -b_sw)
-                        hi = math.pi if reg == 1 else (-b_sw if reg == 2 else b_sw)
-                    else:
-                        lo = -math.pi
-                        hi = math.pi
-                    t_in = 0.0
-                    e_in = x[0]
-                    w_in = x[1]
-                    for k in range(ns + 1):
-                        ek = pts[k, 0]
-                        wk = pts[k, 1]
-                        tk = gl_c[k] * r if k < ns else r
-                        hit = ek < lo - _EV_TOL or ek > hi + _EV_TOL
-                        t_hit = tk
-                        if not hit and w_in != 0.0 and (wk > 0.0) != (w_in > 0.0):
-                            # e turns between the points: a crossing may hide in the dip
-                            tm = _locate(
-                                1,
-                                reg,
-                                x,
-                                t_in,
-                                tk,
-                                w_in,
-                                0.0,
-                                1e-9 * w_tf,
-                                lam,
-                                vec,
-                                vinv,
-                                vb,
-                                amat,
-                                bvec,
-                                tmp,
-                            )  # noqa: E501
-                            _eval(reg, x, tm, lam, vec, vinv, vb, tmp2, 0)
-                            if tmp2[0, 0] < lo - _EV_TOL or tmp2[0, 0] > hi + _EV_TOL:
-                                hit = True
-                                ek = tmp2[0, 0]
-                                t_hit = tm
-                        if hit:
-                            up = ek > hi
-                            target = hi if up else lo
-                            tau = _locate(
-                                0,
-                                reg,
-                                x,
-                                t_in,
-                                t_hit,
-                                e_in - target,
-                                target,
-                                1e-13,
-                                lam,
-                                vec,
-                                vinv,
-                                vb,
-                                amat,
-                                bvec,
-                                tmp,
-                            )  # noqa: E501
-                            r = tau
-                            last = False
-                            for kk in range(ns):
-                                _eval(reg, x, gl_c[kk] * r, lam, vec, vinv, vb, pts, kk)
-                            _eval(reg, x, r, lam, vec, vinv, vb, pts, ns)
-                            # which regime the crossing leads to
-                            if not clip:
-                                shift = -_TWO_PI if up else _TWO_PI
-                            elif reg == 0:
-                                new_reg = 1 if up else 2
-                            elif reg == 1:
-                                if up:
-                                    shift = -_TWO_PI
-                                    new_reg = 2
-                                else:
-                                    new_reg = 0
-                            else:
-                                if up:
-                                    new_reg = 0
-                                else:
-                                    shift = _TWO_PI
-                                    new_reg = 1
-                            break
-                        t_in = tk
-                        e_in = ek
-                        w_in = wk
+                    tau, up = _first_exit(reg, x, r, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2)
+                    if tau >= 0.0:  # the step ends at the switch instead
+                        r = tau
+                        last = False
+                        for k in range(ns):
+                            _eval(reg, x, gl_c[k] * r, tab, pts, k)
+                        _eval(reg, x, r, tab, pts, ns)
+                        new_reg, shift = _next_regime(reg, up, clip)
                 # ---- borehole: Gauss collocation on the exact toolface -----------------------
                 if abs(inc - inc_b) > 1e-3:
                     inc_b = inc
@@ -425,41 +432,10 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
                     s_st += r * qs
                     # ---- first time |φ_ref − φ| ≤ tolerance ---------------------------------
                     if not reached:
-                        t_pts[0] = 0.0
-                        e_pts[0] = x[0]
-                        for k in range(ns):
-                            t_pts[k + 1] = gl_c[k] * r
-                            e_pts[k + 1] = pts[k, 0]
-                        t_pts[ns + 1] = r
-                        e_pts[ns + 1] = pts[ns, 0]
-                        if abs(e_pts[0]) <= reach_tol:
+                        tau = _reach_time(reg, x, r, pts, reach_tol, gl_c, tab, tmp)
+                        if tau >= 0.0:
                             reached = True
-                            t_reach = t
-                        else:
-                            for k in range(1, ns + 2):
-                                ek = e_pts[k]
-                                if abs(ek) <= reach_tol or (ek > 0.0) != (e_pts[k - 1] > 0.0):
-                                    target = reach_tol if e_pts[k - 1] > 0.0 else -reach_tol
-                                    tau = _locate(
-                                        0,
-                                        reg,
-                                        x,
-                                        t_pts[k - 1],
-                                        t_pts[k],
-                                        e_pts[k - 1] - target,
-                                        target,
-                                        1e-9,
-                                        lam,
-                                        vec,
-                                        vinv,
-                                        vb,
-                                        amat,
-                                        bvec,
-                                        tmp,
-                                    )  # noqa: E501
-                                    reached = True
-                                    t_reach = t + tau
-                                    break
+                            t_reach = t + tau
                 x[0] = pts[ns, 0] + shift
                 x[1] = pts[ns, 1]
                 x[2] = pts[ns, 2]
@@ -499,13 +475,13 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
 
 @numba.njit(cache=True)
 def run_batch(  # noqa: ANN201
-    prm, coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre, w_tf,
+    prm, coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre, w_tf,
     b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
 ):  # fmt: skip
     """Simulate every sample; ``out`` (7, n, n_t) and ``cyc`` (6, n, n_cyc) pre-filled with NaN."""
     for s in range(prm.shape[0]):
         status[s] = _run_sample(
-            prm[s], coef, bpi, saturate, t_cycle, n_cyc, hs, lam, vec, vinv, vb, amat, bvec, pre,
+            prm[s], coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre,
             w_tf, b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
             out[0, s], out[1, s], out[2, s], out[3, s], out[4, s], out[5, s], out[6, s],
             cyc[0, s], cyc[1, s], cyc[2, s], cyc[3, s], cyc[4, s], cyc[5, s],

@@ -23,11 +23,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
+
 from bpicert.shared.controllers import equilibrium_integrators
 from bpicert.shared.errors import SpecError
 from bpicert.shared.series import bpi_gain
 from bpicert.shared.simulation import Batch, SampleStatus, SimOptions, SimResult
-from numpy.typing import NDArray
 
 __all__ = ["simulate_hfm_reference"]
 

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+
 from bpicert.shared import controllers
 from bpicert.shared.errors import ModelError, SpecError
 from bpicert.shared.hfm import CYCLE_EXTRAS, simulate_hfm

@@ -20,6 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+
 from bpicert.shared.hfm import default_step, simulate_hfm
 from bpicert.shared.hfm_reference import simulate_hfm_reference
 from bpicert.shared.simulation import (
