@@ -7,6 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from bpicert.shared import controllers
 from bpicert.shared.errors import ModelError, SpecError
@@ -303,3 +305,42 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
     # (with ω̂_tf and k_vi held fixed instead: 4.5e-2, 3.1e-2, 4.2e-2, 7.1e-2 — no convergence)
     assert all(e1 < e0 for e0, e1 in zip(errs, errs[1:], strict=False)), errs
     assert errs[-1] < 0.2 * errs[0], errs
+
+
+# -- invariants over random inputs -----------------------------------------------------------------
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    k_p=st.sampled_from([1.0, 3.0, 20.0]),
+    saturate=st.booleans(),
+)
+def test_invariants_on_random_draws(seed: int, k_p: float, saturate: bool) -> None:
+    """Whatever the draw: D ∈ [0, 1]; the reach fraction is in [0, 1], NaN exactly when D = 0;
+    the delivered curvature |(eff, lat)| never exceeds K_dls (it is a mean of unit vectors);
+    angles are wrapped; the initial attitude is reported at t = 0."""
+    rng = np.random.default_rng(seed)
+    n = 3
+    b = Batch.from_scalars(
+        n=n,
+        delay=rng.uniform(0.0, 1.0, n),
+        inc0=rng.uniform(0.3, 2.8, n),
+        kpi=rng.uniform(0.0, 20.0, n),
+        kpa=rng.uniform(0.0, 20.0, n),
+        kii=rng.uniform(0.0, 1.0, n),
+        kia=rng.uniform(0.0, 1.0, n),
+    )
+    o = SimOptions(horizon=3.0, saturate=saturate, actuator=Actuator(k_p=k_p * 60.0))
+    r = simulate_hfm(b, o)
+    assert np.all(r.status == SampleStatus.OK)
+    d = r.extras["cycle_duty"]
+    assert np.all((d >= 0) & (d <= 1))
+    reach = r.extras["cycle_reach_fraction"]
+    assert np.array_equal(np.isnan(reach), d == 0)
+    assert np.all((reach[d > 0] >= 0) & (reach[d > 0] <= 1))
+    eff, lat = r.extras["cycle_effective_duty"], r.extras["cycle_lateral_duty"]
+    assert np.all(np.hypot(eff, lat) <= 1 + 1e-12)
+    for key in ("toolface_actual", "cycle_toolface_ref"):
+        assert np.all(np.abs(r.extras[key]) <= math.pi)
+    assert np.array_equal(r.inc[:, 0], b.inc0) and np.array_equal(r.azi[:, 0], b.azi0)
