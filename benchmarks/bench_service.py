@@ -3,31 +3,24 @@
 Both run on an embedded cluster of real processes on 127.0.0.1 (router, coordinator,
 aggregator, workers), exactly as ``bpicert run`` starts it.
 
-- Throughput: a CPU-bound LFM job written here, run with 1 and then 2 workers after a
-  warm-up job (JIT compilation and imports happen in every worker process and are not
-  part of steady-state throughput). Reported: samples/s each, and the scaling efficiency
+- Throughput: a CPU-bound LFM job written here (96 units, ~10-15 s for one worker), run twice on a
+  cluster with 1 and then with 2 workers, each after a warm-up job (JIT compilation and
+  imports happen in every worker process and are not part of steady-state throughput).
+  Reported: the runs' wall times, best samples/s, and the scaling efficiency
   ``thr(2) / (2 · thr(1))`` (target ≥ 90 % on 2 cores).
 - Lease rate: one process issues lease requests for trivial units straight to the
   coordinator from 16 concurrent threads (target ≥ 1000 leases/s, i.e. one coordinator
   feeds 1000 workers with 1 s units), with the round-trip latency percentiles.
-
-While ``bpicert.shared.metrics`` (the real simulator metrics) is not available, the
-throughput job uses a deterministic CPU-bound stand-in for the simulation inside the
-real pipeline, and says so in its output.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import statistics
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
-
-REPO = Path(__file__).resolve().parent.parent
 
 CPU_JOB = """
 name = "bench-cpu-{tag}"
@@ -53,46 +46,11 @@ notions = []
 
 LEASE_JOB = CPU_JOB.replace("rop = 2\ndelay = 2", "rop = 40\ndelay = 40")
 
-BURN_ENV = "BPICERT_BENCH_BURN"
-
-
-def _real_simulator() -> bool:
-    return importlib.util.find_spec("bpicert.shared.metrics") is not None
-
-
-def burn_compute(spec, unit_id):  # noqa: ANN001, ANN201
-    """Worker compute for the throughput bench (used through ``--compute``)."""
-    import numpy as np
-    from bpicert.shared.mc import pipeline
-    from bpicert.shared.mc import units as units_mod
-
-    rounds = int(os.environ.get(BURN_ENV, "0"))
-    if rounds:
-        # stand-in for the simulation's CPU time: deterministic dense linear algebra
-        def _sim(spec, fidelity, controller, params):  # noqa: ANN001, ANN202
-            d = params["delay"]
-            a = np.eye(64) + 1e-3 * np.arange(64 * 64).reshape(64, 64) / 4096
-            for _ in range(rounds * d.shape[0]):
-                a = np.linalg.qr(a)[0] @ a
-            err = 0.015 * (1 + d / (2.0 if controller == "bpi" else 1.0))
-            return {
-                "status": np.zeros(d.shape[0], np.int8),
-                "max_abs_err_rad": err,
-                "settle_min": 20 * d,
-                "overshoot": d / 10,
-                "saturated_min": np.zeros(d.shape[0]),
-            }
-
-        units_mod.simulate_metrics = _sim
-    return pipeline.compute_unit(spec, unit_id)
-
 
 def _cluster(workers: int, work: Path):  # noqa: ANN202
     from bpicert.services.cluster import LocalCluster
 
-    return LocalCluster(
-        workers=workers, work_dir=work, compute="benchmarks.bench_service:burn_compute"
-    )
+    return LocalCluster(workers=workers, work_dir=work)
 
 
 def _count_workers(session, keys) -> int:  # noqa: ANN001
@@ -102,18 +60,37 @@ def _count_workers(session, keys) -> int:  # noqa: ANN001
 
 
 def _run_job(session, keys, text: str, cluster) -> tuple[float, int]:  # noqa: ANN001
+    """Submit and time until the job's final progress event (status polled only as a
+    fallback, once a second, so the measurement adds no load of its own)."""
+    import json
+
     from bpicert.services import client
 
-    t0 = time.perf_counter()
-    reply = client.submit(session, keys, text)
-    job = client.wait_job(session, keys, reply.job_id, poll=0.05, check=cluster.check)
-    elapsed = time.perf_counter() - t0
+    finished = threading.Event()
+
+    def on_event(sample) -> None:  # noqa: ANN001
+        if json.loads(sample.payload.to_bytes()).get("state") in client.FINAL_STATES:
+            finished.set()
+
+    sub = session.declare_subscriber(keys.events("*"), on_event)
+    try:
+        t0 = time.perf_counter()
+        reply = client.submit(session, keys, text)
+        while not finished.wait(1.0):
+            cluster.check()
+            if client.status(session, keys, reply.job_id)[0].state in client.FINAL_STATES:
+                break
+        elapsed = time.perf_counter() - t0
+    finally:
+        sub.undeclare()
+    (job,) = client.status(session, keys, reply.job_id)
     if job.state != "done":
         raise RuntimeError(f"bench job {job.state}: {job.reason}")
     return elapsed, job.samples_total
 
 
-def _throughput(workers: int, n: int, chunk: int) -> tuple[float, float, int]:
+def _throughput(workers: int, n: int, chunk: int, repeat: int = 2) -> tuple[list[float], int]:
+    """Wall times of ``repeat`` runs of the same job on one warm cluster."""
     from bpicert.services import client
     from bpicert.services.config import Settings, open_session
 
@@ -131,10 +108,12 @@ def _throughput(workers: int, n: int, chunk: int) -> tuple[float, float, int]:
                 time.sleep(0.2)
             warm = CPU_JOB.format(tag="warm", seed=1, n=2 * workers, chunk=1)
             _run_job(session, keys, warm, cluster)
-            elapsed, samples = _run_job(
-                session, keys, CPU_JOB.format(tag="main", seed=2, n=n, chunk=chunk), cluster
-            )
-    return elapsed, samples / elapsed, samples
+            times = []
+            for i in range(repeat):
+                job = CPU_JOB.format(tag=f"main{i}", seed=2, n=n, chunk=chunk)
+                elapsed, samples = _run_job(session, keys, job, cluster)
+                times.append(elapsed)
+    return times, samples
 
 
 def _lease_rate(n_leases: int = 4000, threads: int = 16) -> tuple[float, float, float]:
@@ -182,29 +161,30 @@ def _lease_rate(n_leases: int = 4000, threads: int = 16) -> tuple[float, float, 
 
 
 def main() -> None:
-    os.environ["PYTHONPATH"] = os.pathsep.join(
-        [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]
+    n, chunk = 12288, 1024  # 96 units, ~13 s for one worker at ~7500 LFM samples/s
+    print(
+        f"throughput job: LFM simulation, 4 cells x 2 controllers x {n} samples "
+        f"in units of {chunk}",
+        flush=True,
     )
-    real = _real_simulator()
-    if real:
-        n, chunk = 3072, 128
-        os.environ.pop(BURN_ENV, None)
-        print(f"throughput job: real LFM simulation, 4 cells x 2 controllers x {n} samples "
-              f"in units of {chunk}")
-    else:
-        n, chunk = 64, 8
-        os.environ[BURN_ENV] = "40"
+    # best of two runs each: other load on a shared machine only ever slows a run down
+    best = {}
+    for workers in (1, 2):
+        times, samples = _throughput(workers, n, chunk)
+        best[workers] = samples / min(times)
+        runs = ", ".join(f"{t:.2f} s" for t in times)
         print(
-            "throughput job: bpicert.shared.metrics not available -> CPU-bound stand-in "
-            "simulation inside the real pipeline (64 units)"
+            f"{workers} worker(s): {samples} samples in {runs} -> best "
+            f"{best[workers]:8.1f} samples/s",
+            flush=True,
         )
-    sys.stdout.flush()
-    t1, thr1, samples = _throughput(1, n, chunk)
-    print(f"1 worker : {samples} samples in {t1:6.2f} s  -> {thr1:8.1f} samples/s", flush=True)
-    t2, thr2, _ = _throughput(2, n, chunk)
-    print(f"2 workers: {samples} samples in {t2:6.2f} s  -> {thr2:8.1f} samples/s", flush=True)
-    eff = thr2 / (2 * thr1)
-    print(f"scaling efficiency 1 -> 2 workers: {eff:6.1%}  (target >= 90 %)", flush=True)
+    eff = best[2] / (2 * best[1])
+    load = os.getloadavg()[0]
+    print(
+        f"scaling efficiency 1 -> 2 workers: {eff:6.1%}  (target >= 90 %; load average "
+        f"{load:.1f} on {os.cpu_count()} cores: other load lowers it)",
+        flush=True,
+    )
     rate, p50, p99 = _lease_rate()
     print(
         f"coordinator lease rate: {rate:8.0f} leases/s, 16 concurrent requesters, "

@@ -55,8 +55,10 @@ class WorkerOptions:
     max_units: int = 16
     idle_poll: float = 0.2
     result_timeout: float = 60.0
-    #: how much work one lease request should fetch when units are short
-    batch_seconds: float = 1.0
+    #: how much work one lease request should fetch when units are short: enough to make
+    #: the lease round trip negligible, little enough that the last units of a job are
+    #: not hoarded by one worker while others idle
+    batch_seconds: float = 0.2
 
 
 def load_compute(target: str) -> Callable[[Any, str], Any]:

@@ -3,7 +3,6 @@ teardown that kills every child (SIGTERM, then SIGKILL) whatever the test did.""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -21,7 +20,8 @@ LAUNCH = "import sys; from bpicert.services.cli import main; sys.exit(main(sys.a
 
 # The compute function the service tests give workers through the documented `--compute`
 # extension point: the pipeline's own compute_unit, optionally slowed down (so faults can
-# hit a unit mid-computation) or poisoned for one unit id (poison-unit test).
+# hit a unit mid-computation), poisoned for one unit id (poison-unit test), or returning
+# a table the merge cannot use (merge-failure test).
 TEST_COMPUTE = """
 import os, time
 from bpicert.shared.mc import pipeline
@@ -37,69 +37,19 @@ def compute_unit(spec, unit_id):
     return pipeline.compute_unit(spec, unit_id)
 """
 
-# Only while bpicert.shared.metrics (the real simulator metrics) has not landed: a cheap
-# analytic stand-in for simulate_metrics, so the service tests still run the real
-# plan/compute/merge/write pipeline end to end.
-TOY_SIM = """
-import numpy as np
-from bpicert.shared.mc import units as _units
-
-def _toy(spec, fidelity, controller, params):
-    d = params["delay"]
-    k = 2.0 if controller == "bpi" else 1.0
-    err = 0.015 * (1 + d / k)
-    return {"status": np.where(err > 0.2, 1, 0).astype(np.int8), "max_abs_err_rad": err,
-            "settle_min": 20 * d, "overshoot": d / 10, "saturated_min": np.zeros(d.shape[0])}
-
-_units.simulate_metrics = _toy
-"""
-
-TINY_SPEC = """
-name = "{name}"
-seed = {seed}
-fidelity = ["lfm"]
-controller = ["bpi", "pi"]
-
-[envelope]
-rop = {{ uniform = ["50 ft/h", "300 ft/h"] }}
-delay = {{ uniform = ["0 min", "8 min"] }}
-
-[regions]
-rop = 2
-delay = 2
-
-[certify]
-samples_per_cell = 8
-chunk = 4
-
-[lmi]
-notions = ["delay-margin"]
-batch = 2
-"""
-
-
-def real_simulator() -> bool:
-    return importlib.util.find_spec("bpicert.shared.metrics") is not None
-
 
 @pytest.fixture(scope="session")
 def compute_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A directory on the workers' PYTHONPATH holding the test compute module."""
     d = tmp_path_factory.mktemp("compute")
-    body = TEST_COMPUTE if real_simulator() else TOY_SIM + TEST_COMPUTE
-    (d / "svc_test_compute.py").write_text(textwrap.dedent(body))
+    (d / "svc_test_compute.py").write_text(textwrap.dedent(TEST_COMPUTE))
     return d
 
 
 @pytest.fixture(scope="session")
-def job_spec(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """jobs/smoke.toml when the real simulator is there, else a tiny spec of the same form."""
-    smoke = REPO / "jobs" / "smoke.toml"
-    if smoke.is_file() and real_simulator():
-        return smoke
-    p = tmp_path_factory.mktemp("spec") / "tiny.toml"
-    p.write_text(TINY_SPEC.format(name="tiny", seed=7))
-    return p
+def job_spec() -> Path:
+    """The real pipeline's smoke job (seconds of LFM compute plus one LMI batch)."""
+    return REPO / "jobs" / "smoke.toml"
 
 
 class Procs:
