@@ -51,7 +51,7 @@ per unit of D), so with gains far above the degree reading (≳ 10×) two runs t
 1e-12 part after tens of minutes; no integrator can do better there.
 
 The kernel (:mod:`bpicert.shared.hfm_kernels`) is compiled by numba (``cache=True``), one
-sample after another on one core: ~25 ms per 400-min trajectory on the shared machine
+sample after another on one core: 25–40 ms per 400-min trajectory on the shared machine
 (``benchmarks/bench_hfm.py``).
 """
 
