@@ -263,8 +263,8 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
     else:
         lag = int(math.ceil(q))
         s_rec = t_cycle * (lag - q)
-    rec_inc = np.empty(n_cyc + 1)
-    rec_azi = np.empty(n_cyc + 1)
+    rec_inc = np.full(n_cyc + 1, np.nan)  # NaN: a read before its record would show
+    rec_azi = np.full(n_cyc + 1, np.nan)
 
     x = np.empty(3)
     x[0] = 0.0
