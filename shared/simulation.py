@@ -216,7 +216,7 @@ class SimResult:
     toolface : (n, n_t) rad     commanded toolface atan2(U_azi, U_inc)
     status : (n,) int8          :class:`SampleStatus` per sample
     extras : dict               simulator-specific arrays, each documented by its simulator
-        (the HFM adds e.g. ``toolface_actual`` and ``reach_fraction``)
+        (the HFM adds e.g. ``toolface_actual`` and ``cycle_reach_fraction``)
     """
 
     t: NDArray[np.float64]
