@@ -56,6 +56,8 @@ class Coordinator:
         )
         self.inbox = Inbox(session, log)
         self.ident = secrets.token_hex(4)
+        self._last_event: dict[str, float] = {}
+        self._pending_events: set[str] = set()
 
     # -- handlers (run on the serving thread) -------------------------------------------
     def _submit(self, data: bytes, query: Any) -> bytes:
@@ -158,7 +160,7 @@ class Coordinator:
             state=state,
         )
         if not duplicate:
-            self._progress(msg.job_id)
+            self._progress(msg.job_id, force=complete)
         return m.DoneReply(
             job_id=msg.job_id,
             state=state,
@@ -184,9 +186,17 @@ class Coordinator:
             certificate=r.certificate,
         )
 
-    def _progress(self, job_id: str) -> None:
+    def _progress(self, job_id: str, *, force: bool = True) -> None:
+        """Publish the job's progress; unit-by-unit updates at most every 0.25 s per job
+        (counting a big job's units per event would otherwise cost O(units) per unit)."""
         import zenoh
 
+        now = time.monotonic()
+        if not force and now - self._last_event.get(job_id, 0.0) < 0.25:
+            self._pending_events.add(job_id)
+            return
+        self._pending_events.discard(job_id)
+        self._last_event[job_id] = now
         rows = self.ledger.jobs(job_id)
         if not rows:
             return
@@ -268,6 +278,8 @@ class Coordinator:
                 if now >= next_expiry:
                     self._requeued(self.ledger.expire(now=now))
                     next_expiry = now + 0.05
+                    for job_id in list(self._pending_events):
+                        self._progress(job_id, force=False)
         finally:
             inbox.close()
             try:
