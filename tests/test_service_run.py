@@ -131,3 +131,11 @@ def test_run_stops_everything(procs, tmp_path, job_spec, how):
             run.wait()
         for pid in _children(run.pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_single_worker_run_equals_in_process_pipeline(job_spec, reference_certificate):
+    """The service adds nothing: `bpicert run --workers 1` == run_local in this process."""
+    from bpicert.shared.mc.pipeline import load_spec, read_certificate, run_local, tables_equal
+
+    local = run_local(load_spec(job_spec))
+    assert tables_equal(local, read_certificate(reference_certificate))
