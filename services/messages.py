@@ -14,7 +14,7 @@ import dataclasses
 import json
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
@@ -507,6 +507,3 @@ def make_job_id(name: str, sha256: str, rand_hex: str) -> str:
         slug = "j" + slug[:46]
     return f"{slug}-{sha256[:8]}-{rand_hex[:6]}"
 
-
-def as_mapping(msg: Message) -> Mapping[str, Any]:
-    return msg.to_obj()

@@ -174,6 +174,14 @@ class Worker:
 
     # -- one unit ------------------------------------------------------------------------
     def _run_unit(self, g: m.Grant, spec_text: str | None) -> None:
+        try:
+            self._compute_and_deliver(g, spec_text)
+        finally:
+            with self.lock:  # whatever happened, this lease is no longer ours to renew
+                self.held.pop(g.lease_id, None)
+                self.revoked.discard(g.lease_id)
+
+    def _compute_and_deliver(self, g: m.Grant, spec_text: str | None) -> None:
         log = self.log.bind(job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id)
         t0 = time.monotonic()
         try:
@@ -227,8 +235,6 @@ class Worker:
                 log.warning("aggregator-unreachable", retry_s=round(delay, 2))
                 time.sleep(delay)
                 delay = min(delay * 2, 2.0)
-        with self.lock:
-            self.held.pop(g.lease_id, None)
 
     # -- loop ----------------------------------------------------------------------------
     def run(self) -> None:
@@ -266,9 +272,10 @@ class Worker:
                 for g in reply.leases:
                     with self.lock:
                         revoked = g.lease_id in self.revoked
-                    if revoked:
-                        with self.lock:
+                        if revoked:  # reassigned before we started it: skip
                             self.held.pop(g.lease_id, None)
+                            self.revoked.discard(g.lease_id)
+                    if revoked:
                         continue
                     if self.stop.is_set():
                         self.log.info("handing-back", job_id=g.job_id, unit_id=g.unit_id)
