@@ -196,3 +196,16 @@ def test_worker_concurrency_spawns_processes(cluster, procs, job_spec, reference
     assert last["units_done"] == last["units_total"] == job.units_total
     procs.signal("worker-0", signal.SIGTERM)
     assert procs.procs["worker-0"].wait(30) == 0
+
+
+def test_router_sigkill_and_restart(cluster, procs, job_spec, reference_certificate):
+    """Every daemon is a client of the router: they reconnect and the job completes."""
+    _start(cluster, env=SLOW)
+    job_id = cluster.submit(job_spec)
+    cluster.wait_until(job_id, lambda j: j.units_done >= 2)
+    procs.kill("router")
+    time.sleep(1.0)
+    cluster.router(name="router-2")
+    job = cluster.wait(job_id, timeout=120)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
