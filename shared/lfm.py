@@ -333,7 +333,7 @@ _BISECT = 50
 @numba.njit(cache=True)
 def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef):  # noqa: ANN001, ANN202
     """One RK4 step over fractions [sa, sb] of the grid step whose delayed history is grid
-    step ``j``; returns the end state and :func:`_eval` there."""
+    step ``j``; returns the end state, :func:`_eval` there and at the midpoint stage."""
     gy, gf, sn_cnt, sn_s, sn_y, sn_f = hist
     hs = (sb - sa) * h
     hh = 0.5 * hs
@@ -365,7 +365,7 @@ def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef): 
     if nodelay:
         mb = (z[0], z[1], 0.0, 0.0)
     q = _eval(mode, fi, fa, z[0], z[1], z[2], z[3], mb[0], mb[1], mb[2], mb[3], nodelay, prm, coef)
-    return z, q
+    return z, q, k2
 
 
 @numba.njit(cache=True)
@@ -426,14 +426,21 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                 if ip < n_hist:
                     sb = sn_s[jr, ip]
                     gen_b = sn_gen[jr, ip] + 1
-                z, q = _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, p, coef)
-                kind = _violated(mode, fi, fa, q) if (sat and n_ev < _MAX_EVENTS) else -1
+                z, q, qm = _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, p, coef)
+                kind, hi, found = -1, 1.0, False
+                if sat and n_ev < _MAX_EVENTS:
+                    kind = _violated(mode, fi, fa, q)
+                    if kind < 0:
+                        # a switch and back within the step shows at the midpoint stage
+                        kind = _violated(mode, fi, fa, qm)
+                        hi = 0.5
                 new_mode, nfi, nfa = mode, fi, fa
                 if kind >= 0:
                     # locate the switch on the step's Hermite interpolant, then redo the step
                     # up to it: a fixed-branch RK4 step is smooth, one across a switch is not
                     hs = (sb - sa) * h
-                    lo, hi = 0.0, 1.0
+                    lo = 0.0
+                    found = hi == 1.0  # the end is violated; the midpoint stage only hints
                     for _ in range(_BISECT):
                         w = 0.5 * (lo + hi)
                         c0 = _herm(y[0], z[0], k1[0], q[0], hs, w)
@@ -452,10 +459,14 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                         if kw >= 0:
                             hi = w
                             kind = kw
+                            found = True
                         else:
                             lo = w
+                if kind >= 0 and found:
                     sr = sa + hi * (sb - sa)
-                    z, q = _substep(mode, fi, fa, y, k1, sa, sr, h, j, nodelay, th0, hist, p, coef)
+                    z, q, _ = _substep(
+                        mode, fi, fa, y, k1, sa, sr, h, j, nodelay, th0, hist, p, coef
+                    )
                     if nodelay:
                         mr = (z[0], z[1], 0.0, 0.0)
                     else:

@@ -7,6 +7,18 @@ dense output of the already solved segments as the history of the delayed measur
 tight-tolerance adaptive solver (DOP853, rtol 1e-10, atol 1e-12 by default) never steps across
 a derivative discontinuity. With τ = 0 it is a plain ODE.
 
+With saturation the right-hand side is only piecewise smooth: it is integrated as its
+Filippov solution (:mod:`bpicert.shared.controllers`, "Saturation and the sliding surface")
+in three regimes — below D = 1 (unclipped, both integrators run), above it (clipped, the
+freeze flags fixed) and sliding on it (clipped, the freezing integrators at σ·e from
+:func:`~bpicert.shared.controllers.sliding_integrator_scale`). Each regime's right-hand side
+is smooth; its switching functions (D² − 1, e_c U_c, σ, σ − 1) are terminal ``solve_ivp``
+events with a direction, and the integration restarts in the new regime at each event.
+A switch at t is a breakpoint of the delayed measurement again at t + τ, t + 2τ, t + 3τ,
+so those times are segment edges as well. The σ of the sliding regime needs the rate of
+the delayed measurement, θ̇(t − τ): it is computed from the plant equations on the solved
+history (not by differencing the dense output).
+
 It shares nothing with :mod:`bpicert.shared.lfm` except the control law of
 :mod:`bpicert.shared.controllers` (the single definition of the controller) and the plant
 equations written out again below. It is slow (one Python right-hand side call per solver
@@ -32,7 +44,7 @@ from bpicert.shared.controllers import (
 from bpicert.shared.errors import SolverFailure
 from bpicert.shared.simulation import Batch, SampleStatus, SimOptions, SimResult
 
-__all__ = ["reference_lfm"]
+__all__ = ["reference_lfm", "SATURATED_MAX_STEP_MIN"]
 
 F = NDArray[np.float64]
 
@@ -65,10 +77,13 @@ class _History:
 _BELOW, _ABOVE, _SLIDING = 0, 1, 2
 
 
-def _one_sample(batch: Batch, options: SimOptions, rtol: float, atol: float) -> tuple[F, F, F, F]:
-    """(y, θ_meas) at the output times for a batch of one sample.
+def _one_sample(
+    batch: Batch, options: SimOptions, rtol: float, atol: float, max_step: float
+) -> tuple[F, F, F]:
+    """(y, θ_meas, regime) at the output times for a batch of one sample.
 
-    Returns arrays of shape (4, n_t) (θ_inc, θ_azi, ∫e_inc, ∫e_azi) and (2, n_t).
+    Returns arrays of shape (4, n_t) (θ_inc, θ_azi, ∫e_inc, ∫e_azi), (2, n_t) and (n_t,)
+    (0 below D = 1, 1 above, 2 sliding on it).
     """
     b = batch
     t_out = options.t_out
@@ -200,6 +215,7 @@ def _one_sample(batch: Batch, options: SimOptions, rtol: float, atol: float) -> 
     if tau > 0.0:
         breaks = [k * tau for k in range(1, int(horizon / tau) + 1)]
     ys = np.full((4, t_out.size), np.nan)
+    regime = np.zeros(t_out.size)
     y, t, tiny_in_a_row = y0, 0.0, 0
     while t < horizon - 1e-12:
         later = [x for x in breaks if x > t + 1e-12]
@@ -208,7 +224,7 @@ def _one_sample(batch: Batch, options: SimOptions, rtol: float, atol: float) -> 
         rhs = _rhs_of(quantities, mode, fi, fa)
         sol = solve_ivp(
             rhs, (t, t1), y, method="DOP853", rtol=rtol, atol=atol, dense_output=True,
-            events=events or None,
+            events=events or None, max_step=max_step,
         )  # fmt: skip
         if not sol.success:
             raise SolverFailure(f"reference solve_ivp failed on [{t}, {t1}]: {sol.message}")
@@ -216,6 +232,7 @@ def _one_sample(batch: Batch, options: SimOptions, rtol: float, atol: float) -> 
         sel = (t_out >= t) & (t_out <= t_end)
         if sel.any():
             ys[:, sel] = sol.sol(t_out[sel])
+            regime[sel] = mode
         hist.add(t, sol.sol)
         y = sol.y[:, -1]
         if sol.status == 1:  # a switch: restart in the new regime
@@ -233,7 +250,7 @@ def _one_sample(batch: Batch, options: SimOptions, rtol: float, atol: float) -> 
     meas = np.empty((2, t_out.size))
     for k, tk in enumerate(t_out):
         meas[:, k] = ys[:2, k] if tau == 0.0 else hist(tk - tau)
-    return ys, meas
+    return ys, meas, regime
 
 
 def _rhs_of(quantities: Callable, mode: int, fi: bool, fa: bool) -> Callable[[float, F], F]:
@@ -244,8 +261,19 @@ def _rhs_of(quantities: Callable, mode: int, fi: bool, fa: bool) -> Callable[[fl
     return rhs
 
 
+#: the reference's largest step when saturated, min: events are only seen as sign changes
+#: between solver steps, so two switches within one step (a freeze flag flipping and back)
+#: would be missed; measured: unbounded steps at rtol 1e-10 missed such a pair 2 min apart
+SATURATED_MAX_STEP_MIN = 0.25
+
+
 def reference_lfm(
-    batch: Batch, options: SimOptions, *, rtol: float = 1e-10, atol: float = 1e-12
+    batch: Batch,
+    options: SimOptions,
+    *,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    max_step: float | None = None,
 ) -> SimResult:
     """Integrate every sample of ``batch`` one at a time with ``solve_ivp`` (method of steps).
 
@@ -258,24 +286,33 @@ def reference_lfm(
         ``divergence_bound`` is ignored: the reference is meant for well-behaved cases.
     rtol, atol : float
         Tolerances handed to DOP853.
+    max_step : float, optional
+        DOP853's largest step, min; default :data:`SATURATED_MAX_STEP_MIN` with saturation
+        (switches closer together than a step would go unseen), unbounded without.
 
     Returns
     -------
     SimResult
         Same layout as the LFM: ``inc``, ``azi``, ``u_inc``, ``u_azi``, ``duty``, ``toolface``
         of shape ``(n, n_t)`` at ``options.t_out``; status OK for every sample.
+        ``extras``: ``int_inc``, ``int_azi`` (rad·min) and ``regime`` (0 below D = 1, 1 above,
+        2 sliding on it; the regime each output time was integrated in), all ``(n, n_t)``.
 
     Raises
     ------
     SolverFailure
-        If ``solve_ivp`` reports failure on a segment.
+        If ``solve_ivp`` reports failure on a segment, or switches accumulate (more than 50
+        in a row within 1e-9 min of each other).
     """
     t_out = options.t_out
     n, n_t = batch.n, t_out.size
     y = np.empty((n, 4, n_t))
     meas = np.empty((n, 2, n_t))
+    regime = np.empty((n, n_t))
+    if max_step is None:
+        max_step = SATURATED_MAX_STEP_MIN if options.saturate else math.inf
     for s in range(n):
-        y[s], meas[s] = _one_sample(batch.take([s]), options, rtol, atol)
+        y[s], meas[s], regime[s] = _one_sample(batch.take([s]), options, rtol, atol, max_step)
     r_inc = batch.inc0 + batch.step_inc
     r_azi = batch.azi0 + batch.step_azi
     # controls at the output times, through the one definition of the control law
@@ -294,5 +331,5 @@ def reference_lfm(
         duty=duty,
         toolface=tf,
         status=np.full(n, SampleStatus.OK, dtype=np.int8),
-        extras={"int_inc": y[:, 2], "int_azi": y[:, 3]},
+        extras={"int_inc": y[:, 2], "int_azi": y[:, 3], "regime": regime},
     )
