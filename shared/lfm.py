@@ -207,6 +207,19 @@ def _eval(mode, fi, fa, y0, y1, y2, y3, mi, ma, dmi, dma, nodelay, prm, coef):  
     return f0, f1, f2, f3, d, p_i, p_a, sig
 
 
+#: switch nodes stored per grid step (more are integrated through, slightly less accurately)
+_NSUB = 8
+#: a switch at t is a breakpoint again at t + τ, t + 2τ, … (one order smoother each time):
+#: the steps there are split at it this many times
+_GEN_MAX = 3
+#: switches handled per grid step (guards against an accumulation of switches)
+_MAX_EVENTS = 16
+_BISECT = 50
+#: hysteresis of the D = 1 switch: when D is held exactly at 1 (all channels frozen while the
+#: measurement is still constant, t < τ), rounding would otherwise flip below/above forever
+_D_BAND = 1e-12
+
+
 @numba.njit(cache=True, inline="always")
 def _violated(mode, fi, fa, q):  # noqa: ANN001, ANN202 - numba kernel
     """Which switch the quantities ``q`` of :func:`_eval` show (−1: none). Priority: σ leaving
@@ -217,8 +230,8 @@ def _violated(mode, fi, fa, q):  # noqa: ANN001, ANN202 - numba kernel
         if q[7] < 0.0:
             return 3
     elif mode == 0:
-        return 0 if q[4] > 1.0 else -1
-    elif q[4] < 1.0:
+        return 0 if q[4] > 1.0 + _D_BAND else -1
+    elif q[4] < 1.0 - _D_BAND:
         return 0
     if (q[5] > 0.0) != fi:
         return 1
@@ -318,16 +331,6 @@ def _record_controls(out, s, k, p, coef, sat):  # noqa: ANN001, ANN202 - numba k
     out[7, s, k] = ua
     out[8, s, k] = math.sqrt(ui * ui + ua * ua)
     out[9, s, k] = math.atan2(ua, ui)
-
-
-#: switch nodes stored per grid step (more are integrated through, slightly less accurately)
-_NSUB = 8
-#: a switch at t is a breakpoint again at t + τ, t + 2τ, … (one order smoother each time):
-#: the steps there are split at it this many times
-_GEN_MAX = 3
-#: switches handled per grid step (guards against an accumulation of switches)
-_MAX_EVENTS = 16
-_BISECT = 50
 
 
 @numba.njit(cache=True)

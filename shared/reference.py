@@ -12,7 +12,7 @@ Filippov solution (:mod:`bpicert.shared.controllers`, "Saturation and the slidin
 in three regimes — below D = 1 (unclipped, both integrators run), above it (clipped, the
 freeze flags fixed) and sliding on it (clipped, the freezing integrators at σ·e from
 :func:`~bpicert.shared.controllers.sliding_integrator_scale`). Each regime's right-hand side
-is smooth; its switching functions (D² − 1, e_c U_c, σ, σ − 1) are terminal ``solve_ivp``
+is smooth; its switching functions (D − 1 ∓ 1e-12, e_c U_c, σ, σ − 1) are terminal ``solve_ivp``
 events with a direction, and the integration restarts in the new regime at each event.
 A switch at t is a breakpoint of the delayed measurement again at t + τ, t + 2τ, t + 3τ,
 so those times are segment edges as well. The σ of the sliding regime needs the rate of
@@ -75,6 +75,9 @@ class _History:
 
 # switching regimes of the saturated loop (controllers module docstring)
 _BELOW, _ABOVE, _SLIDING = 0, 1, 2
+#: hysteresis of the D = 1 switch (D is held exactly at 1 while every channel is frozen and
+#: the measurement is still constant, t < τ; rounding would flip below/above forever)
+_D_BAND = 1e-12
 
 
 def _one_sample(
@@ -184,7 +187,7 @@ def _one_sample(
         def ev(key: str, offset: float, direction: float) -> Callable[[float, F], float]:
             def g(t: float, y: F) -> float:
                 q = quantities(t, y, mode, fi, fa)
-                return (q["d"] ** 2 if key == "d" else q[key]) - offset
+                return q[key] - offset
 
             g.terminal = True  # type: ignore[attr-defined]
             g.direction = direction  # type: ignore[attr-defined]
@@ -193,10 +196,10 @@ def _one_sample(
         if not options.saturate:
             return [], []
         if mode == _BELOW:
-            return [ev("d", 1.0, 1.0)], ["d"]
+            return [ev("d", 1.0 + _D_BAND, 1.0)], ["d"]
         flags = [ev("p_inc", 0.0, -1.0 if fi else 1.0), ev("p_azi", 0.0, -1.0 if fa else 1.0)]
         if mode == _ABOVE:
-            return [ev("d", 1.0, -1.0), *flags], ["d", "p_inc", "p_azi"]
+            return [ev("d", 1.0 - _D_BAND, -1.0), *flags], ["d", "p_inc", "p_azi"]
         return (
             [ev("sigma", 0.0, -1.0), ev("sigma", 1.0, 1.0), *flags],
             ["sigma<0", "sigma>1", "p_inc", "p_azi"],

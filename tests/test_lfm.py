@@ -238,5 +238,5 @@ def test_saturated_proportional_loop_matches_reference() -> None:
     options = SimOptions(saturate=True, init="zero")
     lfm, ref = simulate_lfm(batch, options), reference_lfm(batch, options)
     assert np.all((lfm.duty >= 1 - 1e-12).mean(axis=1) > 0.05)  # really saturated
-    # kinks cost RK4 its order: not the 1e-6 contract, but far below any clipping mistake
-    assert _max_err(lfm, ref) < 5e-6
+    # the kinks where D reaches 1 are located switches in both: the contract holds
+    assert _max_err(lfm, ref) < CONTRACT_RAD
