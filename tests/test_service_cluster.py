@@ -152,11 +152,16 @@ def test_sigterm_drains_a_worker(cluster, procs, job_spec, reference_certificate
     """SIGTERM mid-unit: the unit is finished and delivered, the rest handed back, exit 0."""
     _start(cluster, workers=1, env=SLOW)
     job_id = cluster.submit(job_spec)
-    _wid, lease = _catch_mid_unit(procs)
+    wid, _lease = _catch_mid_unit(procs)
+    time.sleep(0.15)  # inside the unit's 0.4 s
     procs.signal("worker-0", signal.SIGTERM)
     assert procs.procs["worker-0"].wait(30) == 0
-    acked = [e for e in procs.events("worker-0") if e["event"] == "result-acked"]
-    assert lease["lease_id"] in {e["lease_id"] for e in acked}  # finished, not dropped
+    ev = procs.events("worker-0")
+    acked = {e["lease_id"] for e in ev if e["event"] == "result-acked"}
+    handed = {e["unit_id"] for e in ev if e["event"] == "handing-back"}
+    assert len(acked) >= 2, "the unit in progress was not finished"
+    for e in _leased_to(procs, wid):  # every unit it held: delivered or handed back
+        assert e["lease_id"] in acked or e["unit_id"] in handed, e
     failures = [
         e
         for e in procs.events("coordinator")
