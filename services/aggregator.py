@@ -196,6 +196,7 @@ class Aggregator:
 
     def _merge(self, job_id: str, spec_text: str) -> Path:
         import pyarrow as pa
+
         from bpicert.shared.mc.pipeline import (
             merge_units,
             parse_spec,

@@ -506,4 +506,3 @@ def make_job_id(name: str, sha256: str, rand_hex: str) -> str:
     if not slug[0].isalnum():
         slug = "j" + slug[:46]
     return f"{slug}-{sha256[:8]}-{rand_hex[:6]}"
-

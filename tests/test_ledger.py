@@ -7,6 +7,7 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+
 from bpicert.services.ledger import Ledger, LedgerError, UnitPlan
 
 T0 = 1_000_000.0

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
-from bpicert.services import messages as m
 from hypothesis import given
 from hypothesis import strategies as st
+
+from bpicert.services import messages as m
 
 JOB = "smoke-0123abcd-00ff00"
 LEASE = "0123456789abcdef"

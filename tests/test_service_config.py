@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+
 from bpicert.services.config import Settings, make_config
 from bpicert.shared.errors import SpecError
 
