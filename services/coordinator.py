@@ -4,8 +4,11 @@ One thread owns the :class:`~bpicert.services.ledger.Ledger`; Zenoh callbacks on
 queries and liveliness changes (:class:`~bpicert.services.rpc.Inbox`). Between requests
 the loop expires overdue leases. Worker presence comes from liveliness tokens: when a
 worker's token disappears its leases are re-queued at once instead of waiting for the
-deadline. On start the ledger is reloaded and every outstanding lease is voided (without
-counting a failure — see the ledger's docstring).
+deadline; the failure is counted against those units only if the worker has not come back
+within a grace period (``max(10 s, lease)``), so a router restart — which drops every
+token for a moment — costs no attempts, while a worker that crashed on a unit does. On
+start the ledger is reloaded and every outstanding lease is voided (without counting a
+failure — see the ledger's docstring).
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ class CoordinatorOptions:
     lease_seconds: float = 30.0
     max_attempts: int = 3
     max_work: float | None = None
+    #: how long a vanished worker may take to come back before its units are charged
+    lost_grace: float | None = None
 
 
 class Coordinator:
@@ -57,6 +62,13 @@ class Coordinator:
         self.inbox = Inbox(session, log)
         self.ident = secrets.token_hex(4)
         self._last_event: dict[str, float] = {}
+        # worker id -> (when to count the failures, its re-queued units)
+        self._suspects: dict[str, tuple[float, list[tuple[str, str]]]] = {}
+        self.grace = (
+            options.lost_grace
+            if options.lost_grace is not None
+            else max(10.0, options.lease_seconds)
+        )
         self._pending_events: set[str] = set()
 
     # -- handlers (run on the serving thread) -------------------------------------------
@@ -237,11 +249,31 @@ class Coordinator:
         key = str(sample.key_expr)
         worker = key.rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.DELETE:
-            lost = self.ledger.worker_lost(worker)
+            # re-queue at once, but count the failure only if the worker stays gone: a
+            # router restart drops every token for a moment, a crash drops one for good
+            lost = self.ledger.worker_lost(worker, count=False)
             self.log.info("worker-gone", worker_id=worker, requeued=len(lost))
             self._requeued(lost, worker_id=worker)
+            if lost:
+                due, units = self._suspects.get(worker, (0.0, []))
+                units = units + [(r.job_id, r.unit_id) for r in lost]
+                self._suspects[worker] = (time.monotonic() + self.grace, units)
         else:
-            self.log.info("worker-seen", worker_id=worker)
+            if self._suspects.pop(worker, None) is not None:
+                self.log.info("worker-back", worker_id=worker)
+            else:
+                self.log.info("worker-seen", worker_id=worker)
+
+    def _charge_lost(self) -> None:
+        now = time.monotonic()
+        for worker, (due, units) in list(self._suspects.items()):
+            if now < due:
+                continue
+            del self._suspects[worker]
+            why = f"worker {worker} lost"
+            charged = [self.ledger.charge(j, u, why) for j, u in units]
+            self._requeued([c for c in charged if c is not None and c.job_failed])
+            self.log.info("worker-charged", worker_id=worker, units=len(units))
 
     # -- loop ----------------------------------------------------------------------------
     def serve(self, stop: threading.Event) -> None:
@@ -280,6 +312,8 @@ class Coordinator:
                     next_expiry = now + 0.05
                     for job_id in list(self._pending_events):
                         self._progress(job_id, force=False)
+                    if self._suspects:
+                        self._charge_lost()
         finally:
             inbox.close()
             try:

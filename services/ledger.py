@@ -14,6 +14,8 @@ Unit states::
 
     release(no error)   (a draining worker hands the unit back): queued, no failure counted
     recover()           (coordinator restart): every leased unit queued, no failure counted
+    worker_lost(count=False) + charge()  a lost worker's units are re-queued at once and
+                        the failure counted only if the worker does not come back
     cancel(job)         queued/leased units: canceled
 
 Attempt accounting (decided here, documented for operators): ``attempts`` counts leases
@@ -316,14 +318,75 @@ class Ledger:
         ).fetchall()
         return self._fail_leases(rows, now, "expired", "lease expired")
 
-    def worker_lost(self, worker_id: str, *, now: float | None = None) -> list[Requeued]:
-        """A worker's liveliness token vanished: its leases are re-queued at once."""
+    def worker_lost(
+        self, worker_id: str, *, now: float | None = None, count: bool = True
+    ) -> list[Requeued]:
+        """A worker's liveliness token vanished: its leases are re-queued at once.
+
+        With ``count=False`` no failure is recorded yet: the caller decides later (with
+        :meth:`charge`) whether the worker really died or only lost its router for a
+        moment and came back.
+        """
         now = time.time() if now is None else now
         rows = self.db.execute(
             "SELECT job_id, unit_id, lease_id FROM units WHERE state='leased' AND worker_id=?",
             (worker_id,),
         ).fetchall()
-        return self._fail_leases(rows, now, "lost", f"worker {worker_id} lost")
+        if count:
+            return self._fail_leases(rows, now, "lost", f"worker {worker_id} lost")
+        self._tx()
+        try:
+            for job_id, unit_id, lease_id in rows:
+                self._end_attempt(lease_id, now, "lost", None)
+                self.db.execute(
+                    "UPDATE units SET state='queued', lease_id=NULL, worker_id=NULL,"
+                    " deadline=NULL WHERE job_id=? AND unit_id=?",
+                    (job_id, unit_id),
+                )
+            self._commit()
+        except BaseException:
+            self._rollback()
+            raise
+        return [Requeued(j, u, f"worker {worker_id} lost", False) for j, u, _ in rows]
+
+    def charge(
+        self, job_id: str, unit_id: str, why: str, *, now: float | None = None
+    ) -> Requeued | None:
+        """Count one failure against a unit after the fact (its worker never came back).
+
+        The unit keeps its current state unless the failure reaches the limit, which
+        fails it and its job. Nothing happens to a unit that is already finished.
+        """
+        now = time.time() if now is None else now
+        self._tx()
+        try:
+            row = self.db.execute(
+                "SELECT u.state, u.failures + 1, j.max_attempts, j.state FROM units u"
+                " JOIN jobs j USING (job_id) WHERE u.job_id=? AND u.unit_id=?",
+                (job_id, unit_id),
+            ).fetchone()
+            if row is None or row[0] not in ("queued", "leased") or row[3] != "running":
+                self._commit()
+                return None
+            _, failures, limit, _ = row
+            self.db.execute(
+                "UPDATE units SET failures=?, last_error=? WHERE job_id=? AND unit_id=?",
+                (failures, why, job_id, unit_id),
+            )
+            failed = failures >= limit
+            if failed:
+                self.db.execute(
+                    "UPDATE units SET state='failed', lease_id=NULL, worker_id=NULL,"
+                    " deadline=NULL WHERE job_id=? AND unit_id=?",
+                    (job_id, unit_id),
+                )
+                reason = f"unit {unit_id} failed {failures} times (limit {limit}); last: {why}"
+                self._stop_job(job_id, "failed", reason, now)
+            self._commit()
+            return Requeued(job_id, unit_id, why, failed)
+        except BaseException:
+            self._rollback()
+            raise
 
     def recover(self, *, now: float | None = None) -> int:
         """After a coordinator restart: every outstanding lease is void (not a failure)."""

@@ -20,8 +20,8 @@ LAUNCH = "import sys; from bpicert.services.cli import main; sys.exit(main(sys.a
 
 # The compute function the service tests give workers through the documented `--compute`
 # extension point: the pipeline's own compute_unit, optionally slowed down (so faults can
-# hit a unit mid-computation), poisoned for one unit id (poison-unit test), or returning
-# a table the merge cannot use (merge-failure test).
+# hit a unit mid-computation), poisoned for one unit id (raising, or killing its worker),
+# or returning a table the merge cannot use (merge-failure test).
 TEST_COMPUTE = """
 import os, time
 from bpicert.shared.mc import pipeline
@@ -31,6 +31,8 @@ def compute_unit(spec, unit_id):
     if poison and spec.name.startswith("poison") and unit_id == poison:
         raise RuntimeError(f"poisoned unit {unit_id} always raises")
     time.sleep(float(os.environ.get("BPICERT_TEST_UNIT_SLEEP", "0")))
+    if poison and spec.name.startswith("crash") and unit_id == poison:
+        os._exit(3)  # the unit kills its worker process
     if os.environ.get("BPICERT_TEST_BOGUS") and spec.name.startswith("bogus"):
         import pyarrow as pa
         return pa.table({"bogus": [1]})  # a valid Arrow table the merge cannot use

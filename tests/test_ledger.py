@@ -203,3 +203,22 @@ def test_merge_failure_fails_the_job(ledger: Ledger) -> None:
     assert (row.state, row.reason) == ("failed", "certificate merge failed: ValueError: x")
     assert ledger.fail_job(job, "again", now=T0) == "failed"  # idempotent, first reason kept
     assert ledger.jobs(job)[0].reason == "certificate merge failed: ValueError: x"
+
+
+def test_lost_worker_charged_only_later(ledger: Ledger) -> None:
+    job = _submit(ledger, n=2)
+    ledger.lease("w1", 2, now=T0)
+    lost = ledger.worker_lost("w1", now=T0 + 1, count=False)
+    assert sorted(r.unit_id for r in lost) == ["u0", "u1"] and not any(r.job_failed for r in lost)
+    assert ledger.unit(job, "u0")["failures"] == 0  # nothing counted yet
+    (g,) = ledger.lease("w2", 1, now=T0 + 2)
+    ledger.unit_done(job, g.unit_id, now=T0 + 3)
+    assert ledger.charge(job, "u0", "worker w1 lost", now=T0 + 4) is None  # done: no charge
+    for i in range(2):
+        out = ledger.charge(job, "u1", "worker w1 lost", now=T0 + 5)
+        assert out is not None and not out.job_failed
+        assert ledger.unit(job, "u1")["failures"] == i + 1
+    assert ledger.charge(job, "u1", "worker w1 lost", now=T0 + 6).job_failed
+    (row,) = ledger.jobs(job)
+    assert row.state == "failed" and row.reason.startswith("unit u1 failed 3 times")
+    assert ledger.charge(job, "u1", "again", now=T0 + 7) is None

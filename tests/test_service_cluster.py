@@ -214,3 +214,8 @@ def test_router_sigkill_and_restart(cluster, procs, job_spec, reference_certific
     job = cluster.wait(job_id, timeout=120)
     assert job.state == "done", job.reason
     _assert_same_certificate(job.certificate, reference_certificate)
+    # the workers' tokens vanished with the router, but they came back: nothing charged
+    ev = procs.events("coordinator")
+    if any(e["event"] == "worker-gone" and e["requeued"] for e in ev):
+        assert any(e["event"] == "worker-back" for e in ev)
+    assert not any(e["event"] == "worker-charged" for e in ev)

@@ -63,3 +63,24 @@ def test_unmergeable_results_fail_the_job_with_the_reason(cluster, procs, tmp_pa
     assert job.units_done == job.units_total
     assert not (cluster.out / job.job_id).exists()
     assert procs.procs["aggregator"].poll() is None
+
+
+def test_unit_that_kills_its_workers_fails_the_job(cluster, procs, tmp_path, job_spec):
+    """A crash leaves no exception to report: the lost workers are charged instead."""
+    from bpicert.shared.mc.pipeline import parse_spec, plan_units
+
+    text = re.sub(r'(?m)^name\s*=\s*".*"$', 'name = "crash-job"', job_spec.read_text(), count=1)
+    crash_spec = tmp_path / "crash.toml"
+    crash_spec.write_text(text)
+    bad_unit = plan_units(parse_spec(text))[0].unit_id
+    cluster.router()
+    cluster.coordinator("--max-attempts", "2", "--lost-grace", "0.5")
+    cluster.aggregator()
+    for i in range(2):
+        cluster.worker(i, env={"BPICERT_TEST_POISON": bad_unit})
+    job = cluster.wait(cluster.submit(crash_spec), timeout=120)
+    assert job.state == "failed"
+    assert job.reason.startswith(f"unit {bad_unit} failed 2 times (limit 2); last: worker ")
+    assert job.reason.endswith(" lost")
+    assert [procs.procs[f"worker-{i}"].wait(10) for i in range(2)] == [3, 3]
+    assert procs.procs["coordinator"].poll() is None

@@ -109,6 +109,13 @@ def router(listen: tuple[str, ...], config_file: str | None) -> int:
 @click.option(
     "--max-work", default=None, type=float, help="Reject specs whose estimated work exceeds this."
 )
+@click.option(
+    "--lost-grace",
+    default=None,
+    type=float,
+    help="Seconds a vanished worker may take to reconnect before its units count a failed "
+    "attempt [default: max(10, lease)].",
+)
 def coordinator(
     connect: tuple[str, ...],
     config_file: str | None,
@@ -117,6 +124,7 @@ def coordinator(
     lease_seconds: float,
     max_attempts: int,
     max_work: float | None,
+    lost_grace: float | None,
 ) -> int:
     """Run the coordinator (job queue and ledger)."""
     from bpicert.services.coordinator import CoordinatorOptions, run_coordinator
@@ -130,6 +138,7 @@ def coordinator(
         lease_seconds=lease_seconds,
         max_attempts=max_attempts,
         max_work=max_work,
+        lost_grace=lost_grace,
     )
     return run_coordinator(_settings(connect, config_file, namespace), opts)
 
