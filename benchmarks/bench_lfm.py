@@ -4,6 +4,10 @@ Scenario: the paper's Table 3 (400 min horizon, 4.5 min delay, output every minu
 no saturation. The LFM kernel is serial (one core); NUMBA_NUM_THREADS=1 is set anyway so that
 nothing else in the process spreads out. A second line does the same on random draws across
 the envelope (ROP 20–400 ft/h, delay 1–15 min, gains ×1…×57), where steps differ per sample.
+Two more lines run with ``saturate = true`` (what the nightly/quickstart jobs use): Table 3
+(never reaches D = 1: the cost of the switching checks alone) and saturating draws (steps
+0.1–0.3 rad of both signs, gains ×5…×57: located switches and sliding on D = 1), both
+against the event-located reference.
 
 Fairness: the reference integrates N_REF samples, each timed separately; the LFM batch is
 those same samples tiled to N_LFM, so both sides see the same mix. Both sides report the
@@ -27,6 +31,7 @@ REPEATS = 3
 
 def _envelope(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     import numpy as np
+
     from bpicert.shared.simulation import DEG, DEG_PER_100FT, FT, Batch
 
     rng = np.random.default_rng(seed)
@@ -47,8 +52,32 @@ def _envelope(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     )
 
 
+def _saturating(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
+    import numpy as np
+
+    from bpicert.shared.simulation import DEG, DEG_PER_100FT, FT, Batch
+
+    rng = np.random.default_rng(seed)
+    g = np.exp(rng.uniform(math.log(5.0), math.log(180 / math.pi), n))
+    return Batch.from_scalars(
+        n,
+        rop=rng.uniform(20, 400, n) * FT / 60,
+        delay=rng.uniform(1, 15, n),
+        inc0=rng.uniform(25, 155, n) * DEG,
+        drop=rng.uniform(0, 2, n) * DEG_PER_100FT,
+        turn=rng.uniform(-1, 1, n) * DEG_PER_100FT,
+        step_inc=rng.choice([-1.0, 1.0], n) * rng.uniform(0.1, 0.3, n),
+        step_azi=rng.choice([-1.0, 1.0], n) * rng.uniform(0.1, 0.3, n),
+        kpi=0.15 * g,
+        kii=0.01 * g,
+        kpa=0.13 * g,
+        kia=0.01 * g,
+    )
+
+
 def _measure(label: str, batch, options, *, same: bool) -> None:  # noqa: ANN001
     import numpy as np
+
     from bpicert.shared.lfm import simulate_lfm
     from bpicert.shared.reference import reference_lfm
     from bpicert.shared.simulation import SampleStatus
@@ -82,6 +111,12 @@ def _measure(label: str, batch, options, *, same: bool) -> None:  # noqa: ANN001
         f"ratio {lfm_rate * ref_per:,.0f}x (target >= 1000x); "
         f"max |LFM - reference| {err:.1e} rad on {int(ok.sum())} samples (contract 1e-6)"
     )
+    if options.saturate:
+        sliding = (ref.extras["regime"] == 2).mean(axis=1)
+        print(
+            f"    located switches per sample {res.extras['switches'][idx].astype(int).tolist()}, "
+            f"time sliding on D = 1 {[round(float(x), 2) for x in sliding]}"
+        )
 
 
 def main() -> None:
@@ -98,6 +133,10 @@ def main() -> None:
         "paper Table 3 (tau_d = 4.5 min, 400 min)", Batch.from_scalars(N_REF), options, same=True
     )
     _measure("envelope draws (400 min)", _envelope(N_REF, seed=7), options, same=False)
+    sat = SimOptions(saturate=True)
+    _measure("paper Table 3, saturate=true", Batch.from_scalars(N_REF), sat, same=True)
+    draws = _saturating(N_REF, seed=8)
+    _measure("saturating draws, saturate=true (400 min)", draws, sat, same=False)
 
 
 if __name__ == "__main__":

@@ -23,15 +23,36 @@ output is within 1e-6 rad of a tight-tolerance method-of-steps reference
 (:mod:`bpicert.shared.reference`) across the envelope; ``tests/test_lfm.py`` checks this
 on the paper scenario and on random draws.
 
-**With saturation on the 1e-6 rad contract does not hold.** The right-hand side then has
-kinks (D reaching 1) and jumps (conditional integration freezing or releasing an
-integrator). Typically D = 1 becomes a sliding surface — below it the integrators run and
-push D up, above it they freeze — and a fixed-step method chatters across it, so RK4 drops
-to first order (substepping the steps where the branch changes did not help: measured). Measured against the same kernel at a
-32× finer step (20 draws: degree gains ×0.4–1.6, steps up to 0.3 rad, ~6 % of the time
-saturated): max 1.0e-3 rad, median 5e-4 rad at the default step, halving with the step;
-clipping alone (no freezing) contributes 4e-5 rad. Good enough for settle/overshoot criteria
-on such steps, not for the contract; event location would be needed for more.
+Saturation
+----------
+With ``saturate`` the right-hand side is piecewise smooth: D reaching 1 is a kink, and the
+conditional integration of :mod:`bpicert.shared.controllers` freezes/releases integrators
+there. Typically D = 1 becomes a sliding surface — below it the integrators push D up,
+above it they freeze and D falls — and a plain fixed-step RK4 chatters across it and drops to
+first order (it was measured at ~1e-3 rad, halving with the step). The kernel integrates the
+loop's Filippov solution instead (controllers module docstring, "Saturation and the sliding
+surface"), in three regimes, each with a smooth right-hand side: *below* D = 1 (unclipped,
+both integrators run), *above* it (clipped, the freeze flags fixed) and *sliding* on it
+(clipped, the freezing integrators at σ·e, σ the equivalent control that keeps
+d(D²)/dt = 0; the delayed measurement's rate comes from the history's Hermite derivative,
+which at the RK4 stages — grid points and midpoints — is as accurate as RK4 itself).
+
+Each RK4 (sub)step runs in one regime. At its end (and at its midpoint stage, to catch a
+switch that comes and goes within the step) the switching quantities — D − 1 (with a 1e-12
+hysteresis), e_c U_c, σ and σ − 1 — are checked; if one shows a switch, it is located by
+bisection on the step's cubic Hermite interpolant, the step is redone up to it, the new
+regime is chosen (:func:`_classify`: sliding when a channel freezes and σ ∈ (0, 1), else the
+side D is heading to) and the rest of the grid step is integrated from there. A switch at
+t is again a (one order smoother) breakpoint at t + τ, t + 2τ, …: it is stored as a node of
+the history (the delayed values are then Hermite pieces between nodes) and the grid step one
+delay later is split at the same fraction, for ``_GEN_MAX`` = 3 generations — the grid
+alignment of the delay is kept. ``extras["switches"]`` counts the located switches.
+
+Measured against the event-located solve_ivp reference (``tests/test_lfm_saturation.py``,
+large steps 0.1–0.3 rad of both signs, gains ×5–×170, delays 0–15 min, ~5–95 % of the time
+on or above D = 1, up to ~60 switches per trajectory): max 3e-8 rad at the default step, the
+same accuracy class as without saturation. Without saturation the kernel does exactly what it
+did before (one substep per grid step, no switching checks).
 
 The control law is compiled into the kernel (:func:`_controls`); it must stay the law of
 :mod:`bpicert.shared.controllers`, which ``tests/test_lfm.py`` checks on the outputs.
@@ -174,16 +195,18 @@ def _slide_rates(e_i, e_a, ui, ua, ut, kb, dpoly, beta, dmi, dma, fi, fa, prm): 
 
 @numba.njit(cache=True, inline="always")
 def _eval(mode, fi, fa, y0, y1, y2, y3, mi, ma, dmi, dma, nodelay, prm, coef):  # noqa: ANN001, ANN202
-    """Right-hand side in regime ``mode`` (0 below D = 1, 1 above, 2 sliding on it) with the
+    """Right-hand side in regime ``mode`` (−1 no saturation, 0 below D = 1, 1 above, 2 sliding on it) with the
     freeze flags, and the switching quantities: (θ̇_i, θ̇_a, İ_i, İ_a, D, e_i U_i, e_a U_a, σ).
     Each regime's right-hand side is smooth (its extension past the switch is used inside
     a step that is then cut at the switch). ``nodelay``: the measurement is the state."""
     e_i, e_a, ui, ua, ut, kb, dpoly, beta = _unclipped(mi, ma, y2, y3, prm, coef)
-    d = math.sqrt(ui * ui + ua * ua)
-    p_i = e_i * ui
-    p_a = e_a * ua
+    d, p_i, p_a = 1.0, 0.0, 0.0
+    if mode >= 0:
+        d = math.sqrt(ui * ui + ua * ua)
+        p_i = e_i * ui
+        p_a = e_a * ua
     ci, ca = ui, ua
-    if mode != 0:
+    if mode > 0:
         ci, ca = ui / d, ua / d
     rop = prm[0]
     f0 = rop * (prm[1] * ci - prm[2] * math.sin(y0))
@@ -293,10 +316,12 @@ def _dherm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
     )
 
 
-@numba.njit(cache=True)
-def _hist(j, s, h, th0_i, th0_a, gy, gf, sn_cnt, sn_s, sn_y, sn_f):  # noqa: ANN001, ANN202
+@numba.njit(cache=True, inline="always")
+def _hist(j, s, h, th0_i, th0_a, hist, rate):  # noqa: ANN001, ANN202 - numba kernel
     """(θ_i, θ_a, θ̇_i, θ̇_a) at fraction s of grid step j: the cubic Hermite of the smooth
-    piece (between grid points and switch nodes) containing it; θ(0) before t = 0."""
+    piece (between grid points and switch nodes) containing it; θ(0) before t = 0. The rates
+    only if ``rate`` (else 0)."""
+    gy, gf, sn_cnt, sn_s, sn_y, sn_f = hist
     if j < 0:
         return th0_i, th0_a, 0.0, 0.0
     ring = gy.shape[1]
@@ -316,11 +341,15 @@ def _hist(j, s, h, th0_i, th0_a, gy, gf, sn_cnt, sn_s, sn_y, sn_f):  # noqa: ANN
             break
     length = (s1 - s0) * h
     w = min(max((s - s0) / (s1 - s0), 0.0), 1.0)
+    d_i, d_a = 0.0, 0.0
+    if rate:
+        d_i = _dherm(a_i, b_i, fa_i, fb_i, length, w)
+        d_a = _dherm(a_a, b_a, fa_a, fb_a, length, w)
     return (
         _herm(a_i, b_i, fa_i, fb_i, length, w),
         _herm(a_a, b_a, fa_a, fb_a, length, w),
-        _dherm(a_i, b_i, fa_i, fb_i, length, w),
-        _dherm(a_a, b_a, fa_a, fb_a, length, w),
+        d_i,
+        d_a,
     )
 
 
@@ -333,19 +362,18 @@ def _record_controls(out, s, k, p, coef, sat):  # noqa: ANN001, ANN202 - numba k
     out[9, s, k] = math.atan2(ua, ui)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef):  # noqa: ANN001, ANN202
     """One RK4 step over fractions [sa, sb] of the grid step whose delayed history is grid
     step ``j``; returns the end state, :func:`_eval` there and at the midpoint stage."""
-    gy, gf, sn_cnt, sn_s, sn_y, sn_f = hist
     hs = (sb - sa) * h
     hh = 0.5 * hs
     if nodelay:
         mh = (0.0, 0.0, 0.0, 0.0)
         mb = mh
     else:
-        mh = _hist(j, 0.5 * (sa + sb), h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f)
-        mb = _hist(j, sb, h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f)
+        mh = _hist(j, 0.5 * (sa + sb), h, th0[0], th0[1], hist, mode == 2)
+        mb = _hist(j, sb, h, th0[0], th0[1], hist, mode == 2)
     a0, a1, a2, a3 = y[0] + hh * k1[0], y[1] + hh * k1[1], y[2] + hh * k1[2], y[3] + hh * k1[3]
     if nodelay:
         mh = (a0, a1, 0.0, 0.0)
@@ -372,9 +400,10 @@ def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef): 
 
 
 @numba.njit(cache=True)
-def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status):  # noqa: ANN001, ANN202, C901, PLR0912, PLR0915
+def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status, switches):  # noqa: ANN001, ANN202, C901, PLR0912, PLR0915, E501
     """Integrate every sample; ``out`` (10, n, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
-    θ_meas,inc, θ_meas,azi, U_inc, U_azi, D, U_tf at ``t_out`` (pre-filled with NaN)."""
+    θ_meas,inc, θ_meas,azi, U_inc, U_azi, D, U_tf at ``t_out`` (pre-filled with NaN);
+    ``switches`` (n,) the located regime switches (negative: the per-step limit was hit)."""
     n = prm.shape[0]
     n_t = t_out.size
     horizon = t_out[n_t - 1]
@@ -395,8 +424,9 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
         th0 = (p[4], p[5])
         tau = m * h
         y = (p[4], p[5], p[12], p[13])
-        mode, fi, fa = 0, False, False
+        mode, fi, fa = -1, False, False
         if sat:
+            mode = 0
             q0 = _eval(
                 0, False, False, y[0], y[1], y[2], y[3], p[4], p[5], 0.0, 0.0, nodelay, p, coef
             )
@@ -410,6 +440,8 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
         k_out = 1
         n_steps = int(math.ceil(horizon / h - 1e-9))
         st = 0
+        n_sw = 0
+        limit_hit = False
         for nn in range(n_steps):
             slot = nn % ring
             sn_cnt[slot] = 0
@@ -453,7 +485,7 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                         if nodelay:
                             mw = (c0, c1, 0.0, 0.0)
                         else:
-                            mw = _hist(j, sa + w * (sb - sa), h, th0[0], th0[1], *hist)
+                            mw = _hist(j, sa + w * (sb - sa), h, th0[0], th0[1], hist, mode == 2)
                         qw = _eval(
                             mode, fi, fa, c0, c1, c2, c3, mw[0], mw[1], mw[2], mw[3], nodelay, p,
                             coef,
@@ -473,11 +505,13 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                     if nodelay:
                         mr = (z[0], z[1], 0.0, 0.0)
                     else:
-                        mr = _hist(j, sr, h, th0[0], th0[1], *hist)
+                        mr = _hist(j, sr, h, th0[0], th0[1], hist, True)
                     new_mode, nfi, nfa = _classify(
                         kind, mode, fi, fa, z, mr[0], mr[1], mr[2], mr[3], nodelay, p, coef
                     )
                     n_ev += 1
+                    n_sw += 1
+                    limit_hit = limit_hit or n_ev >= _MAX_EVENTS
                     sb = sr
                     gen_b = 0
                 if not (
@@ -512,7 +546,7 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                         else:
                             jd = min(int(sd / h), j)
                             sj = min((sd - jd * h) / h, 1.0)
-                            md = _hist(jd, sj, h, th0[0], th0[1], *hist)
+                            md = _hist(jd, sj, h, th0[0], th0[1], hist, False)
                             out[4, s, k_out], out[5, s, k_out] = md[0], md[1]
                     _record_controls(out, s, k_out, p, coef, sat)
                     k_out += 1
@@ -531,7 +565,7 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                     if nodelay:
                         mr = (z[0], z[1], 0.0, 0.0)
                     else:
-                        mr = _hist(j, sb, h, th0[0], th0[1], *hist)
+                        mr = _hist(j, sb, h, th0[0], th0[1], hist, mode == 2)
                     k1 = _eval(
                         mode, fi, fa, z[0], z[1], z[2], z[3], mr[0], mr[1], mr[2], mr[3], nodelay,
                         p, coef,
@@ -544,6 +578,7 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
             w = (nn + 1) % ring
             gy[0, w], gy[1, w], gf[0, w], gf[1, w] = y[0], y[1], k1[0], k1[1]
         status[s] = st
+        switches[s] = -n_sw if limit_hit else n_sw
 
 
 def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
@@ -566,7 +601,9 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
         (min_inclination, π − min_inclination), NONFINITE on NaN/inf; outputs after that
         moment are NaN. ``extras``: ``int_inc``, ``int_azi`` (integrator states, rad·min) and
         ``inc_meas``, ``azi_meas`` (the delayed measurements, rad), all ``(n, n_t)``, and
-        ``step_min`` ``(n,)``, the RK4 step used.
+        ``step_min`` ``(n,)``, the RK4 step used, and ``switches`` ``(n,)``, the regime switches
+        located with saturation (below/above/sliding on D = 1; negative if the per-step limit
+        of 16 was reached and later switches in that step were integrated through).
 
     Raises
     ------
@@ -604,6 +641,7 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
     h, m = _grid(batch, options)
     out = np.full((10, n, n_t), np.nan)
     status = np.zeros(n, dtype=np.int8)
+    switches = np.zeros(n)
     _kernel(
         prm,
         h,
@@ -616,6 +654,7 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
         float(math.pi - options.min_inclination),
         out,
         status,
+        switches,
     )
     return SimResult(
         t=t_out,
@@ -634,6 +673,7 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
             "inc_meas": out[4],
             "azi_meas": out[5],
             "step_min": h,
+            "switches": switches,
         },
     )
 

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from bpicert.shared.errors import ModelError
 from bpicert.shared.lfm import simulate_lfm
 from bpicert.shared.reference import reference_lfm
