@@ -51,8 +51,9 @@ alignment of the delay is kept. ``extras["switches"]`` counts the located switch
 Measured against the event-located solve_ivp reference (``tests/test_lfm_saturation.py``,
 large steps 0.1–0.3 rad of both signs, gains ×5–×170, delays 0–15 min, ~5–95 % of the time
 on or above D = 1, up to ~60 switches per trajectory): max 3e-8 rad at the default step, the
-same accuracy class as without saturation. Without saturation the kernel does exactly what it
-did before (one substep per grid step, no switching checks).
+same accuracy class as without saturation. Without saturation a separate plain kernel runs
+(one RK4 step per grid step, no switching checks); the general kernel would give the same
+to 3e-15 rad but measured ~2× slower (the cause is not yet understood).
 
 The control law is compiled into the kernel (:func:`_controls`); it must stay the law of
 :mod:`bpicert.shared.controllers`, which ``tests/test_lfm.py`` checks on the outputs.
@@ -194,9 +195,10 @@ def _slide_rates(e_i, e_a, ui, ua, ut, kb, dpoly, beta, dmi, dma, fi, fa, prm): 
 
 
 @numba.njit(cache=True, inline="always")
-def _eval(mode, fi, fa, y0, y1, y2, y3, mi, ma, dmi, dma, nodelay, prm, coef):  # noqa: ANN001, ANN202
-    """Right-hand side in regime ``mode`` (−1 no saturation, 0 below D = 1, 1 above, 2 sliding on it) with the
-    freeze flags, and the switching quantities: (θ̇_i, θ̇_a, İ_i, İ_a, D, e_i U_i, e_a U_a, σ).
+def _eval(mode, fi, fa, y0, y1, y2, y3, mi, ma, dmi, dma, nodelay, prm, coef):  # noqa: ANN001, ANN202, E501
+    """Right-hand side in regime ``mode`` (−1 no saturation, 0 below D = 1, 1 above,
+    2 sliding on it) with the freeze flags, and the switching quantities:
+    (θ̇_i, θ̇_a, İ_i, İ_a, D, e_i U_i, e_a U_a, σ).
     Each regime's right-hand side is smooth (its extension past the switch is used inside
     a step that is then cut at the switch). ``nodelay``: the measurement is the state."""
     e_i, e_a, ui, ua, ut, kb, dpoly, beta = _unclipped(mi, ma, y2, y3, prm, coef)
@@ -317,11 +319,10 @@ def _dherm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
 
 
 @numba.njit(cache=True, inline="always")
-def _hist(j, s, h, th0_i, th0_a, hist, rate):  # noqa: ANN001, ANN202 - numba kernel
+def _hist(j, s, h, th0_i, th0_a, gy, gf, sn_cnt, sn_s, sn_y, sn_f, rate):  # noqa: ANN001, ANN202 - numba kernel
     """(θ_i, θ_a, θ̇_i, θ̇_a) at fraction s of grid step j: the cubic Hermite of the smooth
     piece (between grid points and switch nodes) containing it; θ(0) before t = 0. The rates
     only if ``rate`` (else 0)."""
-    gy, gf, sn_cnt, sn_s, sn_y, sn_f = hist
     if j < 0:
         return th0_i, th0_a, 0.0, 0.0
     ring = gy.shape[1]
@@ -363,7 +364,7 @@ def _record_controls(out, s, k, p, coef, sat):  # noqa: ANN001, ANN202 - numba k
 
 
 @numba.njit(cache=True, inline="always")
-def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef):  # noqa: ANN001, ANN202
+def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y, sn_f, prm, coef):  # noqa: ANN001, ANN202, E501
     """One RK4 step over fractions [sa, sb] of the grid step whose delayed history is grid
     step ``j``; returns the end state, :func:`_eval` there and at the midpoint stage."""
     hs = (sb - sa) * h
@@ -372,8 +373,10 @@ def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef): 
         mh = (0.0, 0.0, 0.0, 0.0)
         mb = mh
     else:
-        mh = _hist(j, 0.5 * (sa + sb), h, th0[0], th0[1], hist, mode == 2)
-        mb = _hist(j, sb, h, th0[0], th0[1], hist, mode == 2)
+        mh = _hist(
+            j, 0.5 * (sa + sb), h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f, mode == 2,
+        )  # fmt: skip
+        mb = _hist(j, sb, h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f, mode == 2)
     a0, a1, a2, a3 = y[0] + hh * k1[0], y[1] + hh * k1[1], y[2] + hh * k1[2], y[3] + hh * k1[3]
     if nodelay:
         mh = (a0, a1, 0.0, 0.0)
@@ -400,6 +403,38 @@ def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, prm, coef): 
 
 
 @numba.njit(cache=True)
+def _locate(mode, fi, fa, kind, hi, y, z, k1, q, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y, sn_f, p, coef):  # noqa: ANN001, ANN202, E501
+    """Locate the switch of a trial step on its cubic Hermite interpolant by bisection in the
+    step fraction (0, ``hi``]; returns (fraction, kind, found). A separate, not inlined
+    function: switches are rare and the hot loop stays small."""
+    hs = (sb - sa) * h
+    lo = 0.0
+    found = hi == 1.0  # the end is violated; the midpoint stage only hints
+    for _ in range(_BISECT):
+        w = 0.5 * (lo + hi)
+        c0 = _herm(y[0], z[0], k1[0], q[0], hs, w)
+        c1 = _herm(y[1], z[1], k1[1], q[1], hs, w)
+        c2 = _herm(y[2], z[2], k1[2], q[2], hs, w)
+        c3 = _herm(y[3], z[3], k1[3], q[3], hs, w)
+        if nodelay:
+            mw = (c0, c1, 0.0, 0.0)
+        else:
+            mw = _hist(
+                j, sa + w * (sb - sa), h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f,
+                mode == 2,
+            )  # fmt: skip
+        qw = _eval(mode, fi, fa, c0, c1, c2, c3, mw[0], mw[1], mw[2], mw[3], nodelay, p, coef)
+        kw = _violated(mode, fi, fa, qw)
+        if kw >= 0:
+            hi = w
+            kind = kw
+            found = True
+        else:
+            lo = w
+    return hi, kind, found
+
+
+@numba.njit(cache=True)
 def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status, switches):  # noqa: ANN001, ANN202, C901, PLR0912, PLR0915, E501
     """Integrate every sample; ``out`` (10, n, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
     θ_meas,inc, θ_meas,azi, U_inc, U_azi, D, U_tf at ``t_out`` (pre-filled with NaN);
@@ -420,7 +455,6 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
         sn_gen = np.zeros((ring, _NSUB), dtype=np.int64)
         sn_y = np.empty((2, ring, _NSUB))
         sn_f = np.empty((2, ring, _NSUB))
-        hist = (gy, gf, sn_cnt, sn_s, sn_y, sn_f)
         th0 = (p[4], p[5])
         tau = m * h
         y = (p[4], p[5], p[12], p[13])
@@ -461,7 +495,10 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                 if ip < n_hist:
                     sb = sn_s[jr, ip]
                     gen_b = sn_gen[jr, ip] + 1
-                z, q, qm = _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, hist, p, coef)
+                z, q, qm = _substep(
+                    mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y,
+                    sn_f, p, coef,
+                )  # fmt: skip
                 kind, hi, found = -1, 1.0, False
                 if sat and n_ev < _MAX_EVENTS:
                     kind = _violated(mode, fi, fa, q)
@@ -471,41 +508,20 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                         hi = 0.5
                 new_mode, nfi, nfa = mode, fi, fa
                 if kind >= 0:
-                    # locate the switch on the step's Hermite interpolant, then redo the step
-                    # up to it: a fixed-branch RK4 step is smooth, one across a switch is not
-                    hs = (sb - sa) * h
-                    lo = 0.0
-                    found = hi == 1.0  # the end is violated; the midpoint stage only hints
-                    for _ in range(_BISECT):
-                        w = 0.5 * (lo + hi)
-                        c0 = _herm(y[0], z[0], k1[0], q[0], hs, w)
-                        c1 = _herm(y[1], z[1], k1[1], q[1], hs, w)
-                        c2 = _herm(y[2], z[2], k1[2], q[2], hs, w)
-                        c3 = _herm(y[3], z[3], k1[3], q[3], hs, w)
-                        if nodelay:
-                            mw = (c0, c1, 0.0, 0.0)
-                        else:
-                            mw = _hist(j, sa + w * (sb - sa), h, th0[0], th0[1], hist, mode == 2)
-                        qw = _eval(
-                            mode, fi, fa, c0, c1, c2, c3, mw[0], mw[1], mw[2], mw[3], nodelay, p,
-                            coef,
-                        )  # fmt: skip
-                        kw = _violated(mode, fi, fa, qw)
-                        if kw >= 0:
-                            hi = w
-                            kind = kw
-                            found = True
-                        else:
-                            lo = w
+                    hi, kind, found = _locate(
+                        mode, fi, fa, kind, hi, y, z, k1, q, sa, sb, h, j, nodelay, th0,
+                        gy, gf, sn_cnt, sn_s, sn_y, sn_f, p, coef,
+                    )  # fmt: skip
                 if kind >= 0 and found:
                     sr = sa + hi * (sb - sa)
                     z, q, _ = _substep(
-                        mode, fi, fa, y, k1, sa, sr, h, j, nodelay, th0, hist, p, coef
+                        mode, fi, fa, y, k1, sa, sr, h, j, nodelay, th0,
+                        gy, gf, sn_cnt, sn_s, sn_y, sn_f, p, coef
                     )
                     if nodelay:
                         mr = (z[0], z[1], 0.0, 0.0)
                     else:
-                        mr = _hist(j, sr, h, th0[0], th0[1], hist, True)
+                        mr = _hist(j, sr, h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f, True)
                     new_mode, nfi, nfa = _classify(
                         kind, mode, fi, fa, z, mr[0], mr[1], mr[2], mr[3], nodelay, p, coef
                     )
@@ -546,7 +562,9 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                         else:
                             jd = min(int(sd / h), j)
                             sj = min((sd - jd * h) / h, 1.0)
-                            md = _hist(jd, sj, h, th0[0], th0[1], hist, False)
+                            md = _hist(
+                                jd, sj, h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f, False,
+                            )  # fmt: skip
                             out[4, s, k_out], out[5, s, k_out] = md[0], md[1]
                     _record_controls(out, s, k_out, p, coef, sat)
                     k_out += 1
@@ -565,7 +583,9 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
                     if nodelay:
                         mr = (z[0], z[1], 0.0, 0.0)
                     else:
-                        mr = _hist(j, sb, h, th0[0], th0[1], hist, mode == 2)
+                        mr = _hist(
+                            j, sb, h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f, mode == 2,
+                        )  # fmt: skip
                     k1 = _eval(
                         mode, fi, fa, z[0], z[1], z[2], z[3], mr[0], mr[1], mr[2], mr[3], nodelay,
                         p, coef,
@@ -579,6 +599,129 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
             gy[0, w], gy[1, w], gf[0, w], gf[1, w] = y[0], y[1], k1[0], k1[1]
         status[s] = st
         switches[s] = -n_sw if limit_hit else n_sw
+
+
+@numba.njit(cache=True, inline="always")
+def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+    ui, ua, di, da = _controls(mi, ma, ii, ia, prm, coef, sat)
+    rop = prm[0]
+    return (
+        rop * (prm[1] * ui - prm[2] * math.sin(th_i)),
+        rop * (prm[1] * ua - prm[3]) / math.sin(th_i),
+        di,
+        da,
+    )
+
+
+@numba.njit(cache=True)
+def _kernel_plain(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status):  # noqa: ANN001, ANN202, C901, E501
+    """The kernel without saturation (one RK4 step per grid step, no switching checks: the
+    general kernel computes the same to rounding, measured 3e-15 rad, but ~2× slower).
+    Integrate every sample; ``out`` (10, n, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
+    θ_meas,inc, θ_meas,azi, U_inc, U_azi, D, U_tf at ``t_out`` (pre-filled with NaN)."""
+    n = prm.shape[0]
+    n_t = t_out.size
+    horizon = t_out[n_t - 1]
+    for s in range(n):
+        p = prm[s]
+        h = h_arr[s]
+        m = m_arr[s]
+        ring = m + 2
+        yb_i = np.empty(ring)
+        yb_a = np.empty(ring)
+        fb_i = np.empty(ring)
+        fb_a = np.empty(ring)
+        th0_i, th0_a = p[4], p[5]
+        tau = m * h
+        y0, y1, y2, y3 = th0_i, th0_a, p[12], p[13]
+        k1 = _rhs(y0, y1, y2, y3, th0_i, th0_a, p, coef, sat)
+        yb_i[0], yb_a[0], fb_i[0], fb_a[0] = y0, y1, k1[0], k1[1]
+        out[0, s, 0], out[1, s, 0], out[2, s, 0], out[3, s, 0] = y0, y1, y2, y3
+        out[4, s, 0], out[5, s, 0] = th0_i, th0_a
+        _record_controls(out, s, 0, p, coef, sat)
+        k_out = 1
+        n_steps = int(math.ceil(horizon / h - 1e-9))
+        st = 0
+        for nn in range(n_steps):
+            # delayed measurements at t_n + h/2 and t_n + h
+            # (the one at t_n entered k1, computed at the end of the previous step)
+            dhi, dha, d1i, d1a = th0_i, th0_a, th0_i, th0_a
+            if m > 0:
+                j = nn - m
+                if j >= 0:
+                    r0, r1 = j % ring, (j + 1) % ring
+                    dhi = 0.5 * (yb_i[r0] + yb_i[r1]) + 0.125 * h * (fb_i[r0] - fb_i[r1])
+                    dha = 0.5 * (yb_a[r0] + yb_a[r1]) + 0.125 * h * (fb_a[r0] - fb_a[r1])
+                j1 = nn - m + 1
+                if j1 > 0:
+                    d1i, d1a = yb_i[j1 % ring], yb_a[j1 % ring]
+            hh = 0.5 * h
+            if m == 0:
+                a0, a1, a2, a3 = y0 + hh * k1[0], y1 + hh * k1[1], y2 + hh * k1[2], y3 + hh * k1[3]
+                k2 = _rhs(a0, a1, a2, a3, a0, a1, p, coef, sat)
+                a0, a1, a2, a3 = y0 + hh * k2[0], y1 + hh * k2[1], y2 + hh * k2[2], y3 + hh * k2[3]
+                k3 = _rhs(a0, a1, a2, a3, a0, a1, p, coef, sat)
+                a0, a1, a2, a3 = y0 + h * k3[0], y1 + h * k3[1], y2 + h * k3[2], y3 + h * k3[3]
+                k4 = _rhs(a0, a1, a2, a3, a0, a1, p, coef, sat)
+            else:
+                a0, a1, a2, a3 = y0 + hh * k1[0], y1 + hh * k1[1], y2 + hh * k1[2], y3 + hh * k1[3]
+                k2 = _rhs(a0, a1, a2, a3, dhi, dha, p, coef, sat)
+                a0, a1, a2, a3 = y0 + hh * k2[0], y1 + hh * k2[1], y2 + hh * k2[2], y3 + hh * k2[3]
+                k3 = _rhs(a0, a1, a2, a3, dhi, dha, p, coef, sat)
+                a0, a1, a2, a3 = y0 + h * k3[0], y1 + h * k3[1], y2 + h * k3[2], y3 + h * k3[3]
+                k4 = _rhs(a0, a1, a2, a3, d1i, d1a, p, coef, sat)
+            h6 = h / 6.0
+            z0 = y0 + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+            z1 = y1 + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+            z2 = y2 + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            z3 = y3 + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+            if not (
+                math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2) and math.isfinite(z3)
+            ):
+                st = 3
+            elif abs(p[6] - z0) > bound or abs(p[7] - z1) > bound:
+                st = 1
+            elif z0 <= inc_lo or z0 >= inc_hi:
+                st = 2
+            if st != 0:
+                break
+            # derivative at the new grid point (the next step's first stage)
+            if m == 0:
+                q = _rhs(z0, z1, z2, z3, z0, z1, p, coef, sat)
+            else:
+                j = nn + 1 - m
+                if j <= 0:
+                    q = _rhs(z0, z1, z2, z3, th0_i, th0_a, p, coef, sat)
+                else:
+                    q = _rhs(z0, z1, z2, z3, yb_i[j % ring], yb_a[j % ring], p, coef, sat)
+            w = (nn + 1) % ring
+            yb_i[w], yb_a[w], fb_i[w], fb_a[w] = z0, z1, q[0], q[1]
+            t0 = nn * h
+            t1 = t0 + h
+            while k_out < n_t and t_out[k_out] <= t1 + 1e-9 * h:
+                to = t_out[k_out]
+                sf = min((to - t0) / h, 1.0)
+                out[0, s, k_out] = _herm(y0, z0, k1[0], q[0], h, sf)
+                out[1, s, k_out] = _herm(y1, z1, k1[1], q[1], h, sf)
+                out[2, s, k_out] = _herm(y2, z2, k1[2], q[2], h, sf)
+                out[3, s, k_out] = _herm(y3, z3, k1[3], q[3], h, sf)
+                if m == 0:
+                    out[4, s, k_out] = out[0, s, k_out]
+                    out[5, s, k_out] = out[1, s, k_out]
+                else:
+                    sd = to - tau
+                    if sd <= 0.0:
+                        out[4, s, k_out], out[5, s, k_out] = th0_i, th0_a
+                    else:
+                        jd = min(int(sd / h), nn)
+                        sj = min((sd - jd * h) / h, 1.0)
+                        r0, r1 = jd % ring, (jd + 1) % ring
+                        out[4, s, k_out] = _herm(yb_i[r0], yb_i[r1], fb_i[r0], fb_i[r1], h, sj)
+                        out[5, s, k_out] = _herm(yb_a[r0], yb_a[r1], fb_a[r0], fb_a[r1], h, sj)
+                _record_controls(out, s, k_out, p, coef, sat)
+                k_out += 1
+            y0, y1, y2, y3, k1 = z0, z1, z2, z3, q
+        status[s] = st
 
 
 def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
@@ -642,7 +785,7 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
     out = np.full((10, n, n_t), np.nan)
     status = np.zeros(n, dtype=np.int8)
     switches = np.zeros(n)
-    _kernel(
+    args = (
         prm,
         h,
         m,
@@ -654,8 +797,11 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
         float(math.pi - options.min_inclination),
         out,
         status,
-        switches,
     )
+    if options.saturate:
+        _kernel(*args, switches)
+    else:
+        _kernel_plain(*args)
     return SimResult(
         t=t_out,
         inc=out[0],
