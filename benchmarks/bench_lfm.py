@@ -6,8 +6,11 @@ nothing else in the process spreads out. A second line does the same on random d
 the envelope (ROP 20–400 ft/h, delay 1–15 min, gains ×1…×57), where steps differ per sample.
 Two more lines run with ``saturate = true`` (what the nightly/quickstart jobs use): Table 3
 (never reaches D = 1: the cost of the switching checks alone) and saturating draws (steps
-0.1–0.3 rad of both signs, gains ×5…×57: located switches and sliding on D = 1), both
-against the event-located reference.
+0.1–0.3 rad of both signs, gains ×10…×57: located switches and sliding on D = 1), both
+against the event-located reference. That reference caps its step at 0.25 min when saturated
+(switch pairs inside one step would go unseen), which makes it ~5× slower than unsaturated:
+read those ratios with that in mind (against the uncapped Table 3 reference time the
+saturated LFM line is ~5× lower).
 
 Fairness: the reference integrates N_REF samples, each timed separately; the LFM batch is
 those same samples tiled to N_LFM, so both sides see the same mix. Both sides report the
@@ -58,7 +61,7 @@ def _saturating(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     from bpicert.shared.simulation import DEG, DEG_PER_100FT, FT, Batch
 
     rng = np.random.default_rng(seed)
-    g = np.exp(rng.uniform(math.log(5.0), math.log(180 / math.pi), n))
+    g = np.exp(rng.uniform(math.log(10.0), math.log(180 / math.pi), n))
     return Batch.from_scalars(
         n,
         rop=rng.uniform(20, 400, n) * FT / 60,

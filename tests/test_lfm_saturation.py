@@ -92,6 +92,7 @@ def test_saturated_step_matches_reference(controller, delay, step_inc, step_azi,
     assert (regime == SLIDING).any() and (regime != BELOW).mean() > 0.05
     assert _err(lfm, ref)[0] < CONTRACT_RAD
     assert lfm.duty.max() <= 1.0 + 1e-12
+    assert lfm.extras["switches"][0] >= 1  # located switches (negative: per-step limit hit)
 
 
 def _saturating_draws(rng: np.random.Generator, n: int, gain_hi: float) -> Batch:
