@@ -55,8 +55,11 @@ same accuracy class as without saturation. Without saturation a separate plain k
 (one RK4 step per grid step, no switching checks); the general kernel would give the same
 to 3e-15 rad but measured ~2× slower (the cause is not yet understood).
 
-The control law is compiled into the kernel (:func:`_controls`); it must stay the law of
-:mod:`bpicert.shared.controllers`, which ``tests/test_lfm.py`` checks on the outputs.
+The control law is compiled into the kernel (:func:`_controls` for the recorded outputs and
+the plain kernel, :func:`_unclipped`/:func:`_eval` per regime, :func:`_slide_rates` for σ);
+it must stay the law of :mod:`bpicert.shared.controllers`, which ``tests/test_lfm.py`` checks
+on the outputs and ``tests/test_lfm_saturation.py`` through the independent reference (which
+uses the controllers module's functions, ``sliding_integrator_scale`` included).
 
 The kernel is compiled by numba (``cache=True``: the first call of a fresh install compiles
 for a few seconds, later processes load it from the cache). It loops over samples serially;
