@@ -3,7 +3,7 @@
 Both run on an embedded cluster of real processes on 127.0.0.1 (router, coordinator,
 aggregator, workers), exactly as ``bpicert run`` starts it.
 
-- Throughput: a CPU-bound LFM job written here (96 units, ~10-15 s for one worker), run twice on a
+- Throughput: a CPU-bound LFM job written here (64 units, 10-20 s for one worker), run twice on a
   cluster with 1 and then with 2 workers, each after a warm-up job (JIT compilation and
   imports happen in every worker process and are not part of steady-state throughput).
   Reported: the runs' wall times, best samples/s, and the scaling efficiency
@@ -161,7 +161,7 @@ def _lease_rate(n_leases: int = 4000, threads: int = 16) -> tuple[float, float, 
 
 
 def main() -> None:
-    n, chunk = 12288, 1024  # 96 units, ~13 s for one worker at ~7500 LFM samples/s
+    n, chunk = 8192, 1024  # 64 units: 10-20 s for one worker at 4000-8000 LFM samples/s
     print(
         f"throughput job: LFM simulation, 4 cells x 2 controllers x {n} samples "
         f"in units of {chunk}",
