@@ -485,6 +485,13 @@ def _kernel(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, sta
             j = nn - m
             jr = j % ring
             n_hist = sn_cnt[jr] if (m > 0 and j >= 0) else 0
+            if mode == 2 and m > 0 and j == 0:
+                # θ̂̇ jumps at t = τ (from 0 to θ̇(0)): σ needs the rate from the right
+                mr = _hist(0, 0.0, h, th0[0], th0[1], gy, gf, sn_cnt, sn_s, sn_y, sn_f, True)
+                k1 = _eval(
+                    mode, fi, fa, y[0], y[1], y[2], y[3], mr[0], mr[1], mr[2], mr[3], nodelay, p,
+                    coef,
+                )  # fmt: skip
             ip = 0
             n_ev = 0
             sa = 0.0

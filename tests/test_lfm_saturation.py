@@ -195,3 +195,18 @@ def test_reference_is_the_limit_of_the_chattering_discontinuous_law() -> None:
     # measured: 3.8e-5 and 2.2e-6 rad
     assert fine < coarse / 8
     assert fine < 5e-6
+
+
+def test_sliding_through_the_first_delay_breakpoint() -> None:
+    # D reaches 1 before t = τ (the measurement still constant, so D is held at 1 by frozen
+    # integrators), and the slide starts at t = τ where the measurement's rate jumps from 0:
+    # σ must use the rate from the right there (a found bug: 1e-4 rad with the left one).
+    # Long grid steps (h ≈ 1 min, the loop is slow) make the effect large.
+    batch = _saturating_draws(np.random.default_rng(101), 8, DEG_GAINS).take([7])
+    options = SimOptions(saturate=True, horizon=100.0)
+    lfm, ref = simulate_lfm(batch, options), reference_lfm(batch, options)
+    regime, t, tau = ref.extras["regime"][0], ref.t, batch.delay[0]
+    assert (regime[t < tau] == ABOVE).any()
+    assert np.all(regime[(t > tau) & (t < tau + 20)] == SLIDING)
+    assert lfm.extras["step_min"][0] > 0.5
+    assert _err(lfm, ref)[0] < CONTRACT_RAD
