@@ -77,7 +77,9 @@ def equilibrium_integrators(batch: Batch, options: SimOptions) -> tuple[F, F]:
 
 
 def saturate(u_inc: F, u_azi: F) -> tuple[F, F, NDArray[np.bool_]]:
-    """Clip D = √(U_inc² + U_azi²) to 1 by scaling both together; returns (U_inc, U_azi, saturated)."""
+    """Clip D = √(U_inc² + U_azi²) to 1 by scaling both together.
+
+    Returns (U_inc, U_azi, saturated)."""
     d = np.hypot(u_inc, u_azi)
     sat = d > 1.0
     scale = np.where(sat, 1.0 / np.where(sat, d, 1.0), 1.0)
@@ -109,7 +111,7 @@ def integrator_rates(
 
 
 def toolface_duty(u_inc: F, u_azi: F) -> tuple[F, F]:
-    """The virtual control → (toolface U_tf = atan2(U_azi, U_inc), duty cycle D = √(U_inc²+U_azi²))."""
+    """The virtual control → (toolface U_tf = atan2(U_azi, U_inc), duty D = √(U_inc²+U_azi²))."""
     return np.arctan2(u_azi, u_inc), np.hypot(u_inc, u_azi)
 
 
