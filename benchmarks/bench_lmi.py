@@ -21,6 +21,7 @@ def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = N
                 pdot: float = 0.0) -> tuple[bool, int]:
     """One feasibility test built from scratch (constants, no Parameters)."""
     import cvxpy as cp
+
     from bpicert.shared.lmi.numerics import DEFAULT_EPS, balance_for
     from bpicert.shared.lmi.rate import rate_vertex_matrix
 

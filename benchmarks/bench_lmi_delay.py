@@ -49,9 +49,10 @@ def _bisection_cost() -> None:
 
 
 def _monodromy_cost() -> None:
+    from scipy.linalg import expm
+
     from bpicert.shared.lmi.falsify import RampGrid, Trajectory, expm2, monodromy
     from bpicert.shared.lmi.result import AzimuthLoop
-    from scipy.linalg import expm
 
     loop = AzimuthLoop(build_rate=4.6533e-3)
     grid = RampGrid(loop, 1.5)

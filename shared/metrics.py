@@ -27,8 +27,9 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-from bpicert.shared.simulation import SampleStatus, SimResult
 from numpy.typing import NDArray
+
+from bpicert.shared.simulation import SampleStatus, SimResult
 
 __all__ = ["Metrics", "compute_metrics", "ZERO_STEP_SCALE_RAD", "SATURATION_LEVEL"]
 

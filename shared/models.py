@@ -22,11 +22,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import simpson, solve_ivp
+
 from bpicert.shared.errors import SolverFailure, SpecError
 from bpicert.shared.series import sec_coefficients
 from bpicert.shared.simulation import DEG_PER_100FT, FT
-from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import simpson, solve_ivp
 
 __all__ = [
     "nonlinear_rates",

@@ -12,8 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bpicert.shared.simulation import SimResult
 from numpy.typing import NDArray
+
+from bpicert.shared.simulation import SimResult
 
 __all__ = ["plot_trajectory", "plot_e1"]
 

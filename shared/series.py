@@ -8,7 +8,7 @@ with the Euler numbers E (E_0 = 1, E_2 = −1, E_4 = 5, E_6 = −61, …), compu
 from __future__ import annotations
 
 from fractions import Fraction
-from functools import lru_cache
+from functools import cache
 from math import comb, factorial
 
 import numpy as np
@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = ["euler_number", "sec_coefficients", "sec_truncated", "bpi_gain", "lpv_parameter"]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _euler_even(m: int) -> int:
     """E_{2m} from Σ_{k=0}^{m} C(2m, 2k) E_{2k} = 0 (m ≥ 1), E_0 = 1."""
     if m == 0:
@@ -32,7 +32,7 @@ def euler_number(n: int) -> int:
     return 0 if n % 2 else _euler_even(n // 2)
 
 
-@lru_cache(maxsize=None)
+@cache
 def sec_coefficients(n_terms: int) -> tuple[Fraction, ...]:
     """Exact s_0 … s_{n_terms−1}: 1, 1/2, 5/24, 61/720, 277/8064, …"""
     if n_terms < 1:

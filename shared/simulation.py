@@ -78,7 +78,9 @@ class Batch:
     kia: NDArray[np.float64]
 
     def __post_init__(self) -> None:
-        arrays = {f.name: np.atleast_1d(np.asarray(getattr(self, f.name), float)) for f in fields(self)}
+        arrays = {
+            f.name: np.atleast_1d(np.asarray(getattr(self, f.name), float)) for f in fields(self)
+        }
         n = max(a.shape[0] for a in arrays.values())
         for name, a in arrays.items():
             if a.ndim != 1 or a.shape[0] not in (1, n):
@@ -112,7 +114,9 @@ class Batch:
         )
         unknown = set(overrides) - set(values)
         if unknown:
-            raise SpecError(sorted(unknown)[0], overrides[sorted(unknown)[0]], f"allowed: {sorted(values)}")
+            raise SpecError(
+                sorted(unknown)[0], overrides[sorted(unknown)[0]], f"allowed: {sorted(values)}"
+            )
         values.update(overrides)
         return cls(**{k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
 
@@ -184,7 +188,9 @@ class SimOptions:
         if not (self.horizon > 0 and math.isfinite(self.horizon)):
             raise SpecError("horizon", self.horizon, "a positive, finite time")
         if not (0 < self.dt_out <= self.horizon):
-            raise SpecError("dt_out", self.dt_out, "a positive output step no longer than the horizon")
+            raise SpecError(
+                "dt_out", self.dt_out, "a positive output step no longer than the horizon"
+            )
 
     @property
     def t_out(self) -> NDArray[np.float64]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+
 from bpicert.services.cli import main
 from bpicert.shared.lmi.result import NOTIONS
 

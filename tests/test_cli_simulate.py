@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+
 from bpicert.services.cli import main
 from bpicert.shared.lfm import simulate_lfm
 from bpicert.shared.simulation import DEG, FT, Batch, SimOptions

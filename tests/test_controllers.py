@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from bpicert.shared.controllers import (
     compensator_gain,
     control_law,

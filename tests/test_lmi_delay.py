@@ -13,6 +13,9 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.delay_margin import (
     _local_quadratic_bound,
@@ -24,8 +27,6 @@ from bpicert.shared.lmi.delay_margin import (
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiStatus
 from bpicert.shared.lmi.wirtinger import delay_jensen, delay_lmi_hmax, delay_wirtinger
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 PAPER = AzimuthLoop(build_rate=4.6533e-3, kpa=0.13, kia=0.01)
 BENCH_A = np.array([[-2.0, 0.0], [0.0, -0.9]])

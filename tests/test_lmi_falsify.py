@@ -12,6 +12,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
 from bpicert.shared.lmi import certify
 from bpicert.shared.lmi.falsify import (
     PAPER_BETA_MAX,
@@ -24,10 +29,6 @@ from bpicert.shared.lmi.falsify import (
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiStatus
 from bpicert.shared.series import lpv_parameter
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from scipy.integrate import solve_ivp
-from scipy.linalg import expm
 
 PAPER = AzimuthLoop(build_rate=4.6533e-3, kpa=0.13, kia=0.01)
 QUADRATIC_BOUND = 1.1464  # paper Table 2

@@ -12,9 +12,10 @@ import math
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq
+
 from bpicert.shared.lmi import PAPER_TABLE2_LOOP, AzimuthLoop, LmiStatus, certify
 from bpicert.shared.lmi.quadratic import polytope_step
-from scipy.optimize import brentq
 
 
 def shorten_narendra(a1: np.ndarray, a2: np.ndarray) -> bool:

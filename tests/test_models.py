@@ -7,6 +7,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+
 from bpicert.shared.models import (
     E1,
     E1_TERMS,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -28,7 +27,9 @@ def test_every_package_directory_is_listed() -> None:
 
 def test_no_generic_top_level_module_is_importable() -> None:
     code = "import importlib.util as u; print(u.find_spec('shared'), u.find_spec('services'))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/", check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd="/", check=True
+    )
     assert out.stdout.strip() == "None None"
 
 
@@ -41,19 +42,19 @@ def test_shared_never_imports_zenoh_or_services() -> None:
                 assert not words[1].startswith(("zenoh", "bpicert.services")), (path, line)
 
 
-def test_cli_help_is_quick() -> None:
+def test_cli_help_imports_nothing_heavy() -> None:
+    """`bpicert --help` stays quick because no command module imports a slow package at load.
+
+    (Its time is measured by `make bench`, never asserted here.)
+    """
     exe = Path(sys.executable).with_name("bpicert")
-    start = time.perf_counter()
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, check=True)
-    elapsed = time.perf_counter() - start
-    assert "simulate" in out.stdout
-    # a generous bound on a noisy shared machine; the budget is "well under a second"
-    assert elapsed < 3.0, elapsed
+    assert all(name in out.stdout for name in ("simulate", "lmi", "run", "report", "verify"))
+    heavy = "('cvxpy', 'scipy', 'pandas', 'matplotlib', 'zenoh', 'numba', 'pyarrow')"
     code = (
         "import sys, bpicert.services.cli as c;"
         "[c.cli.get_command(None, n) for n in c.COMMANDS];"
-        "heavy = [m for m in ('cvxpy', 'scipy', 'pandas', 'matplotlib', 'zenoh') if m in sys.modules];"
-        "print(heavy)"
+        f"print([m for m in {heavy} if m in sys.modules])"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout

@@ -18,11 +18,26 @@ __all__ = ["main", "cli"]
 
 # name -> ("module:attribute", one-line help shown by `bpicert --help`)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("bpicert.services.cli.simulate:simulate", "Simulate one trajectory (LFM or HFM) to Parquet."),
-    "models": ("bpicert.services.cli.models:models", "Plant-model experiments (E1: bilinear vs nonlinear)."),
-    "lmi": ("bpicert.services.cli.lmi:lmi", "LMI stability certificates (paper Table 2 and beyond)."),
-    "report": ("bpicert.services.cli.report:report", "Summarise a certificate: tables, PNG maps, summary.md."),
-    "verify": ("bpicert.services.cli.report:verify", "Compare a certificate against a baseline (CI gate)."),
+    "simulate": (
+        "bpicert.services.cli.simulate:simulate",
+        "Simulate one trajectory (LFM or HFM) to Parquet.",
+    ),
+    "models": (
+        "bpicert.services.cli.models:models",
+        "Plant-model experiments (E1: bilinear vs nonlinear).",
+    ),
+    "lmi": (
+        "bpicert.services.cli.lmi:lmi",
+        "LMI stability certificates (paper Table 2 and beyond).",
+    ),
+    "report": (
+        "bpicert.services.cli.report:report",
+        "Summarise a certificate: tables, PNG maps, summary.md.",
+    ),
+    "verify": (
+        "bpicert.services.cli.report:verify",
+        "Compare a certificate against a baseline (CI gate).",
+    ),
     "run": ("bpicert.services.cli.cluster:run", "Run a job on an embedded local cluster."),
     "submit": ("bpicert.services.cli.cluster:submit", "Submit a job to a running coordinator."),
     "status": ("bpicert.services.cli.cluster:status", "Show job status."),

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
 
 __all__ = ["Step", "bisect_lattice", "beta_cap", "run_notion", "reject_unknown"]

@@ -40,10 +40,11 @@ import math
 import time
 
 import numpy as np
-from bpicert.shared.errors import SpecError
-from bpicert.shared.lmi.result import NOTIONS, AzimuthLoop, LmiResult, LmiStatus, SolverStats
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq
+
+from bpicert.shared.errors import SpecError
+from bpicert.shared.lmi.result import NOTIONS, AzimuthLoop, LmiResult, LmiStatus, SolverStats
 
 __all__ = [
     "delay_matrices",

@@ -49,13 +49,14 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+from scipy.integrate import solve_ivp
+from scipy.optimize import minimize
+
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.delay_margin import check_beta_max, quadratic_bound
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
 from bpicert.shared.series import lpv_parameter
-from numpy.typing import NDArray
-from scipy.integrate import solve_ivp
-from scipy.optimize import minimize
 
 __all__ = [
     "Trajectory",

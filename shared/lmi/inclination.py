@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.numerics import (
     balance_for,

@@ -33,6 +33,7 @@ from fractions import Fraction
 from typing import Any
 
 import numpy as np
+
 from bpicert.shared.lmi.result import LmiStatus
 
 __all__ = [

@@ -29,6 +29,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
+
 from bpicert.shared.lmi.bisect import Step, beta_cap, reject_unknown, run_notion
 from bpicert.shared.lmi.numerics import (
     DEFAULT_EPS,

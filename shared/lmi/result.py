@@ -14,6 +14,7 @@ from enum import StrEnum
 from typing import Any
 
 import numpy as np
+
 from bpicert.shared.series import lpv_parameter, sec_coefficients
 
 __all__ = ["LmiStatus", "SolverStats", "LmiResult", "AzimuthLoop", "NOTIONS", "notion_names"]

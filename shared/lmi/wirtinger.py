@@ -41,6 +41,9 @@ from typing import Any
 
 import cvxpy as cp
 import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import matrix_balance
+
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.delay_margin import (
     check_beta_max,
@@ -50,8 +53,6 @@ from bpicert.shared.lmi.delay_margin import (
     quadratic_bound,
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
-from numpy.typing import NDArray
-from scipy.linalg import matrix_balance
 
 __all__ = ["DelayBound", "delay_lmi_hmax", "delay_wirtinger", "delay_jensen"]
 
