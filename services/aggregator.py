@@ -17,7 +17,6 @@ import os
 import queue
 import secrets
 import shutil
-import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,8 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, unquote
 
 from bpicert.services import messages as m
-from bpicert.services.config import Settings, die_with_parent, open_session
+from bpicert.services.config import Settings
+from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox, Rejected, Unavailable, payload_bytes, request_retry
 
@@ -252,10 +252,7 @@ class Aggregator:
                     self.inbox.answer(*item)
         finally:
             self.inbox.close()
-            try:
-                token.undeclare()
-            except Exception:
-                pass
+            undeclare_quietly(token)
             self.notices.put(None)
             self.merges.put(None)
             notifier.join(timeout=10)
@@ -265,18 +262,7 @@ class Aggregator:
 
 def run_aggregator(settings: Settings, options: AggregatorOptions) -> int:
     """Entry point of ``bpicert aggregator``: serve until SIGTERM/SIGINT."""
-    die_with_parent()
-    log = Log("aggregator")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(
-        settings,
-        should_stop=stop.is_set,
-        on_retry=lambda d, e: log.warning("router-unreachable", retry_s=d),
-    )
-    try:
+    log, stop = start_daemon("aggregator")
+    with daemon_session(settings, log, stop) as session:
         Aggregator(settings, options, session, log).serve(stop)
-    finally:
-        session.close()
     return 0

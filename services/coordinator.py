@@ -14,7 +14,6 @@ failure — see the ledger's docstring).
 from __future__ import annotations
 
 import secrets
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -22,7 +21,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bpicert.services import messages as m
-from bpicert.services.config import Settings, die_with_parent, open_session
+from bpicert.services.config import Settings
+from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.ledger import Ledger, Requeued, UnitPlan
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox
@@ -316,25 +316,14 @@ class Coordinator:
                         self._charge_lost()
         finally:
             inbox.close()
-            try:
-                token.undeclare()
-            except Exception:
-                pass
+            undeclare_quietly(token)
             self.ledger.close()
 
 
 def run_coordinator(settings: Settings, options: CoordinatorOptions) -> int:
     """Entry point of ``bpicert coordinator``: serve until SIGTERM/SIGINT."""
-    die_with_parent()
-    log = Log("coordinator")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(
-        settings,
-        should_stop=stop.is_set,
-        on_retry=lambda d, e: log.warning("router-unreachable", retry_s=d),
-    )
+    log, stop = start_daemon("coordinator")
+    session = daemon_session(settings, log, stop)
     try:
         Coordinator(settings, options, session, log).serve(stop)
     finally:

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import signal
-import threading
-
-from bpicert.services.config import Settings, die_with_parent, make_config
-from bpicert.services.logs import Log
+from bpicert.services.config import Settings, make_config
+from bpicert.services.daemon import start_daemon
 
 __all__ = ["run_router"]
 
@@ -15,11 +12,7 @@ def run_router(settings: Settings) -> int:
     """Route until SIGTERM/SIGINT, then close the session (never exit with it open)."""
     import zenoh
 
-    die_with_parent()
-    log = Log("router")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    log, stop = start_daemon("router")
     try:
         session = zenoh.open(make_config(settings, mode="router"))
     except zenoh.ZError as exc:

@@ -35,7 +35,8 @@ from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 from bpicert.services import messages as m
-from bpicert.services.config import PDEATHSIG_ENV, Settings, die_with_parent, open_session
+from bpicert.services.config import PDEATHSIG_ENV, Settings, die_with_parent
+from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Rejected, Unavailable, request
 from bpicert.shared.errors import SpecError
@@ -290,10 +291,7 @@ class Worker:
         finally:
             self.finished.set()
             renewer.join(timeout=5)
-            try:
-                token.undeclare()
-            except Exception:
-                pass
+            undeclare_quietly(token)
             self.log.info("stopped", units=self.done)
 
 
@@ -315,23 +313,12 @@ def _single_threaded_numerics() -> None:
 
 def _one_process(settings_json: dict[str, Any], options_json: dict[str, Any]) -> int:
     _single_threaded_numerics()  # before numpy is first imported (by the compute target)
-    die_with_parent()
+    log, stop = start_daemon("worker")
     settings = Settings.from_json(settings_json)
     options = WorkerOptions(**options_json)
-    log = Log("worker")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     load_compute(options.compute)  # fail before connecting if the target is wrong
-    session = open_session(
-        settings,
-        should_stop=stop.is_set,
-        on_retry=lambda d, e: log.warning("router-unreachable", retry_s=d),
-    )
-    try:
+    with daemon_session(settings, log, stop) as session:
         Worker(settings, options, session, stop, log).run()
-    finally:
-        session.close()
     return 0
 
 

@@ -1,0 +1,58 @@
+"""What every bpicert daemon does around its serve loop: start, connect, let go.
+
+The router, coordinator, aggregator and worker processes all start the same way — die
+with the embedded cluster's parent, log as their component, turn SIGTERM/SIGINT into a
+stop event the serve loop polls (a signal handler must not close anything itself) —
+and the three client daemons then open their session the same way, waiting for a router
+that is not up yet and logging that they do.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from typing import TYPE_CHECKING, Any
+
+from bpicert.services.config import Settings, die_with_parent, open_session
+from bpicert.services.logs import Log
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = ["start_daemon", "daemon_session", "undeclare_quietly"]
+
+
+def start_daemon(component: str) -> tuple[Log, threading.Event]:
+    """Set up a daemon process: its logger, and the event SIGTERM/SIGINT set.
+
+    Call it first thing in the process (before connecting), so a cluster parent that
+    dies meanwhile still takes the daemon with it.
+    """
+    die_with_parent()
+    log = Log(component)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return log, stop
+
+
+def daemon_session(settings: Settings, log: Log, stop: threading.Event) -> zenoh.Session:
+    """Open the daemon's client session, retrying while no router answers.
+
+    Each retry logs ``router-unreachable``; a stop requested meanwhile ends the wait with
+    a :class:`~bpicert.shared.errors.TransportError`. The caller closes the session
+    however its serve loop ends (``with ... as session`` does).
+    """
+    return open_session(
+        settings,
+        should_stop=stop.is_set,
+        on_retry=lambda d, e: log.warning("router-unreachable", retry_s=d),
+    )
+
+
+def undeclare_quietly(token: Any) -> None:
+    """Withdraw a liveliness token on the way out; a session already gone is no error."""
+    try:
+        token.undeclare()
+    except Exception:
+        pass
