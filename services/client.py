@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 from bpicert.services import messages as m
 from bpicert.services.keys import Keys
@@ -17,6 +17,8 @@ if TYPE_CHECKING:
 __all__ = ["submit", "status", "cancel", "wait_job", "wait_service", "FINAL_STATES"]
 
 FINAL_STATES = ("done", "failed", "canceled")
+
+R = TypeVar("R", bound=m.Message)
 
 
 class _RemoteSpecError(SpecError):
@@ -42,6 +44,28 @@ def _spec_errors(exc: Rejected) -> SpecErrors | None:
     return SpecErrors(errors) if errors else None
 
 
+def _ask(
+    session: zenoh.Session,
+    key: str,
+    msg: m.Message,
+    reply_cls: type[R],
+    give_up_after: float,
+    *,
+    timeout: float = 5.0,
+) -> R:
+    """One coordinator request, retried for ``give_up_after`` s while nobody answers.
+
+    ``timeout`` bounds each attempt. A coordinator that never answers becomes a
+    :class:`TransportError` naming the key; an error reply stays :class:`Rejected`.
+    """
+    try:
+        return request_retry(
+            session, key, msg, reply_cls, timeout=timeout, give_up_after=give_up_after
+        )
+    except Unavailable as exc:
+        raise TransportError(f"no coordinator answered on {key}: {exc}") from None
+
+
 def submit(
     session: zenoh.Session,
     keys: Keys,
@@ -52,7 +76,7 @@ def submit(
 ) -> m.SubmitReply:
     """Submit a spec; the coordinator validates it again and answers with the job id."""
     try:
-        return request_retry(
+        return _ask(
             session,
             keys.submit,
             m.Submit(spec=spec_text, source=source[:256]),
@@ -65,39 +89,17 @@ def submit(
         if spec_err is not None:
             raise spec_err from None
         raise
-    except Unavailable as exc:
-        raise TransportError(f"no coordinator answered on {keys.submit}: {exc}") from None
 
 
 def status(
     session: zenoh.Session, keys: Keys, job_id: str | None = None, *, timeout: float = 10.0
 ) -> tuple[m.JobStatus, ...]:
-    try:
-        reply = request_retry(
-            session,
-            keys.status,
-            m.StatusRequest(job_id=job_id),
-            m.StatusReply,
-            timeout=5.0,
-            give_up_after=timeout,
-        )
-    except Unavailable as exc:
-        raise TransportError(f"no coordinator answered on {keys.status}: {exc}") from None
+    reply = _ask(session, keys.status, m.StatusRequest(job_id=job_id), m.StatusReply, timeout)
     return reply.jobs
 
 
 def cancel(session: zenoh.Session, keys: Keys, job_id: str, *, timeout: float = 10.0) -> str:
-    try:
-        reply = request_retry(
-            session,
-            keys.cancel,
-            m.Cancel(job_id=job_id),
-            m.CancelReply,
-            timeout=5.0,
-            give_up_after=timeout,
-        )
-    except Unavailable as exc:
-        raise TransportError(f"no coordinator answered on {keys.cancel}: {exc}") from None
+    reply = _ask(session, keys.cancel, m.Cancel(job_id=job_id), m.CancelReply, timeout)
     return reply.state
 
 
