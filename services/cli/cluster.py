@@ -7,7 +7,8 @@ Only click is imported at module level; everything else inside the command bodie
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,18 @@ def _settings(connect: tuple[str, ...], config_file: str | None, namespace: str)
         config_file=Path(config_file) if config_file else None,
         namespace=namespace,
     )
+
+
+@contextmanager
+def _operator_session(
+    connect: tuple[str, ...], config_file: str | None, namespace: str
+) -> Iterator[tuple[Any, Any]]:
+    """A short-lived session for one operator command (10 s to reach a router), and keys."""
+    from bpicert.services.config import open_session
+
+    settings = _settings(connect, config_file, namespace)
+    with open_session(settings, max_wait=10.0) as session:
+        yield session, settings.keys
 
 
 def _positive(name: str, value: float) -> None:
@@ -226,19 +239,17 @@ def submit(
 ) -> int:
     """Submit JOB.toml to a running coordinator and print the job id."""
     from bpicert.services import client
-    from bpicert.services.config import open_session
 
     _read_spec(job)  # client-side validation, same errors as the coordinator's
     text = Path(job).read_text(encoding="utf-8")
-    settings = _settings(connect, config_file, namespace)
-    with open_session(settings, max_wait=10.0) as session:
-        reply = client.submit(session, settings.keys, text, source=job)
+    with _operator_session(connect, config_file, namespace) as (session, keys):
+        reply = client.submit(session, keys, text, source=job)
         click.echo(reply.job_id)
         if not wait:
             return 0
         from bpicert.services.progress import follow_job
 
-        final = follow_job(session, settings.keys, reply.job_id)
+        final = follow_job(session, keys, reply.job_id)
     if final.state != "done":
         click.echo(f"error: job {final.job_id} {final.state}: {final.reason}", err=True)
         return 1
@@ -262,13 +273,11 @@ def status(
 
     from bpicert.services import client
     from bpicert.services import messages as m
-    from bpicert.services.config import open_session
 
     if job_id is not None:
         m.job_id("JOB_ID", job_id)
-    settings = _settings(connect, config_file, namespace)
-    with open_session(settings, max_wait=10.0) as session:
-        jobs = client.status(session, settings.keys, job_id)
+    with _operator_session(connect, config_file, namespace) as (session, keys):
+        jobs = client.status(session, keys, job_id)
     if as_json:
         click.echo(json.dumps([j.to_obj() for j in jobs], indent=1))
         return 0
@@ -290,12 +299,10 @@ def cancel(connect: tuple[str, ...], config_file: str | None, namespace: str, jo
     """Cancel a job: no more units are handed out."""
     from bpicert.services import client
     from bpicert.services import messages as m
-    from bpicert.services.config import open_session
 
     m.job_id("JOB_ID", job_id)
-    settings = _settings(connect, config_file, namespace)
-    with open_session(settings, max_wait=10.0) as session:
-        state = client.cancel(session, settings.keys, job_id)
+    with _operator_session(connect, config_file, namespace) as (session, keys):
+        state = client.cancel(session, keys, job_id)
     click.echo(f"{job_id} {state}")
     return 0
 
