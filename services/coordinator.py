@@ -255,7 +255,7 @@ class Coordinator:
             self.log.info("worker-gone", worker_id=worker, requeued=len(lost))
             self._requeued(lost, worker_id=worker)
             if lost:
-                due, units = self._suspects.get(worker, (0.0, []))
+                _, units = self._suspects.get(worker, (0.0, []))
                 units = units + [(r.job_id, r.unit_id) for r in lost]
                 self._suspects[worker] = (time.monotonic() + self.grace, units)
         else:

@@ -21,6 +21,7 @@ import traceback
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from bpicert.services.daemon import undeclare_quietly
 from bpicert.services.logs import Log
 from bpicert.services.messages import (
     MAX_CONTROL_BYTES,
@@ -195,8 +196,5 @@ class Inbox:
 
     def close(self) -> None:
         for d in self.declared:
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+            undeclare_quietly(d)
         self.declared.clear()
