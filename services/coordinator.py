@@ -13,17 +13,18 @@ failure — see the ledger's docstring).
 
 from __future__ import annotations
 
+import dataclasses
 import secrets
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from bpicert.services import messages as m
 from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
-from bpicert.services.ledger import Ledger, Requeued, UnitPlan
+from bpicert.services.ledger import JobRow, Ledger, Requeued, UnitPlan
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox
 
@@ -41,6 +42,14 @@ class CoordinatorOptions:
     max_work: float | None = None
     #: how long a vanished worker may take to come back before its units are charged
     lost_grace: float | None = None
+
+
+M = TypeVar("M", bound=m.Message)
+
+
+def _from_row(cls: type[M], row: JobRow) -> M:
+    """A job's status or progress message: their fields are named as the ledger's columns."""
+    return cls(**{f.name: getattr(row, f.name) for f in dataclasses.fields(cls)})
 
 
 class Coordinator:
@@ -98,7 +107,7 @@ class Coordinator:
     def _status(self, data: bytes, query: Any) -> bytes:
         msg = m.decode(data, m.StatusRequest) if data else m.StatusRequest()
         rows = self.ledger.jobs(msg.job_id)
-        return m.StatusReply(jobs=tuple(self._job_status(r) for r in rows)).to_bytes()
+        return m.StatusReply(jobs=tuple(_from_row(m.JobStatus, r) for r in rows)).to_bytes()
 
     def _cancel(self, data: bytes, query: Any) -> bytes:
         msg = m.decode(data, m.Cancel)
@@ -182,22 +191,6 @@ class Coordinator:
         ).to_bytes()
 
     # -- helpers -------------------------------------------------------------------------
-    @staticmethod
-    def _job_status(r: Any) -> m.JobStatus:
-        return m.JobStatus(
-            job_id=r.job_id,
-            name=r.name,
-            state=r.state,
-            reason=r.reason,
-            units_total=r.units_total,
-            units_done=r.units_done,
-            samples_total=r.samples_total,
-            samples_done=r.samples_done,
-            leased=r.leased,
-            created=r.created,
-            certificate=r.certificate,
-        )
-
     def _progress(self, job_id: str, *, force: bool = True) -> None:
         """Publish the job's progress; unit-by-unit updates at most every 0.25 s per job
         (counting a big job's units per event would otherwise cost O(units) per unit)."""
@@ -212,16 +205,7 @@ class Coordinator:
         rows = self.ledger.jobs(job_id)
         if not rows:
             return
-        r = rows[0]
-        event = m.Progress(
-            job_id=r.job_id,
-            state=r.state,
-            units_done=r.units_done,
-            units_total=r.units_total,
-            samples_done=r.samples_done,
-            samples_total=r.samples_total,
-            reason=r.reason,
-        )
+        event = _from_row(m.Progress, rows[0])
         try:
             self.session.put(
                 self.keys.events(job_id),
