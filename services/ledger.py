@@ -547,10 +547,6 @@ class Ledger:
         names = [d[0] for d in cur.description]
         return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
 
-    def next_deadline(self) -> float | None:
-        row = self.db.execute("SELECT MIN(deadline) FROM units WHERE state='leased'").fetchone()
-        return None if row is None or row[0] is None else float(row[0])
-
     # -- internals -----------------------------------------------------------------------
     def _end_attempt(self, lease_id: str, now: float, outcome: str, error: str | None) -> None:
         self.db.execute(
