@@ -150,7 +150,9 @@ def test_worker_started_before_router(cluster, procs, job_spec, reference_certif
 
 def test_sigterm_drains_a_worker(cluster, procs, job_spec, reference_certificate):
     """SIGTERM mid-unit: the unit is finished and delivered, the rest handed back, exit 0."""
-    _start(cluster, workers=1, env=SLOW)
+    # a lease long enough that no renew can miss its deadline on a loaded machine: this test
+    # is about the drain, and any re-queue other than a hand-back would fail it
+    _start(cluster, workers=1, lease="15", env=SLOW)
     job_id = cluster.submit(job_spec)
     wid, _lease = _catch_mid_unit(procs)
     time.sleep(0.15)  # inside the unit's 0.4 s
