@@ -28,6 +28,7 @@ from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox, Rejected, Unavailable, payload_bytes, request_retry
+from bpicert.shared.mc.certificate import fsync_path
 
 if TYPE_CHECKING:
     import zenoh
@@ -45,13 +46,6 @@ def _unit_file(job_dir: Path, unit_id: str) -> Path:
     return job_dir / f"{quote(unit_id, safe='')}.arrow"
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
 
 def _write_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}")
@@ -60,7 +54,7 @@ def _write_atomic(path: Path, data: bytes) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_path(path.parent)
 
 
 class Aggregator:

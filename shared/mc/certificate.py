@@ -78,7 +78,8 @@ def _metadata(spec: JobSpec, job_id: str) -> dict[str, str]:
     }
 
 
-def _fsync(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """fsync a file or a directory (so a rename into it is durable)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -123,10 +124,10 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
             table: pa.Table = getattr(cert, name)
             table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
             pq.write_table(table, tmp / f"{name}.parquet", compression="zstd")
-            _fsync(tmp / f"{name}.parquet")
+            fsync_path(tmp / f"{name}.parquet")
         (tmp / "job.toml").write_bytes(cert.spec.text.encode("utf-8"))
-        _fsync(tmp / "job.toml")
-        _fsync(tmp)
+        fsync_path(tmp / "job.toml")
+        fsync_path(tmp)
         if final.exists():
             if not _exchange(tmp, final):
                 aside = Path(tempfile.mkdtemp(prefix=f".{final.name}.old-", dir=final.parent))
@@ -136,7 +137,7 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
         else:
             os.rename(tmp, final)
             tmp = None  # type: ignore[assignment]
-        _fsync(final.parent)
+        fsync_path(final.parent)
     finally:
         if tmp is not None and tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
