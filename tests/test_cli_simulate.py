@@ -93,7 +93,6 @@ def test_plot_is_written(tmp_path) -> None:
 
 
 def test_hfm_fidelity_writes_its_extras(tmp_path) -> None:
-    pytest.importorskip("bpicert.shared.hfm")
     out, png = tmp_path / "h.parquet", tmp_path / "h.png"
     args = ["simulate", "--fidelity", "hfm", "--out", str(out), "--plot", str(png)]
     assert main([*args, "--horizon", "10 min", "--inc0", "90 deg"]) == 0

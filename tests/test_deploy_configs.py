@@ -21,9 +21,8 @@ from typing import Any
 
 import click
 import pytest
-
-zenoh = pytest.importorskip("zenoh")
-yaml = pytest.importorskip("yaml", reason="PyYAML (test dependency) parses compose/k8s/CI YAML")
+import yaml  # noqa: E402 - test dependency (pyproject [test])
+import zenoh  # noqa: E402
 
 from bpicert.services.cli import COMMANDS, cli  # noqa: E402
 

@@ -7,8 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("bpicert.shared.metrics", reason="metrics module not built yet")
-
 from bpicert.shared.mc.envelope import PARAMETERS  # noqa: E402
 from bpicert.shared.mc.pipeline import (  # noqa: E402
     compute_unit,

@@ -22,8 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-yaml = pytest.importorskip("yaml", reason="PyYAML (test dependency) parses the workflow")
+import yaml  # noqa: E402 - test dependency (pyproject [test])
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKFLOW = ROOT / "deploy" / "ci" / "nightly.yml"

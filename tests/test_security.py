@@ -23,9 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-zenoh = pytest.importorskip("zenoh")
-trustme = pytest.importorskip("trustme")
+import trustme  # noqa: E402 - test dependency (pyproject [test])
+import zenoh  # noqa: E402
 
 from bpicert.services.keys import Keys  # noqa: E402
 
@@ -153,35 +152,13 @@ def free_port() -> int:
 # ---------------------------------------------------------------------------------------------
 # processes and sessions
 
-_ROUTER_SCRIPT = """
-import signal, sys, zenoh
-stop = {signal.SIGTERM, signal.SIGINT}
-signal.pthread_sigmask(signal.SIG_BLOCK, stop)
-zenoh.init_log_from_env_or("error")
-with zenoh.open(zenoh.Config.from_file(sys.argv[1])):
-    signal.sigwait(stop)
-"""
-
-
-def _has_cli(name: str) -> bool:
-    import importlib.util
-
-    from bpicert.services.cli import COMMANDS
-
-    module = COMMANDS[name][0].split(":")[0]
-    return importlib.util.find_spec(module) is not None
-
-
 def bpicert_exe() -> str:
     return str(Path(sys.executable).with_name("bpicert"))
 
 
 def start_router(config: Path) -> subprocess.Popen[str]:
-    """``bpicert router --config`` once it exists on main; a plain zenoh router until then."""
-    if _has_cli("router"):
-        cmd = [bpicert_exe(), "router", "--config", str(config)]
-    else:
-        cmd = [sys.executable, "-c", _ROUTER_SCRIPT, str(config)]
+    """``bpicert router --config CONFIG``: the production router exactly as deployed."""
+    cmd = [bpicert_exe(), "router", "--config", str(config)]
     with open(config.with_suffix(".log"), "w") as log:
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
 
@@ -685,11 +662,6 @@ def _ledger_jobs(state: Path) -> list[tuple[str, str]]:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not all(_has_cli(c) for c in ("router", "coordinator", "aggregator", "worker", "submit")),
-    reason="needs `bpicert router/coordinator/aggregator/worker/submit` "
-    "(bpicert.services.cli.cluster), not on main yet",
-)
 def test_daemons_behind_the_secure_router_refuse_bad_clients_and_complete_a_job(
     procs: Any, job_spec: Path, tmp_path: Path
 ) -> None:
