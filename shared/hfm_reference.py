@@ -25,9 +25,13 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from bpicert.shared.controllers import equilibrium_integrators
+from bpicert.shared.controllers import (
+    control_law,
+    equilibrium_integrators,
+    integrator_rates,
+    toolface_duty,
+)
 from bpicert.shared.errors import SpecError
-from bpicert.shared.series import bpi_gain
 from bpicert.shared.simulation import Batch, SampleStatus, SimOptions, SimResult
 
 __all__ = ["simulate_hfm_reference"]
@@ -155,23 +159,13 @@ def simulate_hfm_reference(
         mi = np.where(before, batch.inc0, rec_inc[np.maximum(mc, 0), ar])
         ma = np.where(before, batch.azi0, rec_azi[np.maximum(mc, 0), ar])
         e_inc, e_azi = ref_inc - mi, ref_azi - ma
-        kb = (
-            bpi_gain(0.5 * math.pi - mi, options.compensator_terms)
-            if options.controller == "bpi"
-            else 1.0
-        )
-        u_inc = batch.kpi * e_inc + batch.kii * i_inc
-        u_azi = kb * (batch.kpa * e_azi + batch.kia * i_azi)
-        d = np.hypot(u_inc, u_azi)
-        sat = np.zeros(n, dtype=bool)
-        if options.saturate:
-            sat = d > 1.0
-            scale = np.where(sat, 1.0 / np.where(sat, d, 1.0), 1.0)
-            u_inc, u_azi, d = u_inc * scale, u_azi * scale, d * scale
+        # the control law and its anti-windup exactly as defined in controllers.py
+        u_inc, u_azi, sat = control_law(e_inc, e_azi, i_inc, i_azi, mi, batch, options)
+        phi_ref, d = toolface_duty(u_inc, u_azi)
         duty = np.minimum(d, 1.0)
-        phi_ref = np.arctan2(u_azi, u_inc)
-        i_inc = i_inc + np.where(sat & (e_inc * u_inc > 0), 0.0, e_inc) * T
-        i_azi = i_azi + np.where(sat & (e_azi * u_azi > 0), 0.0, e_azi) * T
+        r_inc, r_azi = integrator_rates(e_inc, e_azi, u_inc, u_azi, sat)
+        i_inc = i_inc + r_inc * T
+        i_azi = i_azi + r_azi * T
 
         while j < n_t and k_out[j] == c * m:
             _emit(
