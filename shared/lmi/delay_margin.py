@@ -54,6 +54,7 @@ __all__ = [
     "cqlf_exists_2x2",
     "quadratic_bound",
     "check_beta_max",
+    "delay_beta_bar",
     "delay_margin",
 ]
 
@@ -168,6 +169,15 @@ def check_beta_max(beta_max: float | None) -> float | None:
     return float(beta_max)
 
 
+def delay_beta_bar(loop: AzimuthLoop, beta_max: float | None, tol: float) -> tuple[float, str]:
+    """The β̄ a delay notion certifies over, and its source: the user's ``beta_max`` if given,
+    else the quadratic-polytope bound (:func:`quadratic_bound`)."""
+    beta_user = check_beta_max(beta_max)
+    if beta_user is None:
+        return quadratic_bound(loop, tol=tol)
+    return beta_user, "beta_max"
+
+
 def _balanced(m1: F, m2: F) -> tuple[F, F]:
     """Two 2×2 matrices under one diagonal similarity and time scale (keeps the CQLF question)."""
     d = math.sqrt(max(abs(m1[1, 0]), abs(m2[1, 0]), 1e-300) / max(abs(m1[0, 1]), 1e-300))
@@ -261,11 +271,7 @@ def delay_margin(
     if opts:
         raise SpecError("options", sorted(opts), "delay-margin takes beta_max, tol, n_grid")
     t0 = time.perf_counter()
-    beta_user = check_beta_max(beta_max)
-    if beta_user is None:
-        beta_bar, source = quadratic_bound(loop, tol=tol)
-    else:
-        beta_bar, source = beta_user, "beta_max"
+    beta_bar, source = delay_beta_bar(loop, beta_max, tol)
     p_bar = loop.p_of_beta(beta_bar)
     betas = np.linspace(0.0, beta_bar, max(int(n_grid), 2))
     ps = np.array([loop.p_of_beta(b) for b in betas])

@@ -46,11 +46,10 @@ from scipy.linalg import matrix_balance
 
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.delay_margin import (
-    check_beta_max,
+    delay_beta_bar,
     delay_matrices,
     frozen_delay_margin,
     matrix_delay_margin,
-    quadratic_bound,
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
 
@@ -376,11 +375,7 @@ def _delay_notion(
             "options", sorted(opts), f"{notion} takes beta_max, tol, variation, solver, n_frozen"
         )
     t0 = time.perf_counter()
-    beta_user = check_beta_max(beta_max)
-    if beta_user is None:
-        beta_bar, source = quadratic_bound(loop, tol=tol)
-    else:
-        beta_bar, source = beta_user, "beta_max"
+    beta_bar, source = delay_beta_bar(loop, beta_max, tol)
     # the true extremes of f over [0, β̄] and max|df/dβ|·a (analytic derivative), shared with
     # the rate notions so both speak about the same polytope
     p_min, p_bar, pdot_max = loop.parameter_range(beta_bar)
