@@ -9,6 +9,7 @@ that is not up yet and logging that they do.
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 from typing import TYPE_CHECKING, Any
@@ -19,7 +20,35 @@ from bpicert.services.logs import Log
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["start_daemon", "daemon_session", "undeclare_quietly"]
+__all__ = ["start_daemon", "stop_on_signals", "daemon_session", "undeclare_quietly"]
+
+
+def stop_on_signals(stop: threading.Event, *signals: signal.Signals) -> None:
+    """Set ``stop`` when one of ``signals`` arrives — from a thread, not the handler.
+
+    A Python signal handler runs in the main thread between two bytecodes, possibly
+    inside ``Event.set``/``Event.wait`` of that same thread, which hold the event's
+    non-reentrant lock: a handler calling ``stop.set()`` then deadlocks the daemon on a
+    second signal (seen: a coordinator that got SIGTERM three times while its parent
+    died hung in nested ``Event.set``). So the handler only writes a byte to a pipe
+    (no lock taken) and a watcher thread sets the event.
+    """
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def watch() -> None:
+        os.read(r, 1)
+        stop.set()
+
+    def handler(_signum: int, _frame: Any) -> None:
+        try:
+            os.write(w, b"\0")
+        except OSError:  # the pipe is full: the watcher has been woken already
+            pass
+
+    threading.Thread(target=watch, name="signals", daemon=True).start()
+    for sig in signals:
+        signal.signal(sig, handler)
 
 
 def start_daemon(component: str) -> tuple[Log, threading.Event]:
@@ -31,8 +60,7 @@ def start_daemon(component: str) -> tuple[Log, threading.Event]:
     die_with_parent()
     log = Log(component)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop, signal.SIGTERM, signal.SIGINT)
     return log, stop
 
 

@@ -339,10 +339,10 @@ def run_workers(settings: Settings, options: WorkerOptions) -> int:
         ctx.Process(target=_child, args=(settings.to_json(), child_opts), name=f"worker-{i}")
         for i in range(options.concurrency)
     ]
-    stopping = threading.Event()
+    stopping: list[int] = []  # appended to by the handler: no lock in a signal handler
 
     def forward(signum: int, _frame: Any) -> None:
-        stopping.set()
+        stopping.append(signum)
         for p in procs:
             if p.pid is not None and p.exitcode is None:
                 os.kill(p.pid, signal.SIGTERM)
@@ -356,6 +356,6 @@ def run_workers(settings: Settings, options: WorkerOptions) -> int:
     codes = [p.exitcode or 0 for p in procs]
     return (
         0
-        if stopping.is_set() and all(c in (0, -signal.SIGTERM) for c in codes)
+        if stopping and all(c in (0, -signal.SIGTERM) for c in codes)
         else max((abs(c) for c in codes), default=0)
     )

@@ -221,3 +221,23 @@ def test_router_sigkill_and_restart(cluster, procs, job_spec, reference_certific
     if any(e["event"] == "worker-gone" and e["requeued"] for e in ev):
         assert any(e["event"] == "worker-back" for e in ev)
     assert not any(e["event"] == "worker-charged" for e in ev)
+
+
+def test_daemons_stop_under_a_burst_of_signals(cluster, procs):
+    """A handler that set the stop event itself deadlocked a daemon that got a second
+    SIGTERM while the first was being handled (a coordinator whose ``bpicert run`` was
+    SIGKILLed hung in nested ``Event.set``). Each daemon, idle and waiting on its event,
+    gets 1000 SIGTERM/SIGINT in a tight loop and must still stop within seconds."""
+    import os
+
+    cluster.router()
+    cluster.coordinator()
+    cluster.aggregator()
+    for name in ("coordinator", "aggregator", "router"):
+        p = procs.procs[name]
+        for i in range(1000):
+            os.kill(p.pid, signal.SIGTERM if i % 2 else signal.SIGINT)
+        code = p.wait(20)  # a hang is the failure; then it must have stopped cleanly
+        assert any(e["event"] == "stopped" for e in procs.events(name)), procs.tail(name)
+        # 0, or a signal of the burst landing after the interpreter dropped its handlers
+        assert code in (0, -signal.SIGTERM, -signal.SIGINT), procs.tail(name)
