@@ -132,6 +132,74 @@ def test_arrow_ipc_round_trip_and_garbage() -> None:
         m.decode_table(b"\0" * 100, max_bytes=10)
 
 
+def test_decoded_size_is_what_the_stream_expands_to() -> None:
+    import numpy as np
+    import pyarrow as pa
+
+    from bpicert.services.ipc import decoded_size
+
+    n = 5000
+    table = pa.table(
+        {
+            "x": np.linspace(0, 1, n),
+            "i": pa.array(np.arange(n, dtype=np.int32)),
+            "s": pa.array([f"row-{i}" * (i % 7) for i in range(n)]),
+            "ok": pa.array([i % 3 == 0 for i in range(n)]),
+            "maybe": pa.array([None if i % 5 else float(i) for i in range(n)]),
+            "d": pa.array(["lfm", "hfm"] * (n // 2)).dictionary_encode(),
+        }
+    )
+    plain = _ipc(table, None, chunk=1234)
+    size = decoded_size(plain)
+    # the buffers of 5 batches, each padded to 8 bytes, plus one dictionary batch
+    padding = 5 * 12 * 8
+    assert table.nbytes <= size <= table.nbytes + padding
+    for compression in ("lz4", "zstd"):
+        packed = _ipc(table, compression, chunk=1234)
+        assert len(packed) < len(plain)
+        # read from the compressed buffers' length prefixes, not from the metadata
+        assert decoded_size(packed) == size
+        assert m.decode_table(packed).equals(table)
+
+
+def _ipc(table, compression: str | None, chunk: int) -> bytes:  # noqa: ANN001
+    import pyarrow as pa
+
+    sink = pa.BufferOutputStream()
+    options = pa.ipc.IpcWriteOptions(compression=compression)
+    with pa.ipc.new_stream(sink, table.schema, options=options) as writer:
+        for batch in table.to_batches(max_chunksize=chunk):
+            writer.write_batch(batch)
+    return sink.getvalue().to_pybytes()
+
+
+def test_compression_bomb_is_refused_before_decompressing() -> None:
+    import numpy as np
+    import pyarrow as pa
+
+    bomb = _ipc(pa.table({"x": np.zeros(80 << 20, np.int8)}), "zstd", chunk=80 << 20)
+    assert len(bomb) < 16 << 10  # 80 MiB in a few kB
+    with pytest.raises(m.MessageError, match=r"^result: decodes into \d+ bytes, over the limit"):
+        m.decode_table(bomb)  # default limit 64 MiB
+    assert m.decode_table(bomb, max_bytes=100 << 20).num_rows == 80 << 20
+
+
+@given(st.data())
+def test_corrupted_ipc_streams_fail_as_message_errors(data: st.DataObject) -> None:
+    import pyarrow as pa
+
+    table = pa.table({"x": [1.0, 2.0, 3.0], "s": ["a", "bb", None]})
+    good = bytearray(_ipc(table, data.draw(st.sampled_from([None, "lz4", "zstd"])), chunk=2))
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(good) - 1))
+        good[i] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(0, len(good)))
+    try:
+        m.decode_table(bytes(good[:cut]))
+    except m.MessageError:
+        pass
+
+
 @given(st.binary(max_size=300))
 def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
     for cls in (m.Lease, m.Submit, m.UnitDone, m.ResultHeader):

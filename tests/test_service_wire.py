@@ -34,6 +34,19 @@ def _err(session, key: str, payload: bytes, attachment: bytes | None = None) -> 
     return str(body["error"])
 
 
+def _zstd_bomb(n_bytes: int) -> bytes:
+    """A valid Arrow IPC stream: one ZSTD-compressed all-zero column of ``n_bytes``."""
+    import numpy as np
+    import pyarrow as pa
+
+    table = pa.table({"x": np.zeros(n_bytes, np.int8)})
+    sink = pa.BufferOutputStream()
+    options = pa.ipc.IpcWriteOptions(compression="zstd")
+    with pa.ipc.new_stream(sink, table.schema, options=options) as writer:
+        writer.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
 def test_malformed_messages_are_rejected_and_daemons_keep_serving(cluster, procs):
     cluster.router()
     cluster.coordinator()
@@ -89,6 +102,10 @@ def test_malformed_messages_are_rejected_and_daemons_keep_serving(cluster, procs
     assert _err(s, k.result, b"\x00" * 64, b"garbage").startswith("header.message: not JSON")
     assert _err(s, k.result, b"not arrow", header).startswith("result: not an Arrow IPC")
     assert "exceeds the limit" in _err(s, k.result, b"\x00" * HUGE, header)
+    # a few kB that decompress into 100 MiB: refused before anything is decompressed
+    bomb = _zstd_bomb(HUGE)
+    assert len(bomb) < 64 << 10
+    assert "decodes into" in _err(s, k.result, bomb, header)
 
     # still serving: a real status query works and nobody crashed
     from bpicert.services import client
