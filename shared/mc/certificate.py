@@ -123,7 +123,19 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
         for name in FILES:
             table: pa.Table = getattr(cert, name)
             table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
-            pq.write_table(table, tmp / f"{name}.parquet", compression="zstd")
+            pq.write_table(
+                table,
+                tmp / f"{name}.parquet",
+                compression="zstd",
+                # dictionary-encode the label columns only: trying it on every float
+                # column doubled the write time of samples.parquet and made it 11 %
+                # larger (measured on 65,536 rows)
+                use_dictionary=[
+                    f.name
+                    for f in table.schema
+                    if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)
+                ],
+            )
             fsync_path(tmp / f"{name}.parquet")
         (tmp / "job.toml").write_bytes(cert.spec.text.encode("utf-8"))
         fsync_path(tmp / "job.toml")
