@@ -18,6 +18,7 @@ import queue
 import secrets
 import shutil
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,6 +37,10 @@ if TYPE_CHECKING:
 __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 
 
+#: decoded results held in memory for their job's merge, over all jobs
+MAX_HELD_BYTES = 1 << 30
+
+
 @dataclass(frozen=True)
 class AggregatorOptions:
     out: Path
@@ -46,7 +51,6 @@ def _unit_file(job_dir: Path, unit_id: str) -> Path:
     return job_dir / f"{quote(unit_id, safe='')}.arrow"
 
 
-
 def _write_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}")
     with open(tmp, "wb") as fh:
@@ -55,6 +59,19 @@ def _write_atomic(path: Path, data: bytes) -> None:
         os.fsync(fh.fileno())
     os.replace(tmp, path)
     fsync_path(path.parent)
+
+
+def _warm_imports() -> None:
+    """Import what a merge needs (scipy.stats, the LMI cell code, parquet) ahead of the
+    first job's completion: 0.8 s measured, otherwise paid between the last result and
+    the certificate of every fresh daemon's first job (``bpicert run`` has only that one).
+    """
+    import pyarrow.parquet  # noqa: F401
+
+    import bpicert.shared.mc.pipeline  # noqa: F401
+    from bpicert.shared.mc.verdict import clopper_pearson
+
+    clopper_pearson(1, 2, 0.05)
 
 
 class Aggregator:
@@ -74,6 +91,11 @@ class Aggregator:
         self.merges: queue.Queue[tuple[str, str] | None] = queue.Queue()
         self.closed_jobs: set[str] = set()  # done/failed/canceled: further results dropped
         self.merging: set[str] = set()
+        # decoded results kept for the merge (zero-copy views of the received bytes), so
+        # completing a job does not read back and decode what was just written; bounded,
+        # and after a restart the merge reads the files instead
+        self.held: dict[str, dict[str, tuple[Any, int]]] = {}
+        self.held_bytes = 0
         self.lock = threading.Lock()
         self.stats = {"received": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
@@ -112,6 +134,13 @@ class Aggregator:
         job_dir.mkdir(exist_ok=True)
         _write_atomic(path, data)
         self.stats["persisted"] += 1
+        with self.lock:
+            if (
+                header.job_id not in self.closed_jobs
+                and self.held_bytes + len(data) <= MAX_HELD_BYTES
+            ):
+                self.held.setdefault(header.job_id, {})[header.unit_id] = (table, len(data))
+                self.held_bytes += len(data)
         log.info("result-persisted", rows=table.num_rows, bytes=len(data))
         self.notices.put(
             m.UnitDone(
@@ -150,6 +179,9 @@ class Aggregator:
                     # the coordinator does not know this job/unit: it can never count,
                     # so it must not sit in .partial forever
                     _unit_file(self.partial / job_id, msg.unit_id).unlink(missing_ok=True)
+                    with self.lock:
+                        _, size = self.held.get(job_id, {}).pop(msg.unit_id, (None, 0))
+                        self.held_bytes -= size
                 continue
             if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in (
                 "done",
@@ -164,14 +196,25 @@ class Aggregator:
                 if start:
                     self.merges.put((job_id, reply.spec))
 
+    def _release_held(self, job_id: str) -> dict[str, Any]:
+        with self.lock:
+            held = self.held.pop(job_id, {})
+            self.held_bytes -= sum(size for _, size in held.values())
+        return {unit_id: table for unit_id, (table, _) in held.items()}
+
     def _close_job(self, job_id: str, state: str) -> None:
         with self.lock:
             self.closed_jobs.add(job_id)
+        self._release_held(job_id)
         shutil.rmtree(self.partial / job_id, ignore_errors=True)
         self.log.info("job-closed", job_id=job_id, state=state)
 
     # -- merging (merge thread) ---------------------------------------------------------
     def _merge_loop(self) -> None:
+        try:
+            _warm_imports()
+        except Exception as exc:  # the first merge will then fail with the reason
+            self.log.warning("warm-imports-failed", error=repr(exc)[:300])
         while True:
             item = self.merges.get()
             if item is None:
@@ -201,15 +244,31 @@ class Aggregator:
         final = self.root / job_id
         if final.exists():
             return final
+        t0 = time.perf_counter()
         spec = parse_spec(spec_text, source=f"job {job_id}")
         wanted = [u.unit_id for u in plan_units(spec)]
+        held = self._release_held(job_id)
         results: dict[str, pa.Table] = {}
         for unit_id in wanted:
-            data = _unit_file(self.partial / job_id, unit_id).read_bytes()
-            results[unit_id] = m.decode_table(data)
+            if unit_id in held:
+                results[unit_id] = held[unit_id]
+            else:
+                data = _unit_file(self.partial / job_id, unit_id).read_bytes()
+                results[unit_id] = m.decode_table(data)
+        t1 = time.perf_counter()
         cert = merge_units(spec, results)
+        t2 = time.perf_counter()
         path = Path(write_certificate(cert, final, job_id=job_id))
-        self.log.info("certificate-written", job_id=job_id, path=str(path), units=len(results))
+        t3 = time.perf_counter()
+        self.log.info(
+            "certificate-written",
+            job_id=job_id,
+            path=str(path),
+            units=len(results),
+            read_s=round(t1 - t0, 3),
+            merge_s=round(t2 - t1, 3),
+            write_s=round(t3 - t2, 3),
+        )
         return path
 
     # -- loop ----------------------------------------------------------------------------
