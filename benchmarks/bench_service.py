@@ -3,11 +3,13 @@
 Both run on an embedded cluster of real processes on 127.0.0.1 (router, coordinator,
 aggregator, workers), exactly as ``bpicert run`` starts it.
 
-- Throughput: a CPU-bound LFM job written here (64 units, 10-20 s for one worker), run twice on a
-  cluster with 1 and then with 2 workers, each after a warm-up job (JIT compilation and
-  imports happen in every worker process and are not part of steady-state throughput).
-  Reported: the runs' wall times, best samples/s, and the scaling efficiency
-  ``thr(2) / (2 · thr(1))`` (target ≥ 90 % on 2 cores).
+- Throughput: a CPU-bound LFM job written here (64 units, 10-20 s for one worker) on two
+  warm clusters kept open side by side, one with 1 worker and one with 2 (each after a
+  warm-up job: JIT compilation and imports happen in every worker process and are not part
+  of steady-state throughput), run three times on each, alternating, so that a slow spell
+  of the shared host falls on both. Reported: every run's wall time, best samples/s, and
+  the scaling efficiency ``thr(2) / (2 · thr(1))`` from the best runs (target ≥ 90 % on
+  2 cores) and from the medians.
 - Lease rate: one process issues lease requests for trivial units straight to the
   coordinator from 16 concurrent threads (target ≥ 1000 leases/s, i.e. one coordinator
   feeds 1000 workers with 1 s units), with the round-trip latency percentiles.
@@ -15,6 +17,7 @@ aggregator, workers), exactly as ``bpicert run`` starts it.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import statistics
 import tempfile
@@ -89,30 +92,44 @@ def _run_job(session, keys, text: str, cluster) -> tuple[float, int]:  # noqa: A
     return elapsed, job.samples_total
 
 
-def _throughput(workers: int, n: int, chunk: int, repeat: int = 2) -> tuple[list[float], int]:
-    """Wall times of ``repeat`` runs of the same job on one warm cluster."""
-    from bpicert.services import client
-    from bpicert.services.config import Settings, open_session
+class _WarmCluster:
+    """An embedded cluster with ``workers`` workers, connected, warmed up, kept open."""
 
-    with (
-        tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp,
-        _cluster(workers, Path(tmp)) as cluster,
-    ):
-        settings = Settings(connect=(cluster.endpoint,))
-        with open_session(settings, max_wait=20) as session:
-            keys = settings.keys
-            client.wait_service(session, keys.service_token("coordinator"), check=cluster.check)
-            client.wait_service(session, keys.service_token("aggregator"), check=cluster.check)
-            t0 = time.monotonic()
-            while _count_workers(session, keys) < workers and time.monotonic() - t0 < 60:
-                time.sleep(0.2)
-            warm = CPU_JOB.format(tag="warm", seed=1, n=2 * workers, chunk=1)
-            _run_job(session, keys, warm, cluster)
-            times = []
-            for i in range(repeat):
+    def __init__(self, stack: contextlib.ExitStack, workers: int) -> None:
+        from bpicert.services import client
+        from bpicert.services.config import Settings, open_session
+
+        tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpicert-bench-"))
+        self.cluster = stack.enter_context(_cluster(workers, Path(tmp)))
+        settings = Settings(connect=(self.cluster.endpoint,))
+        self.session = stack.enter_context(open_session(settings, max_wait=20))
+        self.keys = settings.keys
+        for service in ("coordinator", "aggregator"):
+            client.wait_service(
+                self.session, self.keys.service_token(service), check=self.cluster.check
+            )
+        t0 = time.monotonic()
+        while _count_workers(self.session, self.keys) < workers and time.monotonic() - t0 < 60:
+            time.sleep(0.2)
+        warm = CPU_JOB.format(tag="warm", seed=1, n=2 * workers, chunk=1)
+        self.run(warm)
+
+    def run(self, text: str) -> tuple[float, int]:
+        return _run_job(self.session, self.keys, text, self.cluster)
+
+
+def _throughput(n: int, chunk: int, repeat: int = 3) -> tuple[dict[int, list[float]], int]:
+    """Wall times of ``repeat`` runs of the same job on a warm 1-worker and a warm
+    2-worker cluster, alternating, so a slow spell of the shared host hits both."""
+    times: dict[int, list[float]] = {1: [], 2: []}
+    samples = 0
+    with contextlib.ExitStack() as stack:
+        clusters = {w: _WarmCluster(stack, w) for w in times}
+        for i in range(repeat):
+            for workers, c in clusters.items():
                 job = CPU_JOB.format(tag=f"main{i}", seed=2, n=n, chunk=chunk)
-                elapsed, samples = _run_job(session, keys, job, cluster)
-                times.append(elapsed)
+                elapsed, samples = c.run(job)
+                times[workers].append(elapsed)
     return times, samples
 
 
@@ -167,22 +184,24 @@ def main() -> None:
         f"in units of {chunk}",
         flush=True,
     )
-    # best of two runs each: other load on a shared machine only ever slows a run down
+    # best of three runs each: other load on a shared machine only ever slows a run down
+    times, samples = _throughput(n, chunk)
     best = {}
-    for workers in (1, 2):
-        times, samples = _throughput(workers, n, chunk)
-        best[workers] = samples / min(times)
-        runs = ", ".join(f"{t:.2f} s" for t in times)
+    for workers, ts in times.items():
+        best[workers] = samples / min(ts)
+        runs = ", ".join(f"{t:.2f} s" for t in ts)
         print(
             f"{workers} worker(s): {samples} samples in {runs} -> best "
             f"{best[workers]:8.1f} samples/s",
             flush=True,
         )
     eff = best[2] / (2 * best[1])
+    median = statistics.median(times[1]) / (2 * statistics.median(times[2]))
     load = os.getloadavg()[0]
     print(
-        f"scaling efficiency 1 -> 2 workers: {eff:6.1%}  (target >= 90 %; load average "
-        f"{load:.1f} on {os.cpu_count()} cores: other load lowers it)",
+        f"scaling efficiency 1 -> 2 workers: {eff:6.1%} best, {median:6.1%} median  "
+        f"(target >= 90 %; load average {load:.1f} on {os.cpu_count()} cores: other load "
+        "lowers it)",
         flush=True,
     )
     rate, p50, p99 = _lease_rate()
