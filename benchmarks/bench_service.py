@@ -3,13 +3,13 @@
 Both run on an embedded cluster of real processes on 127.0.0.1 (router, coordinator,
 aggregator, workers), exactly as ``bpicert run`` starts it.
 
-- Throughput: a CPU-bound LFM job written here (64 units, 10-20 s for one worker) on two
-  warm clusters kept open side by side, one with 1 worker and one with 2 (each after a
-  warm-up job: JIT compilation and imports happen in every worker process and are not part
-  of steady-state throughput), run three times on each, alternating, so that a slow spell
-  of the shared host falls on both. Reported: every run's wall time, best samples/s, and
-  the scaling efficiency ``thr(2) / (2 · thr(1))`` from the best runs (target ≥ 90 % on
-  2 cores) and from the medians.
+- Throughput: a CPU-bound LFM job written here (64 units, 10-20 s for one worker) on a
+  cluster with 1 worker and on one with 2, each after a warm-up job (JIT compilation and
+  imports happen in every worker process and are not part of steady-state throughput),
+  three times each, alternating 1, 2, 1, 2, ..., so that a slow spell of the shared host
+  falls on both sides. Reported: every run's wall time, best samples/s, and the scaling
+  efficiency ``thr(2) / (2 · thr(1))`` from the best runs (target ≥ 90 % on 2 cores) and
+  from the medians.
 - Lease rate: one process issues lease requests for trivial units straight to the
   coordinator from 16 concurrent threads (target ≥ 1000 leases/s, i.e. one coordinator
   feeds 1000 workers with 1 s units), with the round-trip latency percentiles.
@@ -120,16 +120,18 @@ class _WarmCluster:
 
 def _throughput(n: int, chunk: int, repeat: int = 3) -> tuple[dict[int, list[float]], int]:
     """Wall times of ``repeat`` runs of the same job on a warm 1-worker and a warm
-    2-worker cluster, alternating, so a slow spell of the shared host hits both."""
+    2-worker cluster, alternating, so that a slow spell of the shared host hits both.
+    One cluster at a time: an idle cluster beside the measured one slowed a lone
+    worker by 15 % (measured), which flattered the 2-worker side."""
     times: dict[int, list[float]] = {1: [], 2: []}
     samples = 0
-    with contextlib.ExitStack() as stack:
-        clusters = {w: _WarmCluster(stack, w) for w in times}
-        for i in range(repeat):
-            for workers, c in clusters.items():
+    for i in range(repeat):
+        for workers, ts in times.items():
+            with contextlib.ExitStack() as stack:
+                cluster = _WarmCluster(stack, workers)
                 job = CPU_JOB.format(tag=f"main{i}", seed=2, n=n, chunk=chunk)
-                elapsed, samples = c.run(job)
-                times[workers].append(elapsed)
+                elapsed, samples = cluster.run(job)
+                ts.append(elapsed)
     return times, samples
 
 
