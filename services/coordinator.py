@@ -46,6 +46,10 @@ class CoordinatorOptions:
 
 M = TypeVar("M", bound=m.Message)
 
+#: published on ``work`` when units become available; idle workers back off to seconds
+#: between lease requests and come back at once on it (the payload is not read)
+WAKE = b'{"v": 1, "type": "work"}'
+
 
 def _from_row(cls: type[M], row: JobRow) -> M:
     """A job's status or progress message: their fields are named as the ledger's columns."""
@@ -100,6 +104,7 @@ class Coordinator:
             "job-submitted", job_id=job_id, name=spec.name, units=len(units), samples=n_samples
         )
         self._progress(job_id)
+        self._wake_workers()
         return m.SubmitReply(
             job_id=job_id, name=spec.name, n_units=len(units), n_samples=n_samples
         ).to_bytes()
@@ -215,7 +220,17 @@ class Coordinator:
         except Exception as exc:  # progress is advisory; status is the truth
             self.log.warning("event-failed", job_id=job_id, error=repr(exc))
 
+    def _wake_workers(self) -> None:
+        import zenoh
+
+        try:
+            self.session.put(self.keys.work, WAKE, congestion_control=zenoh.CongestionControl.DROP)
+        except Exception as exc:  # a lost wake-up costs an idle worker one poll period
+            self.log.warning("wake-failed", error=repr(exc))
+
     def _requeued(self, items: list[Requeued], **fields: Any) -> None:
+        if any(not it.job_failed for it in items):
+            self._wake_workers()
         for it in items:
             if it.job_failed:
                 self.log.error(
@@ -280,6 +295,7 @@ class Coordinator:
             lease_seconds=self.options.lease_seconds,
             max_attempts=self.options.max_attempts,
         )
+        self._wake_workers()  # units a restart left queued
         next_expiry = 0.0
         try:
             while not stop.is_set():

@@ -15,6 +15,7 @@ coord/done            queryable    JSON {job_id, unit_id, ...}            servic
 coord/release         queryable    JSON {lease_id, error?} hand back      worker
 agg/result            queryable    Arrow IPC + JSON header                worker
 events/<job_id>       pub/sub      JSON progress events                   operator (sub)
+work                  pub/sub      JSON wake-up: units became available   worker (sub)
 workers/<worker_id>   liveliness   —                                      worker (declare)
 alive/<role>/<id>     liveliness   — (coordinator, aggregator presence)   service (declare)
 ====================  ===========  =====================================  ================
@@ -75,6 +76,10 @@ class Keys:
     @property
     def result(self) -> str:
         return f"{self.prefix}/agg/result"
+
+    @property
+    def work(self) -> str:
+        return f"{self.prefix}/work"
 
     def events(self, job_id: str = "*") -> str:
         return f"{self.prefix}/events/{job_id}"

@@ -11,7 +11,10 @@ and the worker waits for the acknowledgement before it leases again. With
 SIGTERM drains: the unit being computed is finished and delivered, units leased but not
 started are handed back (``release`` without error, no failure counted), then exit 0.
 The coordinator being absent is normal (restart, not started yet): leasing backs off
-exponentially up to 2 s.
+exponentially up to 2 s. With nothing to lease a worker waits 0.2 s, doubling up to 2 s,
+unless the coordinator's wake-up on ``work`` (published on submit and on every re-queue)
+ends the wait at once — so an idle fleet costs the coordinator little and a new job
+still starts within milliseconds.
 
 ``--compute MODULE:FUNC`` is the extension point for custom unit kinds: a function
 ``(spec: JobSpec, unit_id: str) -> pyarrow.Table``; the default is the pipeline's
@@ -54,7 +57,10 @@ class WorkerOptions:
     concurrency: int = 1
     compute: str = DEFAULT_COMPUTE
     max_units: int = 16
+    #: with nothing to lease, wait this long, doubling up to idle_max; the coordinator's
+    #: wake-up on ``work`` (submit, re-queue) ends the wait at once
     idle_poll: float = 0.2
+    idle_max: float = 2.0
     result_timeout: float = 60.0
     #: how much work one lease request should fetch when units are short: enough to make
     #: the lease round trip negligible, little enough that the last units of a job are
@@ -105,6 +111,9 @@ class Worker:
         self.lease_seconds = 30.0
         self.specs: OrderedDict[str, Any] = OrderedDict()
         self.done = 0
+        self.idle_polls = 0
+        self.wakes = 0
+        self.wake = threading.Event()
         self.finished = threading.Event()
 
     # -- leases --------------------------------------------------------------------------
@@ -238,16 +247,33 @@ class Worker:
                 delay = min(delay * 2, 2.0)
 
     # -- loop ----------------------------------------------------------------------------
+    def _woken(self, _sample: Any) -> None:  # a Zenoh callback: set a flag, nothing more
+        self.wakes += 1
+        self.wake.set()
+
+    def _idle(self, seconds: float) -> None:
+        """Wait up to ``seconds`` for a wake-up (or a stop) before leasing again."""
+        deadline = time.monotonic() + seconds
+        while not self.stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            if self.wake.wait(min(left, 0.1)):
+                return
+
     def run(self) -> None:
         token = self.session.liveliness().declare_token(self.keys.worker_token(self.worker_id))
+        wake_sub = self.session.declare_subscriber(self.keys.work, self._woken)
         renewer = threading.Thread(target=self._renew_loop, name="renew", daemon=True)
         renewer.start()
         self.log.info("ready", compute=self.options.compute)
         batch = 1
         backoff = 0.05
+        idle = self.options.idle_poll
         absent_logged = False
         try:
             while not self.stop.is_set():
+                self.wake.clear()  # before asking: a wake-up after the answer is not lost
                 lease = m.Lease(
                     worker_id=self.worker_id, max_units=batch, have=tuple(self.specs)[-64:]
                 )
@@ -262,8 +288,11 @@ class Worker:
                     continue
                 backoff, absent_logged = 0.05, False
                 if not reply.leases:
-                    self.stop.wait(self.options.idle_poll)
+                    self.idle_polls += 1
+                    self._idle(idle)
+                    idle = min(idle * 2, self.options.idle_max)
                     continue
+                idle = self.options.idle_poll
                 self.lease_seconds = reply.lease_seconds
                 with self.lock:
                     for g in reply.leases:
@@ -291,8 +320,9 @@ class Worker:
         finally:
             self.finished.set()
             renewer.join(timeout=5)
+            undeclare_quietly(wake_sub)
             undeclare_quietly(token)
-            self.log.info("stopped", units=self.done)
+            self.log.info("stopped", units=self.done, idle_polls=self.idle_polls, wakes=self.wakes)
 
 
 #: one worker process per core: numeric libraries must not start their own thread pools

@@ -450,10 +450,30 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
         assert wait_for(lambda: b"progress-2" in events)
         time.sleep(0.5)
         assert b"progress-2" not in wevents and b"forged" not in events
+        # the coordinator's wake-up reaches workers; a worker cannot forge one for the others
+        wakes: list[bytes] = []
+        wake_sub = op.declare_subscriber(KEYS.work, lambda s: wakes.append(s.payload.to_bytes()))
+        worker_wakes: list[bytes] = []
+        worker_wake_sub = worker.declare_subscriber(
+            KEYS.work, lambda s: worker_wakes.append(s.payload.to_bytes())
+        )
+
+        def woken() -> bool:
+            service.session.put(KEYS.work, b"wake")
+            return b"wake" in wakes and b"wake" in worker_wakes
+
+        assert wait_for(woken)
+        worker.put(KEYS.work, b"forged-wake")
+        service.session.put(KEYS.work, b"wake-2")
+        assert wait_for(lambda: b"wake-2" in wakes)
+        time.sleep(0.5)
+        assert b"forged-wake" not in wakes
         token.undeclare()
         assert wait_for(lambda: (KEYS.worker_token("w1"), "SampleKind.DELETE") in service.tokens)
         sub.undeclare()
         wsub.undeclare()
+        wake_sub.undeclare()
+        worker_wake_sub.undeclare()
 
 
 @pytest.mark.slow

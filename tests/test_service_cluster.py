@@ -241,3 +241,20 @@ def test_daemons_stop_under_a_burst_of_signals(cluster, procs):
         assert any(e["event"] == "stopped" for e in procs.events(name)), procs.tail(name)
         # 0, or a signal of the burst landing after the interpreter dropped its handlers
         assert code in (0, -signal.SIGTERM, -signal.SIGINT), procs.tail(name)
+
+
+def test_idle_workers_back_off_and_wake_on_submit(cluster, procs, job_spec, reference_certificate):
+    """With nothing to do a worker's lease requests thin out to one every 2 s; a submit
+    wakes it at once (the wake-up is what made the job start, not the next poll)."""
+    _start(cluster, workers=1)
+    procs.wait_event("worker-0", "ready")
+    time.sleep(6.0)  # idle: polls at 0, 0.2, 0.6, 1.4, 3.0, 5.0 s (every 0.2 s before: 30)
+    job_id = cluster.submit(job_spec)
+    job = cluster.wait(job_id)
+    assert job.state == "done", job.reason
+    _assert_same_certificate(job.certificate, reference_certificate)
+    procs.signal("worker-0", signal.SIGTERM)
+    assert procs.procs["worker-0"].wait(30) == 0
+    (stopped,) = [e for e in procs.events("worker-0") if e["event"] == "stopped"]
+    assert stopped["wakes"] >= 1, stopped
+    assert stopped["idle_polls"] <= 12, stopped
