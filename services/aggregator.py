@@ -41,6 +41,30 @@ __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 MAX_HELD_BYTES = 1 << 30
 
 
+class _Held:
+    """Decoded results kept for their job's merge, within a byte budget (not locked:
+    the aggregator calls it under its own lock)."""
+
+    def __init__(self, budget: int) -> None:
+        self.budget = budget
+        self.bytes = 0
+        self.jobs: dict[str, dict[str, tuple[Any, int]]] = {}
+
+    def put(self, job_id: str, unit_id: str, table: Any, size: int) -> None:
+        if self.bytes + size <= self.budget:
+            self.jobs.setdefault(job_id, {})[unit_id] = (table, size)
+            self.bytes += size
+
+    def drop(self, job_id: str, unit_id: str) -> None:
+        _, size = self.jobs.get(job_id, {}).pop(unit_id, (None, 0))
+        self.bytes -= size
+
+    def take(self, job_id: str) -> dict[str, Any]:
+        held = self.jobs.pop(job_id, {})
+        self.bytes -= sum(size for _, size in held.values())
+        return {unit_id: table for unit_id, (table, _) in held.items()}
+
+
 @dataclass(frozen=True)
 class AggregatorOptions:
     out: Path
@@ -94,8 +118,7 @@ class Aggregator:
         # decoded results kept for the merge (zero-copy views of the received bytes), so
         # completing a job does not read back and decode what was just written; bounded,
         # and after a restart the merge reads the files instead
-        self.held: dict[str, dict[str, tuple[Any, int]]] = {}
-        self.held_bytes = 0
+        self.held = _Held(MAX_HELD_BYTES)
         self.lock = threading.Lock()
         self.stats = {"received": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
@@ -135,12 +158,8 @@ class Aggregator:
         _write_atomic(path, data)
         self.stats["persisted"] += 1
         with self.lock:
-            if (
-                header.job_id not in self.closed_jobs
-                and self.held_bytes + len(data) <= MAX_HELD_BYTES
-            ):
-                self.held.setdefault(header.job_id, {})[header.unit_id] = (table, len(data))
-                self.held_bytes += len(data)
+            if header.job_id not in self.closed_jobs:
+                self.held.put(header.job_id, header.unit_id, table, len(data))
         log.info("result-persisted", rows=table.num_rows, bytes=len(data))
         self.notices.put(
             m.UnitDone(
@@ -180,8 +199,7 @@ class Aggregator:
                     # so it must not sit in .partial forever
                     _unit_file(self.partial / job_id, msg.unit_id).unlink(missing_ok=True)
                     with self.lock:
-                        _, size = self.held.get(job_id, {}).pop(msg.unit_id, (None, 0))
-                        self.held_bytes -= size
+                        self.held.drop(job_id, msg.unit_id)
                 continue
             if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in (
                 "done",
@@ -198,9 +216,7 @@ class Aggregator:
 
     def _release_held(self, job_id: str) -> dict[str, Any]:
         with self.lock:
-            held = self.held.pop(job_id, {})
-            self.held_bytes -= sum(size for _, size in held.values())
-        return {unit_id: table for unit_id, (table, _) in held.items()}
+            return self.held.take(job_id)
 
     def _close_job(self, job_id: str, state: str) -> None:
         with self.lock:
