@@ -23,7 +23,8 @@ BASELINE_DT = 0.005 / 60.0  # min (5 ms)
 
 
 def _draws(n: int):  # noqa: ANN202
-    from bpicert.shared.simulation import DEG_PER_100FT, FT, Batch
+    from bpicert.shared.sim.contract import Batch
+    from bpicert.shared.units import DEG_PER_100FT, FT
 
     rng = np.random.default_rng(np.random.SeedSequence(20261213))
     scale = np.exp(rng.uniform(0.0, math.log(180.0 / math.pi), n))
@@ -95,9 +96,9 @@ def _best(fn, repeat: int) -> float:  # noqa: ANN001
 
 
 def main() -> None:
-    from bpicert.shared.hfm import default_step, simulate_hfm
-    from bpicert.shared.hfm_reference import simulate_hfm_reference
-    from bpicert.shared.simulation import SimOptions
+    from bpicert.shared.sim.contract import SimOptions
+    from bpicert.shared.sim.hfm import default_step, simulate_hfm
+    from bpicert.shared.sim.reference.hfm import reference_hfm
 
     batch = _draws(N_SAMPLES)
     opts = SimOptions(horizon=HORIZON, dt_out=1.0)
@@ -105,7 +106,7 @@ def main() -> None:
 
     fast = _best(lambda: simulate_hfm(batch, opts), repeat=2) / N_SAMPLES
     base_opts = SimOptions(horizon=BASELINE_HORIZON, dt_out=BASELINE_HORIZON)
-    base = _best(lambda: simulate_hfm_reference(batch, base_opts, dt=BASELINE_DT), repeat=1)
+    base = _best(lambda: reference_hfm(batch, base_opts, dt=BASELINE_DT), repeat=1)
     base = base / N_SAMPLES * (HORIZON / BASELINE_HORIZON)
 
     rk4 = _compiled_rk4()

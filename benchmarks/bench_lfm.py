@@ -35,7 +35,8 @@ REPEATS = 3
 def _envelope(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     import numpy as np
 
-    from bpicert.shared.simulation import DEG, DEG_PER_100FT, FT, Batch
+    from bpicert.shared.sim.contract import Batch
+    from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
     rng = np.random.default_rng(seed)
     g = np.exp(rng.uniform(0.0, math.log(180 / math.pi), n))
@@ -58,7 +59,8 @@ def _envelope(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
 def _saturating(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     import numpy as np
 
-    from bpicert.shared.simulation import DEG, DEG_PER_100FT, FT, Batch
+    from bpicert.shared.sim.contract import Batch
+    from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
     rng = np.random.default_rng(seed)
     g = np.exp(rng.uniform(math.log(10.0), math.log(180 / math.pi), n))
@@ -81,9 +83,9 @@ def _saturating(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
 def _measure(label: str, batch, options, *, same: bool) -> None:  # noqa: ANN001
     import numpy as np
 
-    from bpicert.shared.lfm import simulate_lfm
-    from bpicert.shared.reference import reference_lfm
-    from bpicert.shared.simulation import SampleStatus
+    from bpicert.shared.sim.contract import SampleStatus
+    from bpicert.shared.sim.lfm import simulate_lfm
+    from bpicert.shared.sim.reference.lfm import reference_lfm
 
     idx = np.arange(N_REF)
     sub = batch.take(idx)
@@ -124,8 +126,8 @@ def _measure(label: str, batch, options, *, same: bool) -> None:  # noqa: ANN001
 
 def main() -> None:
     t0 = time.perf_counter()
-    from bpicert.shared.lfm import simulate_lfm
-    from bpicert.shared.simulation import Batch, SimOptions
+    from bpicert.shared.sim.contract import Batch, SimOptions
+    from bpicert.shared.sim.lfm import simulate_lfm
 
     simulate_lfm(Batch.from_scalars(1), SimOptions(horizon=1.0))
     print(

@@ -22,7 +22,11 @@ from typing import Final
 
 from bpicert.shared.errors import SpecError
 
-__all__ = ["DIMENSIONS", "parse_quantity", "format_quantity", "UNITS"]
+__all__ = ["DIMENSIONS", "parse_quantity", "format_quantity", "UNITS", "FT", "DEG", "DEG_PER_100FT"]
+
+FT: Final = 0.3048  # m
+DEG: Final = math.pi / 180.0  # rad
+DEG_PER_100FT: Final = DEG / (100.0 * FT)  # rad/m
 
 # dimension vector: (length, angle, time)
 _Dim = tuple[int, int, int]

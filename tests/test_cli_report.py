@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-import bpicert.shared.mc.units as units_mod
+import bpicert.shared.mc.work as units_mod
 from bpicert.services.cli import main
 from bpicert.shared.mc.pipeline import parse_spec, run_local, write_certificate
 
@@ -178,7 +178,7 @@ def test_bad_job_is_refused_in_one_line_without_a_certificate(
 def test_safe_region_text_is_exact_not_a_bounding_box() -> None:
     import pandas as pd
 
-    from bpicert.shared.mc.report import describe_safe
+    from bpicert.shared.report.summary import describe_safe
 
     fph = 0.3048 / 60  # 1 ft/h in m/min
     cells = pd.DataFrame(

@@ -10,8 +10,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from bpicert.services.cli import main
-from bpicert.shared.lfm import simulate_lfm
-from bpicert.shared.simulation import DEG, FT, Batch, SimOptions
+from bpicert.shared.sim.contract import Batch, SimOptions
+from bpicert.shared.sim.lfm import simulate_lfm
+from bpicert.shared.units import DEG, FT
 
 COLUMNS = [
     "t_min",

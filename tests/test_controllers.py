@@ -1,4 +1,4 @@
-"""The PI/BPI control law of shared/controllers.py against hand-computed values."""
+"""The PI/BPI control law of bpicert.shared.sim.controllers against hand-computed values."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from bpicert.shared.controllers import (
+from bpicert.shared.model.plant import virtual_rates
+from bpicert.shared.sim.contract import Batch, SimOptions
+from bpicert.shared.sim.controllers import (
     compensator_gain,
     control_law,
     equilibrium_integrators,
@@ -15,8 +17,7 @@ from bpicert.shared.controllers import (
     saturate,
     toolface_duty,
 )
-from bpicert.shared.models import virtual_rates
-from bpicert.shared.simulation import DEG, DEG_PER_100FT, Batch, SimOptions
+from bpicert.shared.units import DEG, DEG_PER_100FT
 
 
 def test_compensator_gain_is_one_over_the_truncated_secant() -> None:

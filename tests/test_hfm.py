@@ -10,18 +10,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bpicert.shared import controllers
 from bpicert.shared.errors import ModelError, SpecError
-from bpicert.shared.hfm import CYCLE_EXTRAS, simulate_hfm
-from bpicert.shared.series import sec_coefficients
-from bpicert.shared.simulation import (
-    DEG_PER_100FT,
-    Actuator,
-    Batch,
-    SampleStatus,
-    SimOptions,
-    simulate,
-)
+from bpicert.shared.model.series import sec_coefficients
+from bpicert.shared.sim import controllers
+from bpicert.shared.sim.contract import Actuator, Batch, SampleStatus, SimOptions, simulate
+from bpicert.shared.sim.hfm import CYCLE_EXTRAS, simulate_hfm
+from bpicert.shared.units import DEG_PER_100FT
 
 DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)
 PAPER_HFM = dict(inc0=math.pi / 2, azi0=math.pi / 2)  # SPEC §6; the rest is Table 3
@@ -115,7 +109,7 @@ def test_shards_equal_the_unsharded_run() -> None:
 @pytest.mark.parametrize("controller", ["bpi", "pi"])
 @pytest.mark.parametrize("saturate", [False, True])
 def test_kernel_control_law_equals_controllers(controller: str, saturate: bool) -> None:
-    from bpicert.shared.hfm_kernels import control_step
+    from bpicert.shared.sim.hfm_kernels import control_step
 
     rng = np.random.default_rng(np.random.SeedSequence([3, saturate, controller == "bpi"]))
     n = 200
@@ -273,7 +267,7 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
     short of D·K_dls. Letting ω̂_tf·t_cycle and k_vi·t_cycle grow makes the actuator ideal on
     the cycle's time scale, which is what "approaches the LFM" needs.
     """
-    from bpicert.shared.lfm import simulate_lfm
+    from bpicert.shared.sim.lfm import simulate_lfm
 
     b = Batch.from_scalars(
         n=2,

@@ -7,7 +7,7 @@ Two comparisons:
    delays that are not a multiple of the cycle and duty cycles near 0 and near 1. The actuator
    part is exact in both runs, so this measures the whole discretisation error.
 2. The fast simulator against the straightforward fixed-step RK4 of *all* states
-   (:mod:`bpicert.shared.hfm_reference`, an independent implementation of the same model),
+   (:mod:`bpicert.shared.sim.reference.hfm`, an independent implementation of the same model),
    over a few minutes — RK4 at a few ms costs ~10 s per simulated minute — on the same kinds of
    samples. The error per cycle it shows (≈1e-12 rad) is what accumulates in (1): 2400 cycles
    of it stay far below 1e-5 rad unless the closed loop amplifies it, which (1) covers.
@@ -21,16 +21,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bpicert.shared.hfm import default_step, simulate_hfm
-from bpicert.shared.hfm_reference import simulate_hfm_reference
-from bpicert.shared.simulation import (
-    DEG_PER_100FT,
-    FT,
-    Actuator,
-    Batch,
-    SampleStatus,
-    SimOptions,
-)
+from bpicert.shared.sim.contract import Actuator, Batch, SampleStatus, SimOptions
+from bpicert.shared.sim.hfm import default_step, simulate_hfm
+from bpicert.shared.sim.reference.hfm import reference_hfm
+from bpicert.shared.units import DEG_PER_100FT, FT
 
 DEG_GAINS = 180.0 / math.pi
 CONTRACT = 1e-5  # rad
@@ -139,7 +133,7 @@ def test_against_the_straightforward_rk4_of_all_states() -> None:
     )
     o = SimOptions(horizon=2.0, dt_out=0.5, saturate=True)
     fast = simulate_hfm(b, o)
-    ref = simulate_hfm_reference(b, o, dt=0.002 / 60.0)
+    ref = reference_hfm(b, o, dt=0.002 / 60.0)
     d = fast.extras["cycle_duty"]
     assert d.min() < 0.01 and d.max() == 1.0 and np.any((d > 0.99) & (d < 1.0))
     err = _max_err(fast, ref)
@@ -171,6 +165,6 @@ def test_rate_limited_position_loop_against_rk4_and_a_finer_step() -> None:
     o = SimOptions(horizon=2.0, dt_out=0.5, saturate=True, actuator=act)
     fast = simulate_hfm(b, o)
     finer = simulate_hfm(b, o, step=default_step(act) / 10)
-    ref = simulate_hfm_reference(b, o, dt=0.002 / 60.0)
+    ref = reference_hfm(b, o, dt=0.002 / 60.0)
     assert _max_err(fast, finer) < 1e-9  # measured 4e-11 rad
     assert _max_err(fast, ref) < 1e-8  # measured 1.2e-10 rad

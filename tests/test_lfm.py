@@ -8,17 +8,10 @@ import numpy as np
 import pytest
 
 from bpicert.shared.errors import ModelError
-from bpicert.shared.lfm import simulate_lfm
-from bpicert.shared.reference import reference_lfm
-from bpicert.shared.simulation import (
-    DEG,
-    DEG_PER_100FT,
-    FT,
-    Batch,
-    SampleStatus,
-    SimOptions,
-    simulate,
-)
+from bpicert.shared.sim.contract import Batch, SampleStatus, SimOptions, simulate
+from bpicert.shared.sim.lfm import simulate_lfm
+from bpicert.shared.sim.reference.lfm import reference_lfm
+from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
 CONTRACT_RAD = 1e-6
 DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)
@@ -179,7 +172,7 @@ def test_saturation_clips_duty_and_freezes_integrators() -> None:
 
 @pytest.mark.parametrize("options", [SimOptions(), SimOptions(controller="pi", saturate=True)])
 def test_kernel_controls_are_the_shared_control_law(options: SimOptions) -> None:
-    from bpicert.shared.controllers import control_law, toolface_duty
+    from bpicert.shared.sim.controllers import control_law, toolface_duty
 
     g = DEG_GAINS
     batch = Batch.from_scalars(
@@ -211,7 +204,7 @@ def test_negative_delay_is_refused() -> None:
 def test_bpi_azimuth_is_more_invariant_across_inclination_than_pi(gain_scale, delay) -> None:
     # SPEC §8 asks to check, not assume, the paper's claim; it holds in this model for both
     # gain readings, with and without the 4.5 min delay (Table 3 disturbances included)
-    from bpicert.shared.lfm import azimuth_spread, invariance_study
+    from bpicert.shared.experiments import azimuth_spread, invariance_study
 
     g = gain_scale
     gains = dict(kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g, delay=delay)

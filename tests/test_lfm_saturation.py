@@ -9,15 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from bpicert.shared.controllers import (
+from bpicert.shared.sim.contract import Batch, SampleStatus, SimOptions
+from bpicert.shared.sim.controllers import (
     control_law,
     equilibrium_integrators,
     integrator_rates,
     sliding_integrator_scale,
 )
-from bpicert.shared.lfm import simulate_lfm
-from bpicert.shared.reference import reference_lfm
-from bpicert.shared.simulation import DEG, DEG_PER_100FT, FT, Batch, SampleStatus, SimOptions
+from bpicert.shared.sim.lfm import simulate_lfm
+from bpicert.shared.sim.reference.lfm import reference_lfm
+from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
 CONTRACT_RAD = 1e-6
 DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)

@@ -28,7 +28,7 @@ from bpicert.shared.lmi.falsify import (
     search_destabilising,
 )
 from bpicert.shared.lmi.result import AzimuthLoop, LmiStatus
-from bpicert.shared.series import lpv_parameter
+from bpicert.shared.model.series import lpv_parameter
 
 PAPER = AzimuthLoop(build_rate=4.6533e-3, kpa=0.13, kia=0.01)
 QUADRATIC_BOUND = 1.1464  # paper Table 2

@@ -39,8 +39,8 @@ def test_smoke_any_chunking_and_order_gives_the_same_certificate(smoke) -> None:
 
 def test_samples_match_a_direct_simulation(smoke) -> None:  # noqa: ANN001
     """Each stored metric is what simulate + compute_metrics give for the stored parameters."""
-    from bpicert.shared.metrics import compute_metrics
-    from bpicert.shared.simulation import Batch, SimOptions, simulate
+    from bpicert.shared.sim.contract import Batch, SimOptions, simulate
+    from bpicert.shared.sim.metrics import compute_metrics
 
     spec, cert = smoke
     df = cert.samples.to_pandas()

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import bpicert.shared.mc.units as units_mod
+import bpicert.shared.mc.work as units_mod
 from bpicert.shared.errors import SchemaError, SpecError
 from bpicert.shared.mc.pipeline import (
     compute_unit,
@@ -30,7 +30,7 @@ from bpicert.shared.mc.pipeline import (
     write_certificate,
 )
 from bpicert.shared.mc.sampling import cell_samples
-from bpicert.shared.mc.units import cells_of
+from bpicert.shared.mc.work import cells_of
 
 SPEC = """
 name = "toy"
@@ -350,7 +350,7 @@ def test_committed_nightly_baseline_is_consistent_with_the_code() -> None:
 
     import pyarrow.parquet as pq
 
-    from bpicert.shared.mc.units import problems_of
+    from bpicert.shared.mc.work import problems_of
 
     base = Path(__file__).parent.parent / "jobs" / "baselines" / "nightly"
     data = read_certificate(base)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from bpicert.shared.metrics import ZERO_STEP_SCALE_RAD, compute_metrics
-from bpicert.shared.simulation import SampleStatus, SimResult
+from bpicert.shared.sim.contract import SampleStatus, SimResult
+from bpicert.shared.sim.metrics import ZERO_STEP_SCALE_RAD, compute_metrics
 
 
 def _result(t, inc, azi, ref_inc, ref_azi, duty=None, status=None) -> SimResult:

@@ -8,19 +8,10 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from bpicert.shared.models import (
-    E1,
-    E1_TERMS,
-    carleman,
-    compare_models,
-    e1_trajectories,
-    l2_error,
-    linearised,
-    nonlinear_rates,
-    virtual_rates,
-)
-from bpicert.shared.series import sec_coefficients
-from bpicert.shared.simulation import DEG_PER_100FT
+from bpicert.shared.experiments import E1, E1_TERMS, compare_models, e1_trajectories, l2_error
+from bpicert.shared.model.plant import carleman, linearised, nonlinear_rates, virtual_rates
+from bpicert.shared.model.series import sec_coefficients
+from bpicert.shared.units import DEG_PER_100FT
 
 
 def test_euler_number_coefficients_in_the_bilinear_model() -> None:

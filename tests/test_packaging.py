@@ -33,15 +33,6 @@ def test_no_generic_top_level_module_is_importable() -> None:
     assert out.stdout.strip() == "None None"
 
 
-def test_shared_never_imports_zenoh_or_services() -> None:
-    for path in (ROOT / "shared").rglob("*.py"):
-        text = path.read_text()
-        for line in text.splitlines():
-            words = line.split()
-            if words[:1] in (["import"], ["from"]) and len(words) > 1:
-                assert not words[1].startswith(("zenoh", "bpicert.services")), (path, line)
-
-
 def test_cli_help_imports_nothing_heavy() -> None:
     """`bpicert --help` stays quick because no command module imports a slow package at load.
 

@@ -5,7 +5,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from bpicert.shared.series import euler_number, lpv_parameter, sec_coefficients, sec_truncated
+from bpicert.shared.model.series import euler_number, lpv_parameter, sec_coefficients, sec_truncated
 
 
 def test_euler_numbers_match_published_values() -> None:

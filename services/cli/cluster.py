@@ -313,7 +313,7 @@ def _summary(cert_dir: Path) -> str:
 
     data = read_certificate(cert_dir)
     try:
-        from bpicert.shared.mc.report import summarize
+        from bpicert.shared.report.summary import summarize
     except ImportError:
         counts = data.regions["verdict"].value_counts()
         return f"{len(data.regions)} regions: " + ", ".join(

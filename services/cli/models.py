@@ -34,7 +34,7 @@ def compare(as_json: bool, plot: str | None, terms: tuple[int, ...]) -> None:
     U_inc = U_azi = 0.5, 100 min. The error is √∫(θ_NL − θ)² dt (rad·√min)."""
     import json
 
-    from bpicert.shared.models import e1_trajectories, l2_error
+    from bpicert.shared.experiments import e1_trajectories, l2_error
 
     t, traj = e1_trajectories(terms)
     ref = traj["nonlinear"]
@@ -54,7 +54,7 @@ def compare(as_json: bool, plot: str | None, terms: tuple[int, ...]) -> None:
         for r in rows:
             click.echo(f"{r['model']:16s} {r['l2_error_rad']:20.6e} {r['max_error_rad']:16.6e}")
     if plot:
-        from bpicert.shared.plotting import plot_e1
+        from bpicert.shared.report.figures import plot_e1
 
         plot_e1(t, traj, [(r["model"], r["l2_error_rad"]) for r in rows], plot)
         if not as_json:

@@ -35,7 +35,7 @@ def report(directory: Path, out: Path | None, no_figures: bool) -> int:
     from rich.table import Table
 
     from bpicert.shared.mc.certificate import read_certificate
-    from bpicert.shared.mc.report import _fmt_extent, make_report, summarize
+    from bpicert.shared.report.summary import _fmt_extent, make_report, summarize
 
     data = read_certificate(directory)
     console = Console()

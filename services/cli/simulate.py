@@ -66,8 +66,8 @@ def _write_parquet(result: Any, path: str, metadata: dict[str, str]) -> None:
 
 
 def _summary(result: Any, settle_band: float) -> list[str]:
-    from bpicert.shared.metrics import compute_metrics
-    from bpicert.shared.simulation import SampleStatus
+    from bpicert.shared.sim.contract import SampleStatus
+    from bpicert.shared.sim.metrics import compute_metrics
 
     m = compute_metrics(result, settle_band=settle_band)
     status = SampleStatus(int(result.status[0]))
@@ -127,8 +127,8 @@ def simulate(**kw: Any) -> None:
 
     from bpicert.shared import __version__
     from bpicert.shared.errors import SpecError
-    from bpicert.shared.simulation import Batch, SimOptions
-    from bpicert.shared.simulation import simulate as run
+    from bpicert.shared.sim.contract import Batch, SimOptions
+    from bpicert.shared.sim.contract import simulate as run
     from bpicert.shared.units import parse_quantity
 
     values: dict[str, float] = {}
@@ -161,7 +161,7 @@ def simulate(**kw: Any) -> None:
     try:
         result = run(kw["fidelity"], batch, options)
     except ModuleNotFoundError as exc:
-        if exc.name != "bpicert.shared.hfm":
+        if exc.name != "bpicert.shared.sim.hfm":
             raise
         raise SpecError(
             "--fidelity", "hfm", "the HFM is not available in this build; use lfm"
@@ -186,7 +186,7 @@ def simulate(**kw: Any) -> None:
     for line in _summary(result, kw["settle_band"]):
         click.echo(line)
     if kw["plot"]:
-        from bpicert.shared.plotting import plot_trajectory
+        from bpicert.shared.report.figures import plot_trajectory
 
         title = (
             f"{label}, ROP {kw['rop']}, delay {kw['delay']}, "

@@ -56,7 +56,7 @@ from scipy.optimize import minimize
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.delay_margin import check_beta_max, quadratic_bound
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
-from bpicert.shared.series import lpv_parameter
+from bpicert.shared.model.series import lpv_parameter
 
 __all__ = [
     "Trajectory",

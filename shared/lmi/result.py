@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from bpicert.shared.series import lpv_parameter, sec_coefficients
+from bpicert.shared.model.series import lpv_parameter, sec_coefficients
 
 __all__ = ["LmiStatus", "SolverStats", "LmiResult", "AzimuthLoop", "NOTIONS", "notion_names"]
 

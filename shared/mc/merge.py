@@ -23,8 +23,8 @@ from bpicert.shared.mc.lmicells import (
     is_delay_notion,
 )
 from bpicert.shared.mc.spec import JobSpec
-from bpicert.shared.mc.units import cells_of, plan_units, problems_of, rows_to_table
 from bpicert.shared.mc.verdict import cell_verdict, clopper_pearson
+from bpicert.shared.mc.work import cells_of, plan_units, problems_of, rows_to_table
 
 __all__ = ["Certificate", "merge_units"]
 

@@ -21,7 +21,7 @@ import pyarrow as pa
 from bpicert.shared.mc.certificate import CertificateData, read_certificate, write_certificate
 from bpicert.shared.mc.merge import Certificate, merge_units
 from bpicert.shared.mc.spec import JobSpec, load_spec, parse_spec
-from bpicert.shared.mc.units import Unit, compute_unit, plan_units
+from bpicert.shared.mc.work import Unit, compute_unit, plan_units
 
 __all__ = [
     "JobSpec",

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from bpicert.shared.mc.envelope import PARAMETERS, Cell
 from bpicert.shared.mc.spec import JobSpec
-from bpicert.shared.simulation import Batch
+from bpicert.shared.sim.contract import Batch
 
 __all__ = ["cell_samples", "to_batch", "parameter_columns"]
 

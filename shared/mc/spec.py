@@ -35,8 +35,8 @@ from typing import Any
 from bpicert.shared.errors import SpecError, SpecErrors
 from bpicert.shared.mc.envelope import PARAMETERS, Distribution
 from bpicert.shared.mc.verdict import required_samples
-from bpicert.shared.simulation import DEG_PER_100FT, FT, MIN_INCLINATION_RAD
-from bpicert.shared.units import parse_quantity
+from bpicert.shared.sim.contract import MIN_INCLINATION_RAD
+from bpicert.shared.units import DEG_PER_100FT, FT, parse_quantity
 
 __all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "parse_spec", "load_spec"]
 

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bpicert.shared.simulation import SimResult
+from bpicert.shared.sim.contract import SimResult
 
 __all__ = ["plot_trajectory", "plot_e1"]
 

@@ -262,8 +262,8 @@ def plot_worst(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path |
     import matplotlib.pyplot as plt
 
     from bpicert.shared.mc.sampling import to_batch
-    from bpicert.shared.mc.units import sim_options
-    from bpicert.shared.simulation import simulate
+    from bpicert.shared.mc.work import sim_options
+    from bpicert.shared.sim.contract import simulate
 
     row = worst_row(data, fid, ctrl)
     if row is None:

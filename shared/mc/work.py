@@ -105,7 +105,7 @@ def _unit(spec: JobSpec, unit_id: str) -> Unit:
 
 
 def sim_options(spec: JobSpec, controller: str):  # noqa: ANN201 - SimOptions
-    from bpicert.shared.simulation import SimOptions
+    from bpicert.shared.sim.contract import SimOptions
 
     return SimOptions(
         controller=controller,  # type: ignore[arg-type]
@@ -134,8 +134,8 @@ def compute_unit(spec: JobSpec, unit_id: str) -> pa.Table:
 
 def simulate_metrics(spec: JobSpec, fidelity: str, controller: str, params: dict) -> dict:
     """Simulate a batch of samples and return its metric columns (name → (n,) array)."""
-    from bpicert.shared.metrics import compute_metrics
-    from bpicert.shared.simulation import simulate
+    from bpicert.shared.sim.contract import simulate
+    from bpicert.shared.sim.metrics import compute_metrics
 
     result = simulate(fidelity, to_batch(params), sim_options(spec, controller))
     metrics = compute_metrics(result, settle_band=spec.criteria.settle_band)

@@ -1,4 +1,4 @@
-"""Plant models of the directional-drilling tool (SPEC §3) and model-accuracy experiment E1.
+"""Plant models of the directional-drilling tool (SPEC §3).
 
 Four descriptions of the same kinematics, from exact to approximate:
 
@@ -12,22 +12,19 @@ The Carleman states are powers of β = π/2 − θ_inc (the series is in β):
 z = [β, β², …, β^{2N−2}, θ_azi], with d(β^k)/dt = −k a U_inc β^{k−1} and
 θ̇_azi = a U_azi Σ_{n<N} s_n β^{2n}. N = 1 keeps sec β ≈ 1 and is the linear model at π/2.
 
-:func:`compare_models` runs E1 (paper Table 1, Figs. 3–4) and :func:`l2_error` defines its norm.
+Experiment E1, which compares them, lives in :mod:`bpicert.shared.experiments`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import simpson, solve_ivp
 
-from bpicert.shared.errors import SolverFailure, SpecError
-from bpicert.shared.series import sec_coefficients
-from bpicert.shared.simulation import DEG_PER_100FT, FT
+from bpicert.shared.errors import SpecError
+from bpicert.shared.model.series import sec_coefficients
 
 __all__ = [
     "nonlinear_rates",
@@ -36,12 +33,6 @@ __all__ = [
     "linearised",
     "BilinearModel",
     "carleman",
-    "E1",
-    "E1_TERMS",
-    "ModelComparison",
-    "l2_error",
-    "compare_models",
-    "e1_trajectories",
 ]
 
 F = NDArray[np.float64]
@@ -185,99 +176,3 @@ def carleman(a: float, n_terms: int) -> BilinearModel:
         if k % 2 == 0:
             M[k - 1, azi, 1] = a * s[k // 2]
     return BilinearModel(n_terms=n_terms, a=a, A=A, B=B, M=M)
-
-
-@dataclass(frozen=True, slots=True)
-class _E1:
-    """Paper Table 1: V_rop = 100 ft/h, K_dls = 10°/100 ft, θ_inc(0) = 2.5 rad, U = (0.5, 0.5)."""
-
-    rop: float = 100.0 * FT / 60.0
-    kdls: float = 10.0 * DEG_PER_100FT
-    inc0: float = 2.5
-    azi0: float = 0.0
-    u_inc: float = 0.5
-    u_azi: float = 0.5
-    horizon: float = 100.0
-    dt: float = 0.1
-
-    @property
-    def a(self) -> float:
-        return self.rop * self.kdls
-
-
-E1 = _E1()
-#: the N of paper Fig. 4 plus N = 3 of Fig. 3
-E1_TERMS: tuple[int, ...] = (1, 2, 3, 4, 6, 8, 10, 18)
-
-
-@dataclass(frozen=True, slots=True)
-class ModelComparison:
-    """One model's E1 azimuth against the nonlinear model.
-
-    model : "linear" or "bilinear-N<k>";  azi : (n_t,) rad;  l2_error_rad : see :func:`l2_error`;
-    max_error_rad : max_t |θ_NL − θ_model|.
-    """
-
-    model: str
-    azi: F
-    l2_error_rad: float
-    max_error_rad: float
-
-
-def l2_error(t: F, x: F, y: F) -> float:
-    """‖x − y‖ = √(∫₀ᵀ (x(t) − y(t))² dt) by Simpson's rule on the grid ``t`` (min).
-
-    With angles in rad the value is in rad·√min (the E1 JSON calls it ``l2_error_rad``).
-    """
-    return float(math.sqrt(simpson((np.asarray(x) - np.asarray(y)) ** 2, x=t)))
-
-
-def _integrate(rhs, y0: F, t: F) -> F:  # noqa: ANN001 - a plain callable
-    sol = solve_ivp(rhs, (t[0], t[-1]), y0, method="DOP853", t_eval=t, rtol=1e-12, atol=1e-14)
-    if not sol.success:
-        raise SolverFailure(f"E1 integration failed: {sol.message}")
-    return sol.y
-
-
-def e1_trajectories(terms: Sequence[int] = E1_TERMS, setup: _E1 = E1) -> tuple[F, dict[str, F]]:
-    """Azimuth (n_t,) of the nonlinear, linear and bilinear models under E1's constant input.
-
-    Returns the time grid (min) and a dict ``{"nonlinear": …, "linear": …, "bilinear-N<k>": …}``.
-    The nonlinear model is integrated in toolface/curvature form (eqs. 2–3), the bilinear ones
-    from their (A, B, M) matrices, each with DOP853 at rtol 1e-12.
-    """
-    t = np.linspace(0.0, setup.horizon, int(round(setup.horizon / setup.dt)) + 1)
-    u_tf = math.atan2(setup.u_azi, setup.u_inc)
-    u_dls = setup.kdls * math.hypot(setup.u_inc, setup.u_azi)
-
-    def nl(_t: float, y: F) -> F:
-        return np.array(nonlinear_rates(y[0], u_tf, u_dls, setup.rop), dtype=float)
-
-    out = {"nonlinear": _integrate(nl, np.array([setup.inc0, setup.azi0]), t)[1]}
-    lin = linearised(setup.a)
-    A, B = lin.matrices
-    u = np.array([setup.u_inc, setup.u_azi])
-    out["linear"] = _integrate(lambda _t, x: A @ x + B @ u, np.array([0.0, setup.azi0]), t)[1]
-    for n in terms:
-        model = carleman(setup.a, n)
-        x0 = model.state(setup.inc0, setup.azi0)
-        out[f"bilinear-N{n}"] = _integrate(lambda _t, x, m=model: m.rates(x, u), x0, t)[-1]
-    return t, out
-
-
-def compare_models(terms: Sequence[int] = E1_TERMS, setup: _E1 = E1) -> list[ModelComparison]:
-    """Experiment E1: each approximate model's azimuth error against the nonlinear model.
-
-    Returns one :class:`ModelComparison` for ``linear`` and each ``bilinear-N<k>``, in that order.
-    """
-    t, traj = e1_trajectories(terms, setup)
-    ref = traj.pop("nonlinear")
-    return [
-        ModelComparison(
-            model=name,
-            azi=azi,
-            l2_error_rad=l2_error(t, ref, azi),
-            max_error_rad=float(np.max(np.abs(ref - azi))),
-        )
-        for name, azi in traj.items()
-    ]

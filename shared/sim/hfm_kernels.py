@@ -1,4 +1,4 @@
-"""numba kernels of the high-fidelity simulator (see :mod:`bpicert.shared.hfm` for the model).
+"""numba kernels of the high-fidelity simulator (see :mod:`bpicert.shared.sim.hfm` for the model).
 
 Everything here works on one sample at a time in internal units (rad, min). The actuator
 state is ``x = [e, ω, ζ]``: ``e = φ_ref − φ`` on the current branch (wrapped into (−π, π]
@@ -48,7 +48,7 @@ def _wrap(a: float) -> float:
 def control_step(
     e_inc, e_azi, i_inc, i_azi, inc_meas, kpi, kii, kpa, kia, coef, bpi, saturate, t_cycle
 ):  # noqa: ANN001, ANN201, E501
-    """One cycle of the attitude controller (the law of :mod:`bpicert.shared.controllers`).
+    """One cycle of the attitude controller (the law of :mod:`bpicert.shared.sim.controllers`).
 
     Returns ``(U_inc, U_azi, D, φ_ref, I_inc', I_azi', saturated)``: virtual controls (scaled
     to |U| ≤ 1 when ``saturate``), physical duty cycle D = min(1, |U|), toolface reference,

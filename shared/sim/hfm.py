@@ -4,7 +4,7 @@ Model
 -----
 Per sample, every drilling cycle of length ``t_cycle`` (``options.actuator``):
 
-1. At the cycle start the attitude controller (:mod:`bpicert.shared.controllers`'s law)
+1. At the cycle start the attitude controller (:mod:`bpicert.shared.sim.controllers`'s law)
    runs once on the measurement θ(t − τ_d) (the *continuous* attitude at that instant;
    θ(t) = θ(0) for t < 0): U_inc, U_azi, duty cycle D = min(1, √(U_inc² + U_azi²)) and
    toolface reference φ_ref = atan2(U_azi, U_inc), held for the cycle. The integrators are
@@ -19,7 +19,7 @@ Per sample, every drilling cycle of length ``t_cycle`` (``options.actuator``):
 ``options.saturate``: the HFM always clips D to 1 (a duty cycle cannot exceed one; φ_ref
 does not depend on the scaling). With ``saturate=True`` the virtual control itself is scaled
 to |U| ≤ 1 (that is what ``u_inc``/``u_azi`` report) and the integrators use the
-conditional-integration anti-windup of :func:`~bpicert.shared.controllers.integrator_rates`;
+conditional-integration anti-windup of :func:`~bpicert.shared.sim.controllers.integrator_rates`;
 with ``saturate=False`` U is reported unscaled and the integrators always integrate. This
 is the "LFM with saturation on" that the HFM approaches — provided the actuator becomes ideal
 on the cycle's time scale: besides T_a → 0, k_p → ∞, t_cycle → 0 (SPEC §6) that needs
@@ -45,12 +45,12 @@ error is that quadrature's.
 Measured (``tests/test_hfm_accuracy.py``): against the same model at a 10× smaller step,
 ≤ 1e-8 rad over 400 min on the paper scenario and ≤ 4e-6 rad on random envelope draws with
 gains up to the degree reading; against the plain RK4 of all states
-(:mod:`bpicert.shared.hfm_reference`) ~1e-12 rad per cycle. Beyond that the closed loop
+(:mod:`bpicert.shared.sim.reference.hfm`) ~1e-12 rad per cycle. Beyond that the closed loop
 itself amplifies differences: D moves φ at the next steer start by ω̂_tf·t_cycle·ΔD (63 rad
 per unit of D), so with gains far above the degree reading (≳ 10×) two runs that differ by
 1e-12 part after tens of minutes; no integrator can do better there.
 
-The kernel (:mod:`bpicert.shared.hfm_kernels`) is compiled by numba (``cache=True``), one
+The kernel (:mod:`bpicert.shared.sim.hfm_kernels`) is compiled by numba (``cache=True``), one
 sample after another on one core: 25–40 ms per 400-min trajectory on the shared machine
 (``benchmarks/bench_hfm.py``).
 """
@@ -64,10 +64,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm, matrix_balance
 
-from bpicert.shared.controllers import equilibrium_integrators
 from bpicert.shared.errors import SpecError
-from bpicert.shared.series import sec_coefficients
-from bpicert.shared.simulation import Actuator, Batch, SimOptions, SimResult
+from bpicert.shared.model.series import sec_coefficients
+from bpicert.shared.sim.contract import Actuator, Batch, SimOptions, SimResult
+from bpicert.shared.sim.controllers import equilibrium_integrators
 
 __all__ = ["simulate_hfm", "default_step", "REACH_TOLERANCE_RAD", "CYCLE_EXTRAS"]
 
@@ -236,7 +236,7 @@ def simulate_hfm(
           actually delivered along and across φ_ref, as a fraction of K_dls (the LFM's is D
           and 0).
     """
-    from bpicert.shared.hfm_kernels import P_COLUMNS, run_batch
+    from bpicert.shared.sim.hfm_kernels import P_COLUMNS, run_batch
 
     batch.check_domain(options.min_inclination)
     act = options.actuator

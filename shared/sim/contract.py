@@ -3,8 +3,8 @@
 A *batch* holds one value per sample for every sampled parameter (arrays of shape
 ``(n,)``, internal units m, rad, min). Options that are the same for the whole batch
 (controller, compensator order, saturation, horizon, output step) live in
-:class:`SimOptions`. Both the LFM (:mod:`bpicert.shared.lfm`) and the HFM
-(:mod:`bpicert.shared.hfm`) return a :class:`SimResult`.
+:class:`SimOptions`. Both the LFM (:mod:`bpicert.shared.sim.lfm`) and the HFM
+(:mod:`bpicert.shared.sim.hfm`) return a :class:`SimResult`.
 
 >>> b = Batch.from_scalars(n=3)          # the paper's Table 3 values, 3 copies
 >>> b.n, b.rop.shape
@@ -23,11 +23,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bpicert.shared.errors import ModelError, SpecError
+from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
 __all__ = [
-    "FT",
-    "DEG",
-    "DEG_PER_100FT",
     "Batch",
     "SimOptions",
     "Actuator",
@@ -38,9 +36,6 @@ __all__ = [
     "MIN_INCLINATION_RAD",
 ]
 
-FT = 0.3048  # m
-DEG = math.pi / 180.0  # rad
-DEG_PER_100FT = DEG / (100.0 * FT)  # rad/m
 MIN_INCLINATION_RAD = 5.0 * DEG  # the kinematic model is singular at θ_inc → 0
 
 Controller = Literal["bpi", "pi"]
@@ -268,8 +263,8 @@ class SimResult:
 Simulator = Callable[[Batch, SimOptions], SimResult]
 _REGISTRY: dict[str, str] = {
     # fidelity -> "module:function", imported on first use
-    "lfm": "bpicert.shared.lfm:simulate_lfm",
-    "hfm": "bpicert.shared.hfm:simulate_hfm",
+    "lfm": "bpicert.shared.sim.lfm:simulate_lfm",
+    "hfm": "bpicert.shared.sim.hfm:simulate_hfm",
 }
 
 

@@ -22,8 +22,8 @@ either side) with a non-empty freeze set F = {c : e_c U_c > 0} and σ ∈ (0, 1)
 d(D²)/dt < 0 with F frozen and > 0 with F integrating —, and it is left when σ leaves
 [0, 1] (σ < 0: D rises even with F frozen, the state goes above D = 1; σ > 1: D falls even
 with F integrating, it goes below) or when F changes. Simulators that integrate the
-saturated loop accurately locate these switches (:mod:`bpicert.shared.lfm`,
-:mod:`bpicert.shared.reference`).
+saturated loop accurately locate these switches (:mod:`bpicert.shared.sim.lfm`,
+:mod:`bpicert.shared.sim.reference.lfm`).
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from bpicert.shared.series import bpi_gain, sec_coefficients
-from bpicert.shared.simulation import Batch, SimOptions
+from bpicert.shared.model.series import bpi_gain, sec_coefficients
+from bpicert.shared.sim.contract import Batch, SimOptions
 
 __all__ = [
     "compensator_gain",

@@ -29,7 +29,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
-from bpicert.shared.simulation import SampleStatus, SimResult
+from bpicert.shared.sim.contract import SampleStatus, SimResult
 
 __all__ = ["Metrics", "compute_metrics", "ZERO_STEP_SCALE_RAD", "SATURATION_LEVEL"]
 
@@ -57,7 +57,7 @@ class Metrics:
     final_err_rad : rad         max of the two |e| at the horizon
     saturated_min : min         time spent with D ≥ 1 − 1e-12
     diverged : bool             the sample did not finish (status not OK)
-    status : int8               :class:`~bpicert.shared.simulation.SampleStatus`, copied
+    status : int8               :class:`~bpicert.shared.sim.contract.SampleStatus`, copied
     """
 
     settle_inc_min: F

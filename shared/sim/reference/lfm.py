@@ -8,10 +8,10 @@ tight-tolerance adaptive solver (DOP853, rtol 1e-10, atol 1e-12 by default) neve
 a derivative discontinuity. With τ = 0 it is a plain ODE.
 
 With saturation the right-hand side is only piecewise smooth: it is integrated as its
-Filippov solution (:mod:`bpicert.shared.controllers`, "Saturation and the sliding surface")
+Filippov solution (:mod:`bpicert.shared.sim.controllers`, "Saturation and the sliding surface")
 in three regimes — below D = 1 (unclipped, both integrators run), above it (clipped, the
 freeze flags fixed) and sliding on it (clipped, the freezing integrators at σ·e from
-:func:`~bpicert.shared.controllers.sliding_integrator_scale`). Each regime's right-hand side
+:func:`~bpicert.shared.sim.controllers.sliding_integrator_scale`). Each regime's right-hand side
 is smooth; its switching functions (D − 1 ∓ 1e-12, e_c U_c, σ, σ − 1) are terminal ``solve_ivp``
 events with a direction, and the integration restarts in the new regime at each event.
 A switch at t is a breakpoint of the delayed measurement again at t + τ, t + 2τ, t + 3τ,
@@ -19,8 +19,8 @@ so those times are segment edges as well. The σ of the sliding regime needs the
 the delayed measurement, θ̇(t − τ): it is computed from the plant equations on the solved
 history (not by differencing the dense output).
 
-It shares nothing with :mod:`bpicert.shared.lfm` except the control law of
-:mod:`bpicert.shared.controllers` (the single definition of the controller) and the plant
+It shares nothing with :mod:`bpicert.shared.sim.lfm` except the control law of
+:mod:`bpicert.shared.sim.controllers` (the single definition of the controller) and the plant
 equations written out again below. It is slow (one Python right-hand side call per solver
 stage) and exists to check the fast simulator (tests) and to be its baseline (benchmarks).
 """
@@ -35,14 +35,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
-from bpicert.shared.controllers import (
+from bpicert.shared.errors import SolverFailure
+from bpicert.shared.sim.contract import Batch, SampleStatus, SimOptions, SimResult
+from bpicert.shared.sim.controllers import (
     control_law,
     equilibrium_integrators,
     sliding_integrator_scale,
     toolface_duty,
 )
-from bpicert.shared.errors import SolverFailure
-from bpicert.shared.simulation import Batch, SampleStatus, SimOptions, SimResult
 
 __all__ = ["reference_lfm", "SATURATED_MAX_STEP_MIN"]
 

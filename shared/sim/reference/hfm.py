@@ -1,6 +1,6 @@
 """The straightforward HFM integrator: fixed-step RK4 of all states, vectorised over samples.
 
-The same model as :mod:`bpicert.shared.hfm` (see its docstring), integrated the obvious
+The same model as :mod:`bpicert.shared.sim.hfm` (see its docstring), integrated the obvious
 way: every state (θ_inc, θ_azi, φ, ω, ∫(ω_ref − ω)) by classical RK4 with a fixed step
 ``dt`` (1–10 ms) that divides the cycle, numpy over the samples. It is the accuracy
 reference for the fast simulator and the baseline its speed is measured against.
@@ -25,16 +25,16 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from bpicert.shared.controllers import (
+from bpicert.shared.errors import SpecError
+from bpicert.shared.sim.contract import Batch, SampleStatus, SimOptions, SimResult
+from bpicert.shared.sim.controllers import (
     control_law,
     equilibrium_integrators,
     integrator_rates,
     toolface_duty,
 )
-from bpicert.shared.errors import SpecError
-from bpicert.shared.simulation import Batch, SampleStatus, SimOptions, SimResult
 
-__all__ = ["simulate_hfm_reference"]
+__all__ = ["reference_hfm"]
 
 F = NDArray[np.float64]
 TWO_PI = 2.0 * math.pi
@@ -53,12 +53,12 @@ def _emit(out: dict[str, F], j: int, sel: NDArray[np.bool_], **values: F) -> Non
         out[key][sel, j] = val[sel]
 
 
-def simulate_hfm_reference(
+def reference_hfm(
     batch: Batch, options: SimOptions, *, dt: float = 0.005 / 60.0
 ) -> SimResult:
     """Integrate the HFM by fixed-step RK4 with step ``dt`` (min, default 5 ms).
 
-    Returns a :class:`SimResult` like :func:`bpicert.shared.hfm.simulate_hfm` with extras
+    Returns a :class:`SimResult` like :func:`bpicert.shared.sim.hfm.simulate_hfm` with extras
     ``toolface_actual`` (n, n_t), ``cycle_t`` (n_cycles,), ``cycle_duty`` and
     ``cycle_toolface_ref`` (n, n_cycles).
     """
