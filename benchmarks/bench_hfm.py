@@ -22,7 +22,7 @@ BASELINE_HORIZON = 1.0  # min, scaled to HORIZON
 BASELINE_DT = 0.005 / 60.0  # min (5 ms)
 
 
-def _draws(n: int):  # noqa: ANN202
+def _draws(n: int):
     from bpicert.shared.sim.contract import Batch
     from bpicert.shared.units import DEG_PER_100FT, FT
 
@@ -42,14 +42,14 @@ def _draws(n: int):  # noqa: ANN202
     )
 
 
-def _compiled_rk4():  # noqa: ANN202
+def _compiled_rk4():
     """The straightforward integration compiled: RK4 of all five states at a fixed step, the
     controller once per cycle, wrap and clip evaluated inside the right-hand side (no event
     location, no step splitting). Used for its cost only: one sample, one core."""
     import numba
 
     @numba.njit(cache=True)
-    def run(p, act, n_cyc, m):  # noqa: ANN001, ANN202
+    def run(p, act, n_cyc, m):
         rop, kdls, drop, turn, kpi, kii, kpa, kia, r_inc, r_azi = p
         ta, kvp, kvi, kp, w, t_c = act
         h = t_c / m
@@ -86,7 +86,7 @@ def _compiled_rk4():  # noqa: ANN202
     return run
 
 
-def _best(fn, repeat: int) -> float:  # noqa: ANN001
+def _best(fn, repeat: int) -> float:
     best = math.inf
     for _ in range(repeat):
         t0 = time.perf_counter()

@@ -32,7 +32,7 @@ N_REF = 3  # reference samples; the LFM batch tiles them to N_LFM
 REPEATS = 3
 
 
-def _envelope(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
+def _envelope(n: int, seed: int):
     import numpy as np
 
     from bpicert.shared.sim.contract import Batch
@@ -56,7 +56,7 @@ def _envelope(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     )
 
 
-def _saturating(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
+def _saturating(n: int, seed: int):
     import numpy as np
 
     from bpicert.shared.sim.contract import Batch
@@ -80,7 +80,7 @@ def _saturating(n: int, seed: int):  # noqa: ANN202 - Batch imported lazily
     )
 
 
-def _measure(label: str, batch, options, *, same: bool) -> None:  # noqa: ANN001
+def _measure(label: str, batch, options, *, same: bool) -> None:
     import numpy as np
 
     from bpicert.shared.sim.contract import SampleStatus

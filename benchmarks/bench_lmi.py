@@ -17,7 +17,7 @@ NOTIONS = ["quadratic-grid", "quadratic-polytope", "quadratic-affine", "pdl-affi
            "rate-polytope-paper", "rate-polytope"]
 
 
-def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = None,  # noqa: ANN001
+def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = None,
                 pdot: float = 0.0) -> tuple[bool, int]:
     """One feasibility test built from scratch (constants, no Parameters)."""
     import cvxpy as cp
@@ -30,13 +30,13 @@ def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = N
     eye = np.eye(2)
     t = cp.Variable()
     if pairs is None:  # quadratic-polytope
-        P = cp.Variable((2, 2), symmetric=True)  # noqa: N806
+        P = cp.Variable((2, 2), symmetric=True)
         cons = [P >> t * eye, P << eye] + [-(ai.T @ P + P @ ai) >> t * eye for ai in a]
     else:  # Theorem 3 (eq. 59) at the given pairs
-        L = bal.rate(rate_vertex_matrix(p_lo, p_hi, pdot))  # noqa: N806
+        L = bal.rate(rate_vertex_matrix(p_lo, p_hi, pdot))
         xb = xi  # ξ relative to the balancing time scale, i.e. ξ/s (as the compiled notion)
-        Ps = [cp.Variable((2, 2), symmetric=True) for _ in range(2)]  # noqa: N806
-        X = cp.Variable((2, 2))  # noqa: N806
+        Ps = [cp.Variable((2, 2), symmetric=True) for _ in range(2)]
+        X = cp.Variable((2, 2))
         z = np.zeros((2, 2))
         cons = [c for P in Ps for c in (P >> t * eye, P << eye)]
         scale = np.diag([1.0, 1.0, xb, xb, 1.0 / xb, 1.0 / xb])
@@ -53,7 +53,7 @@ def _naive_step(loop, p_lo: float, p_hi: float, pairs=None, xi: float | None = N
     return prob.status == "optimal" and t.value is not None and t.value >= DEFAULT_EPS, 1
 
 
-def _naive_notion(loop, kind: str, tol: float = 1e-4) -> tuple[float, int, float]:  # noqa: ANN001
+def _naive_notion(loop, kind: str, tol: float = 1e-4) -> tuple[float, int, float]:
     from bpicert.shared.lmi.bisect import Step, beta_cap, bisect_lattice
     from bpicert.shared.lmi.rate import ALL_PAIRS, PAPER_PAIRS, XI_RELATIVE
     from bpicert.shared.lmi.result import LmiStatus
@@ -83,7 +83,7 @@ def _naive_notion(loop, kind: str, tol: float = 1e-4) -> tuple[float, int, float
     return (math.nan if k is None else round(k * tol, 12)), n, time.perf_counter() - start
 
 
-def _timed(fn, *args, **kw):  # noqa: ANN001, ANN002, ANN003, ANN202
+def _timed(fn, *args, **kw):
     t0, c0 = time.perf_counter(), time.process_time()
     out = fn(*args, **kw)
     return out, time.perf_counter() - t0, time.process_time() - c0

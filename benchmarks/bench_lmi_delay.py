@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 
-def _best_of(fn, repeat: int = 3) -> float:  # noqa: ANN001
+def _best_of(fn, repeat: int = 3) -> float:
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()

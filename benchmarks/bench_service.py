@@ -50,19 +50,19 @@ notions = []
 LEASE_JOB = CPU_JOB.replace("rop = 2\ndelay = 2", "rop = 40\ndelay = 40")
 
 
-def _cluster(workers: int, work: Path):  # noqa: ANN202
+def _cluster(workers: int, work: Path):
     from bpicert.services.cluster import LocalCluster
 
     return LocalCluster(workers=workers, work_dir=work)
 
 
-def _count_workers(session, keys) -> int:  # noqa: ANN001
+def _count_workers(session, keys) -> int:
     return sum(
         r.ok is not None for r in session.liveliness().get(keys.worker_token("*"), timeout=1.0)
     )
 
 
-def _run_job(session, keys, text: str, cluster) -> tuple[float, int]:  # noqa: ANN001
+def _run_job(session, keys, text: str, cluster) -> tuple[float, int]:
     """Submit and time until the job's final progress event (status polled only as a
     fallback, once a second, so the measurement adds no load of its own)."""
     import json
@@ -71,7 +71,7 @@ def _run_job(session, keys, text: str, cluster) -> tuple[float, int]:  # noqa: A
 
     finished = threading.Event()
 
-    def on_event(sample) -> None:  # noqa: ANN001
+    def on_event(sample) -> None:
         if json.loads(sample.payload.to_bytes()).get("state") in client.FINAL_STATES:
             finished.set()
 

@@ -1,7 +1,7 @@
 """Daemon settings and how flags / a config file become a :class:`zenoh.Config`.
 
 Every bpicert daemon except the router is a Zenoh *client* with explicit connect
-endpoints and multicast scouting off (ARCHITECTURE.md): discovery is never implicit,
+endpoints and multicast scouting off (docs/service.md §1): discovery is never implicit,
 so two test clusters on one host cannot find each other by accident.
 """
 

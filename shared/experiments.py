@@ -85,7 +85,7 @@ def l2_error(t: F, x: F, y: F) -> float:
     return float(math.sqrt(simpson((np.asarray(x) - np.asarray(y)) ** 2, x=t)))
 
 
-def _integrate(rhs, y0: F, t: F) -> F:  # noqa: ANN001 - a plain callable
+def _integrate(rhs, y0: F, t: F) -> F:
     sol = solve_ivp(rhs, (t[0], t[-1]), y0, method="DOP853", t_eval=t, rtol=1e-12, atol=1e-14)
     if not sol.success:
         raise SolverFailure(f"E1 integration failed: {sol.message}")
@@ -136,7 +136,7 @@ def compare_models(terms: Sequence[int] = E1_TERMS, setup: _E1 = E1) -> list[Mod
     ]
 
 
-#: the invariance study's initial inclinations (SPEC §5): π/18, π/9, π/6, π/3, π/2
+#: the invariance study's initial inclinations (docs/simulation.md §1): π/18, π/9, π/6, π/3, π/2
 INVARIANCE_INC0_RAD = (math.pi / 18, math.pi / 9, math.pi / 6, math.pi / 3, math.pi / 2)
 
 

@@ -1,6 +1,6 @@
 """Quantity strings at the boundary, converted once to internal units.
 
-Internal units (SPEC §2): metres, radians, minutes. Users write field units::
+Internal units (docs/model.md §1): metres, radians, minutes. Users write field units::
 
     >>> parse_quantity("200 ft/h", "speed", field="rop")   # m/min
     1.016

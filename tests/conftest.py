@@ -212,7 +212,7 @@ class ServiceCluster:
         return name
 
     @property
-    def session(self):  # noqa: ANN201
+    def session(self):
         if self._session is None:
             from bpicert.services.config import Settings, open_session
 
@@ -220,7 +220,7 @@ class ServiceCluster:
         return self._session
 
     @property
-    def keys(self):  # noqa: ANN201
+    def keys(self):
         from bpicert.services.keys import Keys
 
         return Keys("default")
@@ -230,18 +230,18 @@ class ServiceCluster:
 
         return client.submit(self.session, self.keys, spec.read_text(), source=str(spec)).job_id
 
-    def status(self, job_id: str):  # noqa: ANN201
+    def status(self, job_id: str):
         from bpicert.services import client
 
         (job,) = client.status(self.session, self.keys, job_id, timeout=20)
         return job
 
-    def wait(self, job_id: str, timeout: float = 180.0):  # noqa: ANN201
+    def wait(self, job_id: str, timeout: float = 180.0):
         from bpicert.services import client
 
         return client.wait_job(self.session, self.keys, job_id, timeout=timeout)
 
-    def wait_until(self, job_id: str, pred, timeout: float = 60.0):  # noqa: ANN001, ANN201
+    def wait_until(self, job_id: str, pred, timeout: float = 60.0):
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             try:

@@ -39,8 +39,8 @@ notions = ["delay-margin"]
 """
 
 
-def _toy(limit: float):  # noqa: ANN202
-    def simulate_metrics(spec, fidelity, controller, params):  # noqa: ANN001, ANN202
+def _toy(limit: float):
+    def simulate_metrics(spec, fidelity, controller, params):
         d = params["delay"]
         n = d.shape[0]
         k = 2.0 if controller == "bpi" else 1.0

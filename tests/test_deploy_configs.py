@@ -21,10 +21,10 @@ from typing import Any
 
 import click
 import pytest
-import yaml  # noqa: E402 - test dependency (pyproject [test])
-import zenoh  # noqa: E402
+import yaml
+import zenoh
 
-from bpicert.services.cli import COMMANDS, cli  # noqa: E402
+from bpicert.services.cli import COMMANDS, cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"

@@ -17,8 +17,8 @@ from bpicert.shared.sim.contract import Actuator, Batch, SampleStatus, SimOption
 from bpicert.shared.sim.hfm import CYCLE_EXTRAS, simulate_hfm
 from bpicert.shared.units import DEG_PER_100FT
 
-DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)
-PAPER_HFM = dict(inc0=math.pi / 2, azi0=math.pi / 2)  # SPEC §6; the rest is Table 3
+DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (docs/model.md §4)
+PAPER_HFM = dict(inc0=math.pi / 2, azi0=math.pi / 2)  # docs/simulation.md §2; the rest is Table 3
 
 
 def _paper_batch(scale: float = 1.0, n: int = 1) -> Batch:
@@ -198,7 +198,7 @@ def test_full_duty_holds_the_toolface_and_builds_at_the_analytic_rate() -> None:
 
 
 def test_low_duty_cycles_deliver_less_than_commanded() -> None:
-    """SPEC §6: with k_p = 1 s⁻¹ and a free-rotation phase, a short steer phase is mostly spent
+    """docs/simulation.md §2: with k_p = 1 s⁻¹ and a free-rotation phase, a short steer phase is mostly spent
     turning towards φ_ref (a first-order position loop with a 0.77 s time constant cannot reach
     within 5° of a reference up to π away in 0.2 s), so the curvature delivered along φ_ref is a
     small fraction of D; a long one reaches it early and delivers nearly D."""
@@ -215,7 +215,7 @@ def test_low_duty_cycles_deliver_less_than_commanded() -> None:
     assert 0.8 < np.mean(eff[1]) / 0.9 < 1.0
 
 
-# -- the paper's HFM scenario (SPEC §6, §8) -------------------------------------------------------
+# -- the paper's HFM scenario (docs/simulation.md §2, docs/reproduction.md) -------------------------------------------------------
 
 
 @pytest.mark.slow
@@ -252,7 +252,7 @@ def test_paper_hfm_scenario_does_not_settle_with_either_gain_reading() -> None:
     assert 0.3 < reach < 0.9 and eff < 0.9
 
 
-# -- consistency with the LFM (SPEC §6) -----------------------------------------------------------
+# -- consistency with the LFM (docs/simulation.md §2) -----------------------------------------------------------
 
 
 @pytest.mark.slow
@@ -260,7 +260,7 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
     """Per level T_a ×0.1, k_p ×10, t_cycle ×½ — and ω̂_tf ×4, k_vi ×4: max |HFM − LFM(saturate)|
     over 150 min shrinks monotonically.
 
-    SPEC §6 names only T_a, k_p and t_cycle, but with ω̂_tf and k_vi fixed the limit is not the
+    docs/simulation.md §2 names only T_a, k_p and t_cycle, but with ω̂_tf and k_vi fixed the limit is not the
     LFM: turning to φ_ref takes up to π/ω̂_tf (0.5 s) plus the velocity loop's slow mode
     (1 + k_vp)/k_vi (0.25 s) whatever T_a and k_p are, and a neutral phase shorter than a turn
     no longer averages the curvature out, so as t_cycle → 0 the delivered curvature would fall

@@ -1,4 +1,4 @@
-"""The HFM accuracy contract (SPEC §6): within 1e-5 rad of the same model at a 10× smaller step.
+"""The HFM accuracy contract (docs/simulation.md §2): within 1e-5 rad of the same model at a 10× smaller step.
 
 Two comparisons:
 
@@ -69,7 +69,7 @@ def _duty_extremes() -> Batch:
     )
 
 
-def _max_err(a, b) -> float:  # noqa: ANN001
+def _max_err(a, b) -> float:
     assert np.array_equal(a.status, b.status)
     return float(max(np.nanmax(np.abs(a.inc - b.inc)), np.nanmax(np.abs(a.azi - b.azi))))
 

@@ -14,7 +14,7 @@ from bpicert.shared.sim.reference.lfm import reference_lfm
 from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
 CONTRACT_RAD = 1e-6
-DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)
+DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (docs/model.md §4)
 
 
 def _max_err(a, b) -> float:
@@ -202,7 +202,7 @@ def test_negative_delay_is_refused() -> None:
 @pytest.mark.parametrize("gain_scale", [1.0, DEG_GAINS])
 @pytest.mark.parametrize("delay", [0.0, 4.5])
 def test_bpi_azimuth_is_more_invariant_across_inclination_than_pi(gain_scale, delay) -> None:
-    # SPEC §8 asks to check, not assume, the paper's claim; it holds in this model for both
+    # docs/model.md §4 asks to check, not assume, the paper's claim; it holds in this model for both
     # gain readings, with and without the 4.5 min delay (Table 3 disturbances included)
     from bpicert.shared.experiments import azimuth_spread, invariance_study
 

@@ -21,7 +21,7 @@ from bpicert.shared.sim.reference.lfm import reference_lfm
 from bpicert.shared.units import DEG, DEG_PER_100FT, FT
 
 CONTRACT_RAD = 1e-6
-DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (SPEC §8)
+DEG_GAINS = 180.0 / math.pi  # the "degree reading" of the paper's gains (docs/model.md §4)
 BELOW, ABOVE, SLIDING = 0, 1, 2  # the reference's ``regime`` extra
 
 

@@ -1,10 +1,10 @@
-"""Delay certificates: the exact margin, Wirtinger and Jensen LKFs (SPEC §7, beyond the paper).
+"""Delay certificates: the exact margin, Wirtinger and Jensen LKFs (docs/lmi.md, beyond the paper).
 
 Reference answers: the published benchmark A = [[−2, 0], [0, −0.9]], A_d = [[−1, 0], [−1, −1]]
 (Seuret & Gouaisbaut 2013: Jensen 4.47, Wirtinger 6.059, exact 6.1726), the paper's Table 2
 quadratic-polytope bound 1.1464, and characteristic roots computed independently here by a
 Chebyshev pseudospectral discretisation of the DDE's infinitesimal generator (Breda, Maset &
-Vermiglio 2005), built from the loop equations of SPEC §4/§5 written out in this file.
+Vermiglio 2005), built from the loop equations of docs/model.md §3, docs/simulation.md §1 written out in this file.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def dde_roots(a: np.ndarray, ad: np.ndarray, h: float, n: int = 40) -> np.ndarra
 
 
 def loop_dde(loop: AzimuthLoop, p: float) -> tuple[np.ndarray, np.ndarray]:
-    """SPEC §4/§5 written out: e = r − θ(t − h) with r = 0, ė_aa = e (the integrator
+    """docs/model.md §3, docs/simulation.md §1 written out: e = r − θ(t − h) with r = 0, ė_aa = e (the integrator
     integrates the measured error), θ̇ = a p (k_pa e + k_ia e_aa); state [e_aa, θ]."""
     a = loop.build_rate * p
     undelayed = np.array([[0.0, 0.0], [a * loop.kia, 0.0]])
@@ -127,7 +127,7 @@ def test_margin_curve_over_the_polytope() -> None:
     assert res.status is LmiStatus.CERTIFIED
     curve = res.matrices["delay_margin_min"]
     assert np.all(np.diff(curve) < 0)  # decreasing in p, so the worst case is p̄
-    assert res.p_bar == pytest.approx(2964.8, rel=1e-4)  # SPEC §7
+    assert res.p_bar == pytest.approx(2964.8, rel=1e-4)  # docs/lmi.md
     assert res.extra["worst_beta_rad"] == pytest.approx(1.5707)
     assert res.extra["delay_max_min"] == pytest.approx(float(curve.min()))
     # the worst margin is genuinely where the root crosses
@@ -171,7 +171,7 @@ def test_bad_beta_max_is_a_spec_error() -> None:
 # --- Lyapunov–Krasovskii certificates ------------------------------------------------------
 
 
-def wirtinger_lmi(a: np.ndarray, ad: np.ndarray, h: float, P, S, R) -> np.ndarray:  # noqa: N803
+def wirtinger_lmi(a: np.ndarray, ad: np.ndarray, h: float, P, S, R) -> np.ndarray:
     """Seuret & Gouaisbaut 2013 Thm 5 written out independently, as one matrix."""
     n = a.shape[0]
     i, z = np.eye(n), np.zeros((n, n))
@@ -197,7 +197,7 @@ def test_wirtinger_and_jensen_on_the_published_benchmark() -> None:
     d, c = wir.matrices["state_scaling"], float(wir.matrices["time_unit"][0])
     sa = c * np.diag(1 / d) @ BENCH_A @ np.diag(d)
     sad = c * np.diag(1 / d) @ BENCH_AD @ np.diag(d)
-    P, S, R = (wir.matrices[k] for k in ("P0", "S0", "R0"))  # noqa: N806
+    P, S, R = (wir.matrices[k] for k in ("P0", "S0", "R0"))
     lmi = wirtinger_lmi(sa, sad, wir.h_max / c, P, S, R)
     assert np.linalg.eigvalsh(0.5 * (lmi + lmi.T)).max() < 0
     assert min(np.linalg.eigvalsh(x).min() for x in (P, S, R)) > 0

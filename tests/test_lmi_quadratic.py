@@ -118,9 +118,9 @@ def test_balancing_does_not_change_the_verdict() -> None:
 
 def test_certificate_matrix_is_a_lyapunov_function_in_original_units() -> None:
     res = certify("quadratic-polytope", PAPER_TABLE2_LOOP)
-    P = res.matrices["P"]  # noqa: N806
+    P = res.matrices["P"]
     for p in (1.0, 0.5 * (1.0 + res.p_bar), res.p_bar):
-        A = PAPER_TABLE2_LOOP.A(p)  # noqa: N806
+        A = PAPER_TABLE2_LOOP.A(p)
         lyap = A.T @ P + P @ A
         # scale-free test: −lyap ≻ 0 via its (1,1) entry and determinant
         assert lyap[0, 0] < 0 and np.linalg.det(lyap / np.abs(lyap).max()) > 0

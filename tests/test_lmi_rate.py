@@ -24,11 +24,11 @@ def _neg_def_exact(m: np.ndarray) -> bool:
     return a[0][0] < 0 and a[0][0] * a[1][1] - sym01 * sym01 > 0
 
 
-def _lyapunov_derivative_pairs(loop: AzimuthLoop, res) -> dict[tuple[int, int], bool]:  # noqa: ANN001
+def _lyapunov_derivative_pairs(loop: AzimuthLoop, res) -> dict[tuple[int, int], bool]:
     p_lo, p_hi, pdot = loop.parameter_range(res.beta_max_rad)
-    L = rate_vertex_matrix(p_lo, p_hi, pdot)  # noqa: N806
-    P = [res.matrices["P1"], res.matrices["P2"]]  # noqa: N806
-    A = [loop.A(p_lo), loop.A(p_hi)]  # noqa: N806
+    L = rate_vertex_matrix(p_lo, p_hi, pdot)
+    P = [res.matrices["P1"], res.matrices["P2"]]
+    A = [loop.A(p_lo), loop.A(p_hi)]
     out = {}
     for i in range(2):
         for k in range(2):
@@ -38,7 +38,7 @@ def _lyapunov_derivative_pairs(loop: AzimuthLoop, res) -> dict[tuple[int, int], 
 
 
 def test_rate_vertex_matrix_reproduces_paper_l() -> None:
-    L = rate_vertex_matrix(1.0, 2964.8, 143200.0)  # noqa: N806 - the paper's rounded inputs
+    L = rate_vertex_matrix(1.0, 2964.8, 143200.0)
     assert L[0, 0] == pytest.approx(48.3171, rel=1e-4)
     assert L[0, 0] == pytest.approx(L[1, 1]) and L[0, 1] == pytest.approx(-L[0, 0])
     assert L[1, 0] == pytest.approx(-L[0, 0])

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bpicert.shared.mc.envelope import PARAMETERS  # noqa: E402
-from bpicert.shared.mc.pipeline import (  # noqa: E402
+from bpicert.shared.mc.envelope import PARAMETERS
+from bpicert.shared.mc.pipeline import (
     compute_unit,
     load_spec,
     merge_units,
@@ -24,12 +24,12 @@ JOBS = Path(__file__).parent.parent / "jobs"
 
 
 @pytest.fixture(scope="module")
-def smoke():  # noqa: ANN201
+def smoke():
     spec = load_spec(JOBS / "smoke.toml")
     return spec, run_local(spec)
 
 
-def test_smoke_any_chunking_and_order_gives_the_same_certificate(smoke) -> None:  # noqa: ANN001
+def test_smoke_any_chunking_and_order_gives_the_same_certificate(smoke) -> None:
     spec, ref = smoke
     other = parse_spec(spec.text.replace("chunk = 4", "chunk = 3"))
     ids = [u.unit_id for u in plan_units(other)][::-1]
@@ -37,7 +37,7 @@ def test_smoke_any_chunking_and_order_gives_the_same_certificate(smoke) -> None:
     assert tables_equal(cert, ref)
 
 
-def test_samples_match_a_direct_simulation(smoke) -> None:  # noqa: ANN001
+def test_samples_match_a_direct_simulation(smoke) -> None:
     """Each stored metric is what simulate + compute_metrics give for the stored parameters."""
     from bpicert.shared.sim.contract import Batch, SimOptions, simulate
     from bpicert.shared.sim.metrics import compute_metrics
@@ -68,7 +68,7 @@ def test_samples_match_a_direct_simulation(smoke) -> None:  # noqa: ANN001
         np.testing.assert_array_equal(rows["passed"].to_numpy(), ok)
 
 
-def test_smoke_verdicts_are_consistent(smoke) -> None:  # noqa: ANN001
+def test_smoke_verdicts_are_consistent(smoke) -> None:
     spec, cert = smoke
     reg = cert.regions.to_pandas()
     assert len(reg) == 2 * 2 and (reg.n == 8).all()

@@ -62,7 +62,7 @@ batch = {batch}
 """
 
 
-def _toy(spec, fidelity, controller, params):  # noqa: ANN001, ANN202
+def _toy(spec, fidelity, controller, params):
     """Metrics as a smooth function of the parameters: fails for long delays, more so for PI."""
     d, g = params["delay"], params["gain_scale"]
     n = d.shape[0]
@@ -84,12 +84,12 @@ def toy_simulator(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     yield
 
 
-def _spec(n: int = 12, chunk: int = 5, batch: int = 2):  # noqa: ANN202
+def _spec(n: int = 12, chunk: int = 5, batch: int = 2):
     return parse_spec(SPEC.format(n=n, chunk=chunk, batch=batch))
 
 
 @pytest.fixture(scope="module")
-def reference():  # noqa: ANN201
+def reference():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(units_mod, "simulate_metrics", _toy)
         spec = _spec(chunk=12, batch=100)
@@ -122,7 +122,7 @@ def test_any_split_and_merge_order_gives_the_same_certificate(
     reference,
     chunk: int,
     batch: int,
-    order_seed: int,  # noqa: ANN001
+    order_seed: int,
 ) -> None:
     spec = _spec(chunk=chunk, batch=batch)
     with pytest.MonkeyPatch.context() as mp:
@@ -139,7 +139,7 @@ def test_any_split_and_merge_order_gives_the_same_certificate(
 
 @settings(max_examples=25, deadline=None)
 @given(n=st.integers(2, 40), data=st.data())
-def test_samples_of_any_split_concatenate_to_the_whole(n: int, data) -> None:  # noqa: ANN001
+def test_samples_of_any_split_concatenate_to_the_whole(n: int, data) -> None:
     spec = _spec(n=n)
     cell = cells_of(spec)[data.draw(st.integers(0, 5))]
     whole = cell_samples(spec, cell)
@@ -194,7 +194,7 @@ def test_cells_use_distinct_streams_and_delay_can_be_derived() -> None:
     assert 14.997 * 0.3048 / (200 * 0.3048 / 60) == pytest.approx(4.4991)
 
 
-def test_verdicts_and_worst_counterexample(reference) -> None:  # noqa: ANN001
+def test_verdicts_and_worst_counterexample(reference) -> None:
     reg = reference.regions.to_pandas()
     smp = reference.samples.to_pandas()
     assert len(reg) == 6 * 2 * 2
@@ -224,7 +224,7 @@ def test_verdicts_and_worst_counterexample(reference) -> None:  # noqa: ANN001
     assert (smp.failed_criterion.isna() == smp.passed).all()
 
 
-def test_lmi_columns_beside_the_verdicts(reference) -> None:  # noqa: ANN001
+def test_lmi_columns_beside_the_verdicts(reference) -> None:
     reg = reference.regions.to_pandas()
     lmi = reference.lmi.to_pandas()
     assert set(lmi.notion) == {"delay-margin"} and (lmi.status == "certified").all()
@@ -254,7 +254,7 @@ def test_merge_refuses_missing_and_extra_units() -> None:
         merge_units(spec, {**results, first: results[first].slice(0, 1)})
 
 
-def test_write_read_roundtrip_and_metadata(reference, tmp_path) -> None:  # noqa: ANN001
+def test_write_read_roundtrip_and_metadata(reference, tmp_path) -> None:
     import pyarrow.parquet as pq
 
     out = write_certificate(reference, tmp_path / "cert", job_id="job-1")
@@ -283,7 +283,7 @@ def test_write_read_roundtrip_and_metadata(reference, tmp_path) -> None:  # noqa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cert"]
 
 
-def test_refuses_to_overwrite_what_is_not_a_certificate(reference, tmp_path) -> None:  # noqa: ANN001
+def test_refuses_to_overwrite_what_is_not_a_certificate(reference, tmp_path) -> None:
     (tmp_path / "precious").mkdir()
     (tmp_path / "precious" / "thesis.tex").write_text("x")
     with pytest.raises(SpecError):
@@ -291,7 +291,7 @@ def test_refuses_to_overwrite_what_is_not_a_certificate(reference, tmp_path) -> 
     assert (tmp_path / "precious" / "thesis.tex").exists()
 
 
-def test_future_schema_version_is_refused(reference, tmp_path) -> None:  # noqa: ANN001
+def test_future_schema_version_is_refused(reference, tmp_path) -> None:
     import pyarrow.parquet as pq
 
     out = write_certificate(reference, tmp_path / "cert", job_id="j")
@@ -306,7 +306,7 @@ def test_future_schema_version_is_refused(reference, tmp_path) -> None:  # noqa:
         read_certificate(out)
 
 
-def test_tables_equal_sees_a_changed_value(reference) -> None:  # noqa: ANN001
+def test_tables_equal_sees_a_changed_value(reference) -> None:
     from dataclasses import replace
 
     col = reference.samples.column("max_abs_err_rad").to_numpy().copy()
@@ -318,12 +318,12 @@ def test_tables_equal_sees_a_changed_value(reference) -> None:  # noqa: ANN001
     assert not tables_equal(changed, reference)
 
 
-def test_a_failed_write_leaves_no_partial_certificate(reference, tmp_path, monkeypatch) -> None:  # noqa: ANN001
+def test_a_failed_write_leaves_no_partial_certificate(reference, tmp_path, monkeypatch) -> None:
     import pyarrow.parquet as pq
 
     real = pq.write_table
 
-    def failing(table, where, **kw):  # noqa: ANN001, ANN202
+    def failing(table, where, **kw):
         if str(where).endswith("lmi.parquet"):
             raise OSError("disk full")
         return real(table, where, **kw)

@@ -205,7 +205,7 @@ def test_all_problems_reported_at_once() -> None:
     }
 
 
-def test_load_spec_missing_file(tmp_path) -> None:  # noqa: ANN001
+def test_load_spec_missing_file(tmp_path) -> None:
     with pytest.raises(SpecErrors) as info:
         load_spec(tmp_path / "nope.toml")
     assert info.value.errors[0].field == "spec"

@@ -10,7 +10,7 @@ from bpicert.shared.mc.pipeline import load_spec, read_certificate, run_local, w
 
 JOB = Path(__file__).parent.parent / "jobs" / "paper-table2.toml"
 
-# paper Table 2 (SPEC §7), β̄_max in rad; bisection to 1e-4 rad
+# paper Table 2 (docs/lmi.md), β̄_max in rad; bisection to 1e-4 rad
 PAPER = {
     "quadratic-grid": 1.1400,
     "quadratic-polytope": 1.1464,

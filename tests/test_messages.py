@@ -162,7 +162,7 @@ def test_decoded_size_is_what_the_stream_expands_to() -> None:
         assert m.decode_table(packed).equals(table)
 
 
-def _ipc(table, compression: str | None, chunk: int) -> bytes:  # noqa: ANN001
+def _ipc(table, compression: str | None, chunk: int) -> bytes:
     import pyarrow as pa
 
     sink = pa.BufferOutputStream()

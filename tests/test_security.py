@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import trustme  # noqa: E402 - test dependency (pyproject [test])
-import zenoh  # noqa: E402
+import trustme
+import zenoh
 
-from bpicert.services.keys import Keys  # noqa: E402
+from bpicert.services.keys import Keys
 
 ROOT = Path(__file__).resolve().parents[1]
 ZDIR = ROOT / "deploy" / "zenoh"

@@ -26,14 +26,14 @@ def _assert_same_certificate(path: str | Path, reference: Path) -> None:
     assert tables_equal(got, ref)
 
 
-def _start(cluster, workers: int = 2, lease: str = "3", env=None) -> list[str]:  # noqa: ANN001
+def _start(cluster, workers: int = 2, lease: str = "3", env=None) -> list[str]:
     cluster.router()
     cluster.coordinator("--lease-seconds", lease)
     cluster.aggregator()
     return [cluster.worker(i, env=env) for i in range(workers)]
 
 
-def _duplicates(procs) -> int:  # noqa: ANN001
+def _duplicates(procs) -> int:
     return sum(e["event"] == "result-duplicate" for e in procs.events("aggregator"))
 
 
@@ -51,7 +51,7 @@ def test_separate_daemons_match_single_worker_run(cluster, procs, job_spec, refe
     assert len(workers) == 2
 
 
-def _leased_to(procs, wid: str) -> list[dict]:  # noqa: ANN001
+def _leased_to(procs, wid: str) -> list[dict]:
     return [
         e
         for e in procs.events("coordinator")
@@ -59,7 +59,7 @@ def _leased_to(procs, wid: str) -> list[dict]:  # noqa: ANN001
     ]
 
 
-def _catch_mid_unit(procs, name: str = "worker-0") -> tuple[str, dict]:  # noqa: ANN001
+def _catch_mid_unit(procs, name: str = "worker-0") -> tuple[str, dict]:
     """Wait until the worker is into a unit after its first (warm) one; return its id and
     that lease."""
     wid = procs.wait_event(name, "ready")["worker_id"]

@@ -42,7 +42,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _wait_gone(pids, timeout: float = 20.0) -> list[int]:  # noqa: ANN001
+def _wait_gone(pids, timeout: float = 20.0) -> list[int]:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         left = [p for p in pids if _alive(p)]
@@ -52,7 +52,7 @@ def _wait_gone(pids, timeout: float = 20.0) -> list[int]:  # noqa: ANN001
     return [p for p in pids if _alive(p)]
 
 
-def _start_run(procs, job_spec: Path, out: Path, *extra: str) -> subprocess.Popen[str]:  # noqa: ANN001
+def _start_run(procs, job_spec: Path, out: Path, *extra: str) -> subprocess.Popen[str]:
     env = {**procs.env, "BPICERT_TEST_UNIT_SLEEP": "0.5"}
     return subprocess.Popen(
         [

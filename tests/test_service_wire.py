@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
 HUGE = 100 << 20  # 100 MiB
 
 
-def _err(session, key: str, payload: bytes, attachment: bytes | None = None) -> str:  # noqa: ANN001
+def _err(session, key: str, payload: bytes, attachment: bytes | None = None) -> str:
     import zenoh
 
     replies = list(

@@ -9,7 +9,7 @@ import click
 
 @click.group("models")
 def models() -> None:
-    """Plant-model experiments (SPEC §3)."""
+    """Plant-model experiments (docs/model.md §2)."""
 
 
 def _terms(_ctx: Any, _param: Any, value: str) -> tuple[int, ...]:

@@ -1,4 +1,4 @@
-"""LMI stability certificates of the attitude loops (SPEC §7).
+"""LMI stability certificates of the attitude loops (docs/lmi.md).
 
 Public API::
 

@@ -69,7 +69,7 @@ __all__ = [
 ]
 
 F = NDArray[np.float64]
-PAPER_BETA_MAX = 1.5707  # the paper's rate-polytope claim (SPEC §7)
+PAPER_BETA_MAX = 1.5707  # the paper's rate-polytope claim (docs/lmi.md)
 RESIM_PERIODS = 20
 _G = math.sqrt(3.0) / 6.0  # Gauss–Legendre nodes at 1/2 ∓ √3/6
 

@@ -1,11 +1,11 @@
-"""Exponential stability of the inclination loop (paper §4, SPEC §7).
+"""Exponential stability of the inclination loop (paper §4, docs/lmi.md).
 
 The inclination loop with the PI law is LTI: x = [e_ai, θ_inc], A = [[0, −1], [k_ii a,
 −k_pi a]], characteristic polynomial s² + k_pi a s + k_ii a, so it is exponentially stable
 iff k_pi > 0 and k_ii > 0 (Routh–Hurwitz for degree 2). This module reports the eigenvalues
 and a Lyapunov certificate P (AᵀP + PA = −I solved in balanced coordinates), checked
 exactly in rational arithmetic like every other certificate; ``gain_reading="deg"`` applies
-the gains to errors in degrees (gains × 180/π per radian, SPEC §8).
+the gains to errors in degrees (gains × 180/π per radian, docs/model.md §4).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class InclinationCheck:
     certified: bool
     eigenvalues: np.ndarray
     decay_rate_per_min: float
-    P: np.ndarray = field(repr=False)  # noqa: N815
+    P: np.ndarray = field(repr=False)
     margins: dict[str, float] = field(default_factory=dict)
 
     def to_row(self) -> dict[str, object]:
@@ -69,11 +69,11 @@ def inclination_loop_check(build_rate: float, kpi: float = 0.15, kii: float = 0.
         raise SpecError("gain_reading", gain_reading, "'rad' or 'deg'")
     scale = 180.0 / math.pi if gain_reading == "deg" else 1.0
     c1, c2 = kii * scale * build_rate, kpi * scale * build_rate  # A = [[0, −1], [c1, −c2]]
-    A = loop_matrix(c1, c2, 1.0)  # noqa: N806
+    A = loop_matrix(c1, c2, 1.0)
     eig = np.linalg.eigvals(A)
     stable = bool(c1 > 0 and c2 > 0)  # Routh–Hurwitz, exact for degree 2
     decay = float(-np.max(eig.real))
-    P = np.full((2, 2), math.nan)  # noqa: N806
+    P = np.full((2, 2), math.nan)
     margins: dict[str, float] = {}
     certified = False
     if stable:
@@ -90,7 +90,7 @@ def inclination_loop_check(build_rate: float, kpi: float = 0.15, kii: float = 0.
             return {"P": p, "lyapunov": -(a.T @ p + p @ a)}
 
         certified, margins = check_blocks(build)
-        P = bal.lyapunov_to_original(p_bal)  # noqa: N806
+        P = bal.lyapunov_to_original(p_bal)
     return InclinationCheck(build_rate=build_rate, kpi=kpi, kii=kii, gain_reading=gain_reading,
                             exponentially_stable=stable, certified=certified, eigenvalues=eig,
                             decay_rate_per_min=decay, P=P, margins=margins)

@@ -1,4 +1,4 @@
-"""Numerical protocol shared by every LMI notion (SPEC §7): balancing, the one mapping
+"""Numerical protocol shared by every LMI notion (docs/lmi.md): balancing, the one mapping
 from a cvxpy outcome to an :class:`LmiStatus`, and the a-posteriori certificate check.
 
 Balancing
@@ -62,7 +62,7 @@ class Balance:
     s: float = 1.0
     d: float = 1.0
 
-    def matrix(self, A: np.ndarray) -> np.ndarray:  # noqa: N803 - matrix names
+    def matrix(self, A: np.ndarray) -> np.ndarray:
         """T⁻¹ A T / s for a (2, 2) float or Fraction (object) array."""
         s, d = self._scalars(A)
         out = A.copy()
@@ -77,17 +77,17 @@ class Balance:
         s = Fraction(self.s) if isinstance(value, Fraction) else self.s
         return value / s
 
-    def lyapunov_to_original(self, P_bal: np.ndarray) -> np.ndarray:  # noqa: N803
+    def lyapunov_to_original(self, P_bal: np.ndarray) -> np.ndarray:
         """P from P' = TᵀPT (for V = xᵀPx): P = T⁻ᵀ P' T⁻¹."""
         t_inv = np.array([1.0, 1.0 / self.d])
         return P_bal * np.outer(t_inv, t_inv)
 
-    def gramian_to_original(self, Q_bal: np.ndarray) -> np.ndarray:  # noqa: N803
+    def gramian_to_original(self, Q_bal: np.ndarray) -> np.ndarray:
         """Q from Q' = T⁻¹QT⁻ᵀ (for V = xᵀQ⁻¹x): Q = T Q' Tᵀ."""
         t = np.array([1.0, self.d])
         return Q_bal * np.outer(t, t)
 
-    def _scalars(self, A: np.ndarray) -> tuple[Any, Any]:  # noqa: N803
+    def _scalars(self, A: np.ndarray) -> tuple[Any, Any]:
         if A.dtype == object:
             return Fraction(self.s), Fraction(self.d)
         return self.s, self.d
@@ -121,7 +121,7 @@ def loop_matrix(a1: Any, a2: Any, p: Any) -> np.ndarray:
     return np.array([[0.0, -1.0], [a1 * p, -a2 * p]])
 
 
-def to_fractions(M: Any) -> np.ndarray:  # noqa: N803
+def to_fractions(M: Any) -> np.ndarray:
     """An exact rational copy (object array of Fraction) of a float array or scalar."""
     arr = np.asarray(M, dtype=float)
     out = np.empty(arr.shape, dtype=object)
@@ -132,7 +132,7 @@ def to_fractions(M: Any) -> np.ndarray:  # noqa: N803
     return out
 
 
-def _pivots(M: np.ndarray) -> list[Fraction]:  # noqa: N803
+def _pivots(M: np.ndarray) -> list[Fraction]:
     """Pivots of Gaussian elimination without pivoting on the symmetric part of M (exact)."""
     n = M.shape[0]
     a = [[(Fraction(M[i, j]) + Fraction(M[j, i])) / 2 for j in range(n)] for i in range(n)]
@@ -151,13 +151,13 @@ def _pivots(M: np.ndarray) -> list[Fraction]:  # noqa: N803
     return pivots
 
 
-def exact_positive_definite(M: np.ndarray) -> bool:  # noqa: N803
+def exact_positive_definite(M: np.ndarray) -> bool:
     """True iff the symmetric part of the rational matrix M is positive definite (exact)."""
     piv = _pivots(M)
     return len(piv) == M.shape[0] and all(p > 0 for p in piv)
 
 
-def exact_positive_semidefinite(M: np.ndarray) -> bool:  # noqa: N803
+def exact_positive_semidefinite(M: np.ndarray) -> bool:
     """Exact PSD test for small matrices: every principal minor ≥ 0 (2^n minors, n ≤ 6)."""
     from itertools import combinations
 

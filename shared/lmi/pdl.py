@@ -152,17 +152,17 @@ def pdl_affine(loop: AzimuthLoop, *, beta_max: float | None = None, tol: float =
                                          dtype=object if exact else float))
                 f1 = bal.matrix(np.array([[zero, zero], [a1, -a2]],
                                          dtype=object if exact else float))
-                Q0 = num(q0_bal, exact)  # noqa: N806
-                Q1 = q1_exact if exact else q1_proj  # noqa: N806
+                Q0 = num(q0_bal, exact)
+                Q1 = q1_exact if exact else q1_proj
                 pd = bal.rate(num(pdot, exact))
                 blocks: dict[str, np.ndarray] = {"convexity": f1 @ Q1 + Q1 @ f1.T}
                 for v, p_f in enumerate(p_pts):
                     p = num(p_f, exact)
-                    A = f0 + p * f1  # noqa: N806
-                    Q = Q0 + p * Q1  # noqa: N806
+                    A = f0 + p * f1
+                    Q = Q0 + p * Q1
                     blocks[f"Q{v + 1}"] = Q
                     for name, sign in (("-", -1), ("+", 1)):
-                        G = A @ Q + Q @ A.T - sign * pd * Q1  # noqa: N806
+                        G = A @ Q + Q @ A.T - sign * pd * Q1
                         blocks[f"lmi_{v + 1}{name}"] = -G
                 return blocks
 

@@ -52,10 +52,10 @@ class _CommonP:
         self.t = cp.Variable()
         eye = np.eye(2)
         cons = [self.P >> self.t * eye, self.P << eye]
-        for A in self.A:  # noqa: N806
+        for A in self.A:
             cons.append(-(A.T @ self.P + self.P @ A) >> self.t * eye)
         self.problem = cp.Problem(cp.Maximize(self.t), cons)
-        for A in self.A:  # noqa: N806 - a first solve compiles (canonicalises) the problem
+        for A in self.A:
             A.value = np.array([[0.0, -1.0], [1.0, -1.0]])
         solve_problem(self.problem, self.t)
         self.setup_time_s = time.perf_counter() - start
@@ -109,15 +109,15 @@ def _vertex_step(loop: AzimuthLoop, p_points: list[float], prob: Any, set_params
     margins: dict[str, float] = {}
     matrices: dict[str, np.ndarray] = {}
     if out.kind.startswith("solution") and out.t >= eps:
-        P_bal = np.array(prob.P.value, dtype=float)  # noqa: N806
-        P_bal = 0.5 * (P_bal + P_bal.T)  # noqa: N806
+        P_bal = np.array(prob.P.value, dtype=float)
+        P_bal = 0.5 * (P_bal + P_bal.T)
 
         def build(exact: bool) -> dict[str, np.ndarray]:
-            a1, a2, P = num(loop.a1, exact), num(loop.a2, exact), num(P_bal, exact)  # noqa: N806
+            a1, a2, P = num(loop.a1, exact), num(loop.a2, exact), num(P_bal, exact)
             blocks = {"P": P}
             worst: dict[str, np.ndarray] = {}
             for p in p_points:
-                A = bal.matrix(loop_matrix(a1, a2, num(p, exact)))  # noqa: N806
+                A = bal.matrix(loop_matrix(a1, a2, num(p, exact)))
                 worst[f"{p!r}"] = -(A.T @ P + P @ A)
             blocks.update(worst)
             return blocks

@@ -62,12 +62,12 @@ def rate_vertex_matrix(p_lo: float, p_hi: float, pdot_max: float) -> np.ndarray:
     L[j, k] = l_{jk}: column k is λ̇ at the rate vertex d_k (Σ_j L[j, k] = 0 and
     Σ_j L[j, k]·v_j = d_k). For the paper's numbers l₁₁ = l₂₂ = −l₁₂ = −l₂₁ = 48.317.
     """
-    V = np.array([[p_lo, p_hi], [1.0, 1.0], [0.0, 0.0]])  # noqa: N806
-    D = np.array([[-pdot_max, pdot_max], [0.0, 0.0], [1.0, 1.0]])  # noqa: N806
+    V = np.array([[p_lo, p_hi], [1.0, 1.0], [0.0, 0.0]])
+    D = np.array([[-pdot_max, pdot_max], [0.0, 0.0], [1.0, 1.0]])
     return np.linalg.pinv(V) @ D
 
 
-def _block(A: Any, Pi: Any, Pl: Any, X: Any, xi: Any, zero: Any) -> Any:  # noqa: N803
+def _block(A: Any, Pi: Any, Pl: Any, X: Any, xi: Any, zero: Any) -> Any:
     """The 6×6 matrix of eq. 59 (float or Fraction object arrays, or cvxpy expressions)."""
     top = [-(X + X.T), Pi + X.T @ A, X.T]
     mid = [(Pi + X.T @ A).T, -xi * Pi + Pl, zero]
@@ -95,17 +95,17 @@ class _RateProblem:
         self.t = cp.Variable()
         eye2, zero = np.eye(2), np.zeros((2, 2))
         cons = []
-        for P in self.P:  # noqa: N806
+        for P in self.P:
             cons += [P >> self.t * eye2, P << eye2]
         for i, k in pairs:
-            Pl = self.L[0, k] * self.P[0] + self.L[1, k] * self.P[1]  # noqa: N806
-            Pi, X = self.P[i], self.X  # noqa: N806
-            M = cp.bmat([[-(X + X.T), Pi + X.T @ self.A[i], X.T],  # noqa: N806
+            Pl = self.L[0, k] * self.P[0] + self.L[1, k] * self.P[1]
+            Pi, X = self.P[i], self.X
+            M = cp.bmat([[-(X + X.T), Pi + X.T @ self.A[i], X.T],
                          [(Pi + X.T @ self.A[i]).T, -self.xi * Pi + Pl, zero],
                          [X, zero, -self.inv_xi * Pi]])
             cons.append(-0.5 * (M + M.T) >> cp.multiply(self.t, cp.diag(self.scale)))
         self.problem = cp.Problem(cp.Maximize(self.t), cons)
-        for A in self.A:  # noqa: N806
+        for A in self.A:
             A.value = np.array([[0.0, -1.0], [1.0, -1.0]])
         self.L.value = np.zeros((2, 2))
         self.xi.value, self.inv_xi.value = 1.0, 1.0
@@ -132,7 +132,7 @@ def _run(notion: str, pairs: tuple[tuple[int, int], ...], loop: AzimuthLoop,
         p_lo, p_hi, pdot = loop.parameter_range(k * tol)
         p_lo, p_hi = p_lo * (1 - _P_WIDEN), p_hi * (1 + _P_WIDEN)
         pdot = pdot * (1 + _P_WIDEN)
-        L = rate_vertex_matrix(p_lo, p_hi, pdot)  # noqa: N806
+        L = rate_vertex_matrix(p_lo, p_hi, pdot)
         bal = balance_for(loop.a1, loop.a2, p_lo, p_hi, balance)
         a_bal = [bal.matrix(loop_matrix(loop.a1, loop.a2, p)) for p in (p_lo, p_hi)]
         for param, value in zip(prob.A, a_bal, strict=True):
@@ -154,22 +154,22 @@ def _run(notion: str, pairs: tuple[tuple[int, int], ...], loop: AzimuthLoop,
             passed = None
             margins: dict[str, float] = {}
             if out.kind.startswith("solution") and out.t >= eps:
-                P_bal = [0.5 * (np.asarray(P.value) + np.asarray(P.value).T) for P in prob.P]  # noqa: N806
-                X_bal = np.asarray(prob.X.value, dtype=float)  # noqa: N806
+                P_bal = [0.5 * (np.asarray(P.value) + np.asarray(P.value).T) for P in prob.P]
+                X_bal = np.asarray(prob.X.value, dtype=float)
 
-                def build(exact: bool, P_bal: Any = P_bal, X_bal: Any = X_bal,  # noqa: N803
-                          xi: float = xi, L: Any = L) -> dict[str, np.ndarray]:  # noqa: N803
+                def build(exact: bool, P_bal: Any = P_bal, X_bal: Any = X_bal,
+                          xi: float = xi, L: Any = L) -> dict[str, np.ndarray]:
                     a1, a2 = num(loop.a1, exact), num(loop.a2, exact)
-                    Ps = [num(P, exact) for P in P_bal]  # noqa: N806
-                    X = num(X_bal, exact)  # noqa: N806
-                    Lb = bal.rate(num(L, exact)) if not exact else _frac_rate(bal, L)  # noqa: N806
+                    Ps = [num(P, exact) for P in P_bal]
+                    X = num(X_bal, exact)
+                    Lb = bal.rate(num(L, exact)) if not exact else _frac_rate(bal, L)
                     xib = bal.rate(num(xi, exact))
                     zero = num(np.zeros((2, 2)), exact)
-                    A = [bal.matrix(loop_matrix(a1, a2, num(p, exact)))  # noqa: N806
+                    A = [bal.matrix(loop_matrix(a1, a2, num(p, exact)))
                          for p in (p_lo, p_hi)]
                     blocks = {"P1": Ps[0], "P2": Ps[1]}
                     for i, kk in pairs:
-                        Pl = Lb[0, kk] * Ps[0] + Lb[1, kk] * Ps[1]  # noqa: N806
+                        Pl = Lb[0, kk] * Ps[0] + Lb[1, kk] * Ps[1]
                         rows = _block(A[i], Ps[i], Pl, X, xib, zero)
                         blocks[f"lmi_{i + 1}{kk + 1}"] = -np.block(rows)
                     return blocks

@@ -1,6 +1,6 @@
 """What every LMI notion returns, the one status vocabulary, and the notion registry.
 
-Status (SPEC §7, STYLE 4): ``certified`` only after the a-posteriori check of the
+Status (docs/lmi.md §3): ``certified`` only after the a-posteriori check of the
 returned matrices; ``not-certified`` when the LMI is infeasible (a result); ``inaccurate``
 when the solver's answer could not be confirmed; ``solver-error`` when the solver failed.
 Neither of the last two is ever a pass.
@@ -64,7 +64,7 @@ class AzimuthLoop:
     def a2(self) -> float:
         return self.kpa * self.build_rate
 
-    def A(self, p: float) -> np.ndarray:  # noqa: N802 - the paper's name
+    def A(self, p: float) -> np.ndarray:
         return np.array([[0.0, -1.0], [self.a1 * p, -self.a2 * p]])
 
     def p_of_beta(self, beta: float) -> float:

@@ -1,4 +1,4 @@
-"""Pass/fail of each trajectory against the job's criteria (SPEC §9).
+"""Pass/fail of each trajectory against the job's criteria (docs/statistics.md).
 
 Criteria are checked in a fixed order and the first one that fails is recorded:
 

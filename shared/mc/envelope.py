@@ -1,6 +1,6 @@
 """Envelope distributions, the sampled parameters, and the region grid of cells.
 
-An *envelope* gives each uncertain parameter a distribution (SPEC §9): ``uniform``,
+An *envelope* gives each uncertain parameter a distribution (docs/statistics.md): ``uniform``,
 truncated ``normal``, ``log_uniform`` or ``fixed``, all in internal units (m, rad, min).
 The *region grid* cuts some of these parameters (the region axes) into cells; a cell is
 a box of the region axes, and inside a cell those axes are drawn from the envelope's

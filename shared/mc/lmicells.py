@@ -1,4 +1,4 @@
-"""LMI problems behind each cell and the cell's deterministic LMI verdicts (SPEC §7, §9).
+"""LMI problems behind each cell and the cell's deterministic LMI verdicts (docs/lmi.md, docs/statistics.md).
 
 A cell is LMI-certified by a notion when its whole inclination range lies inside the
 β̄ that notion certifies (|π/2 − θ_inc| ≤ β̄ for every θ_inc the cell can visit, i.e.
@@ -15,7 +15,7 @@ The aggregate ``lmi_certified`` of a cell is true when some notion that proves
 stability of the cell's loop certifies it: a delay notion, or a delay-free notion when
 the cell has no delay at all (a delay-free certificate says nothing about a delayed
 loop). ``rate-polytope-paper`` (eq. 59 as printed certifies one rate profile only,
-SPEC §7) and ``falsify-rate`` (a search for instability) never count. Note that
+docs/lmi.md) and ``falsify-rate`` (a search for instability) never count. Note that
 ``delay-margin`` is exact for the *frozen* loop at every p of the range, not for p varying
 in time; the per-notion columns keep each notion's own answer.
 """

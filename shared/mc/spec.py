@@ -1,6 +1,6 @@
 """The job spec: TOML in field units → a frozen, validated :class:`JobSpec` in m, rad, min.
 
-Layout (ARCHITECTURE.md, "Job spec")::
+Layout (docs/jobs.md)::
 
     name, seed, fidelity, controller          top level
     [tool]      rop, kdls, drop, turn, sensor_offset, delay      (quantity strings)
@@ -90,7 +90,7 @@ _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 @dataclass(frozen=True, slots=True)
 class Criteria:
-    """Pass/fail criteria per trajectory (SPEC §9), internal units.
+    """Pass/fail criteria per trajectory (docs/statistics.md), internal units.
 
     settle_band : fraction of the step; settle_within : min; max_overshoot : fraction of
     the step (``inf`` = no limit); max_abs_err : rad (also the simulators' divergence

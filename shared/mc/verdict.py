@@ -1,4 +1,4 @@
-"""Per-cell verdicts from N samples with k failures (SPEC §9).
+"""Per-cell verdicts from N samples with k failures (docs/statistics.md).
 
 Sample complexity (Tempo, Bai & Dabbene 1997): with zero failures in
 N ≥ ln(1/δ) / ln(1/(1−ε)) independent samples, P(failure rate > ε) ≤ δ. The job's δ is

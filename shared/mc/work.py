@@ -44,7 +44,7 @@ class Unit:
 _LMI_COST = 2000.0
 
 
-def _memo(spec: JobSpec, key: str, make):  # noqa: ANN001, ANN202
+def _memo(spec: JobSpec, key: str, make):
     # JobSpec is frozen and holds mappings (not hashable): memoise in its instance dict
     cache = spec.__dict__.setdefault("_memo", {})
     if key not in cache:
@@ -104,7 +104,7 @@ def _unit(spec: JobSpec, unit_id: str) -> Unit:
     raise SpecError("unit_id", unit_id, f"not a unit of job {spec.name!r} (see plan_units)")
 
 
-def sim_options(spec: JobSpec, controller: str):  # noqa: ANN201 - SimOptions
+def sim_options(spec: JobSpec, controller: str):
     from bpicert.shared.sim.contract import SimOptions
 
     return SimOptions(

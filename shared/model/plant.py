@@ -1,4 +1,4 @@
-"""Plant models of the directional-drilling tool (SPEC §3).
+"""Plant models of the directional-drilling tool (docs/model.md §2).
 
 Four descriptions of the same kinematics, from exact to approximate:
 

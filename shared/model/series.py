@@ -55,7 +55,7 @@ def bpi_gain(beta: ArrayLike, n_terms: int) -> NDArray[np.float64]:
 
 
 def lpv_parameter(beta: ArrayLike, controller: str, n_terms: int = 3) -> NDArray[np.float64]:
-    """p = f(β): the loop gain multiplier of the azimuth loop (SPEC §7).
+    """p = f(β): the loop gain multiplier of the azimuth loop (docs/lmi.md).
 
     ``bpi``: 1 / (cos β · Σ_{n<N_c} s_n β^{2n});  ``pi``: 1 / cos β.
     """

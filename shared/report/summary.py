@@ -396,7 +396,7 @@ def write_markdown(
         ]
         for r in summary["lmi"]:
             name = r["notion"] + (
-                " (not a proof, SPEC §7)" if r["notion"] in NOT_CERTIFICATES else ""
+                " (not a proof, docs/lmi.md)" if r["notion"] in NOT_CERTIFICATES else ""
             )
             lines.append(
                 f"| {name} | {r['controller']} | {r['certified']}/{r['problems']} | "

@@ -241,7 +241,7 @@ class SimResult:
         """(n,) True where the sample's status is OK."""
         return self.status == SampleStatus.OK
 
-    def to_pandas(self, sample: int = 0):  # noqa: ANN201 - pandas imported lazily
+    def to_pandas(self, sample: int = 0):
         """One sample's trajectory as a DataFrame (``t_min``, ``inc_rad``, ``azi_rad``, …)."""
         import pandas as pd
 

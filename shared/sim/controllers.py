@@ -1,4 +1,4 @@
-"""PI and BPI attitude controllers (SPEC §4), vectorised over samples.
+"""PI and BPI attitude controllers (docs/model.md §3), vectorised over samples.
 
     U_inc = k_pi e_inc + k_ii ∫e_inc          e = r − θ_measured
     Ũ_azi = k_pa e_azi + k_ia ∫e_azi

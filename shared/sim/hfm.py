@@ -1,4 +1,4 @@
-"""The batched high-fidelity simulator (SPEC §6): drilling cycle and toolface actuator.
+"""The batched high-fidelity simulator (docs/simulation.md §2): drilling cycle and toolface actuator.
 
 Model
 -----
@@ -22,7 +22,7 @@ to |U| ≤ 1 (that is what ``u_inc``/``u_azi`` report) and the integrators use t
 conditional-integration anti-windup of :func:`~bpicert.shared.sim.controllers.integrator_rates`;
 with ``saturate=False`` U is reported unscaled and the integrators always integrate. This
 is the "LFM with saturation on" that the HFM approaches — provided the actuator becomes ideal
-on the cycle's time scale: besides T_a → 0, k_p → ∞, t_cycle → 0 (SPEC §6) that needs
+on the cycle's time scale: besides T_a → 0, k_p → ∞, t_cycle → 0 (docs/simulation.md §2) that needs
 ω̂_tf·t_cycle → ∞ and k_vi·t_cycle → ∞, otherwise turning to φ_ref (up to π/ω̂_tf plus the
 velocity loop's slow mode (1 + k_vp)/k_vi) eats the shrinking steer phase and a neutral phase
 shorter than a turn stops averaging out (``tests/test_hfm.py`` shows both).

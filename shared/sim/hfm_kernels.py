@@ -47,7 +47,7 @@ def _wrap(a: float) -> float:
 @numba.njit(cache=True)
 def control_step(
     e_inc, e_azi, i_inc, i_azi, inc_meas, kpi, kii, kpa, kia, coef, bpi, saturate, t_cycle
-):  # noqa: ANN001, ANN201, E501
+):
     """One cycle of the attitude controller (the law of :mod:`bpicert.shared.sim.controllers`).
 
     Returns ``(U_inc, U_azi, D, φ_ref, I_inc', I_azi', saturated)``: virtual controls (scaled
@@ -81,7 +81,7 @@ def control_step(
 
 
 @numba.njit(cache=True, inline="always")
-def _mode(reg, k, x0, tau, lam, vinv, vb):  # noqa: ANN001, ANN202
+def _mode(reg, k, x0, tau, lam, vinv, vb):
     """Modal coordinate k of x(τ): e^{λτ}(V⁻¹x₀)_k + τ φ₁(λτ)(V⁻¹b)_k."""
     m = vinv[reg, k, 0] * x0[0] + vinv[reg, k, 1] * x0[1] + vinv[reg, k, 2] * x0[2]
     z = lam[reg, k] * tau
@@ -94,7 +94,7 @@ def _mode(reg, k, x0, tau, lam, vinv, vb):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True, inline="always")
-def _eval(reg, x0, tau, tab, out, row):  # noqa: ANN001, ANN202
+def _eval(reg, x0, tau, tab, out, row):
     """out[row] = x(τ) in regime ``reg`` from x0 (exact, via the eigen-decomposition)."""
     lam, vec, vinv, vb = tab[0], tab[1], tab[2], tab[3]
     y0 = _mode(reg, 0, x0, tau, lam, vinv, vb)
@@ -105,7 +105,7 @@ def _eval(reg, x0, tau, tab, out, row):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _apply(pre, reg, lev, k, x0, pts):  # noqa: ANN001, ANN202
+def _apply(pre, reg, lev, k, x0, pts):
     """pts[k] = Φ x0 + γ for the precomputed augmented transition matrix pre[reg, lev, k]."""
     for i in range(3):
         pts[k, i] = (
@@ -117,7 +117,7 @@ def _apply(pre, reg, lev, k, x0, pts):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _locate(comp, reg, x0, ta, tb, fa, target, ftol, tab, tmp):  # noqa: ANN001, ANN202
+def _locate(comp, reg, x0, ta, tb, fa, target, ftol, tab, tmp):
     """τ in (ta, tb] with |x_comp(τ) − target| ≤ ftol, given the sign change on [ta, tb].
 
     Safeguarded Newton on x_comp(τ) − target with ẋ = A x + b; bisection whenever Newton
@@ -151,14 +151,14 @@ def _locate(comp, reg, x0, ta, tb, fa, target, ftol, tab, tmp):  # noqa: ANN001,
 
 
 @numba.njit(cache=True)
-def _sin_near(d, sb, cb):  # noqa: ANN001, ANN202
+def _sin_near(d, sb, cb):
     """sin(θ_b + d) from sin θ_b, cos θ_b, for |d| ≲ 1e-3 (error below 1e-20)."""
     d2 = d * d
     return sb * (1.0 - d2 * (0.5 - d2 / 24.0)) + cb * d * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
 
 
 @numba.njit(cache=True)
-def _interval(reg, clip, b_sw):  # noqa: ANN001, ANN202
+def _interval(reg, clip, b_sw):
     """The interval of e = wrap(φ_ref − φ) in which steer regime ``reg`` holds."""
     if not clip:
         return -math.pi, math.pi
@@ -170,7 +170,7 @@ def _interval(reg, clip, b_sw):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _next_regime(reg, up, clip):  # noqa: ANN001, ANN202
+def _next_regime(reg, up, clip):
     """(regime, shift of e) after leaving ``reg`` through its upper (``up``) or lower bound.
 
     Leaving through ±π is the wrap: e jumps by ∓2π and the far rate-limit regime (or the
@@ -186,7 +186,7 @@ def _next_regime(reg, up, clip):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _first_exit(reg, x, r, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2):  # noqa: ANN001, ANN202
+def _first_exit(reg, x, r, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2):
     """First τ in (0, r] at which e leaves the regime's interval, and whether upwards.
 
     Checked at the Gauss nodes and the step end (``pts``), and inside every dip of e between
@@ -222,7 +222,7 @@ def _first_exit(reg, x, r, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2):  # noqa
 
 
 @numba.njit(cache=True)
-def _reach_time(reg, x, r, pts, tol, gl_c, tab, tmp):  # noqa: ANN001, ANN202
+def _reach_time(reg, x, r, pts, tol, gl_c, tab, tmp):
     """First τ in [0, r] with |e(τ)| ≤ tol, or −1: between consecutive points (step start,
     Gauss nodes, step end) where |e| falls into the band or e changes sign across it."""
     ns = gl_c.shape[0]
@@ -242,7 +242,7 @@ def _reach_time(reg, x, r, pts, tol, gl_c, tab, tmp):  # noqa: ANN001, ANN202
 
 
 @numba.njit(cache=True)
-def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
+def _run_sample(
     p, coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre, w_tf,
     b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
     o_inc, o_azi, o_uinc, o_uazi, o_duty, o_tf, o_tfa,
@@ -474,7 +474,7 @@ def _run_sample(  # noqa: ANN202, C901, PLR0912, PLR0915
 
 
 @numba.njit(cache=True)
-def run_batch(  # noqa: ANN201
+def run_batch(
     prm, coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre, w_tf,
     b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
 ):  # fmt: skip

@@ -1,4 +1,4 @@
-"""The batched low-fidelity simulator (SPEC §5): kinematic model + controller + delay.
+"""The batched low-fidelity simulator (docs/simulation.md §1): kinematic model + controller + delay.
 
 Per sample the closed loop is a delay differential equation with one constant delay τ_d:
 

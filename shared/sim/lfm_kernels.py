@@ -13,7 +13,7 @@ __all__ = ["kernel_plain", "kernel_switching"]
 
 
 @numba.njit(cache=True, inline="always")
-def _controls(mi, ma, ii, ia, prm, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+def _controls(mi, ma, ii, ia, prm, coef, sat):
     """(U_inc, U_azi, d∫e_inc/dt, d∫e_azi/dt) from the measured attitude and the integrators:
     the law of :func:`bpicert.shared.sim.controllers.control_law` and ``integrator_rates``
     (off the sliding surface; used for the recorded outputs)."""
@@ -39,7 +39,7 @@ def _controls(mi, ma, ii, ia, prm, coef, sat):  # noqa: ANN001, ANN202 - numba k
 
 
 @numba.njit(cache=True, inline="always")
-def _unclipped(mi, ma, ii, ia, prm, coef):  # noqa: ANN001, ANN202 - numba kernel
+def _unclipped(mi, ma, ii, ia, prm, coef):
     """Errors, unclipped controls and the compensator pieces: (e_i, e_a, U_i, U_a, Ũ_a, K_b,
     P'(β²), β) with K_b = 1/P(β²)."""
     e_i = prm[6] - mi
@@ -58,7 +58,7 @@ def _unclipped(mi, ma, ii, ia, prm, coef):  # noqa: ANN001, ANN202 - numba kerne
 
 
 @numba.njit(cache=True, inline="always")
-def _slide_rates(e_i, e_a, ui, ua, ut, kb, dpoly, beta, dmi, dma, fi, fa, prm):  # noqa: ANN001, ANN202
+def _slide_rates(e_i, e_a, ui, ua, ut, kb, dpoly, beta, dmi, dma, fi, fa, prm):
     """(r₀, r₁): ½ d(D²)/dt with the freezing channels frozen / integrating
     (:func:`bpicert.shared.sim.controllers.sliding_integrator_scale`)."""
     dkb = dpoly * 2.0 * beta * dmi * kb * kb
@@ -76,7 +76,7 @@ def _slide_rates(e_i, e_a, ui, ua, ut, kb, dpoly, beta, dmi, dma, fi, fa, prm): 
 
 
 @numba.njit(cache=True, inline="always")
-def _eval(mode, fi, fa, y0, y1, y2, y3, mi, ma, dmi, dma, nodelay, prm, coef):  # noqa: ANN001, ANN202, E501
+def _eval(mode, fi, fa, y0, y1, y2, y3, mi, ma, dmi, dma, nodelay, prm, coef):
     """Right-hand side in regime ``mode`` (−1 no saturation, 0 below D = 1, 1 above,
     2 sliding on it) with the freeze flags, and the switching quantities:
     (θ̇_i, θ̇_a, İ_i, İ_a, D, e_i U_i, e_a U_a, σ).
@@ -127,7 +127,7 @@ _D_BAND = 1e-12
 
 
 @numba.njit(cache=True, inline="always")
-def _violated(mode, fi, fa, q):  # noqa: ANN001, ANN202 - numba kernel
+def _violated(mode, fi, fa, q):
     """Which switch the quantities ``q`` of :func:`_eval` show (−1: none). Priority: σ leaving
     [0, 1], then D crossing 1, then a freeze flag changing."""
     if mode == 2:
@@ -147,7 +147,7 @@ def _violated(mode, fi, fa, q):  # noqa: ANN001, ANN202 - numba kernel
 
 
 @numba.njit(cache=True, inline="always")
-def _classify(kind, mode, fi, fa, z, mi, ma, dmi, dma, nodelay, prm, coef):  # noqa: ANN001, ANN202, PLR0911
+def _classify(kind, mode, fi, fa, z, mi, ma, dmi, dma, nodelay, prm, coef):
     """(mode, fi, fa) after the switch ``kind`` (:func:`_violated`) at the state ``z``."""
     if kind == 4:
         return 0, False, False
@@ -175,7 +175,7 @@ def _classify(kind, mode, fi, fa, z, mi, ma, dmi, dma, nodelay, prm, coef):  # n
 
 
 @numba.njit(cache=True, inline="always")
-def _herm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
+def _herm(y0, y1, f0, f1, h, s):
     """Cubic Hermite on a step of length h at fraction s ∈ [0, 1]."""
     s2 = s * s
     s3 = s2 * s
@@ -188,7 +188,7 @@ def _herm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
 
 
 @numba.njit(cache=True, inline="always")
-def _dherm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
+def _dherm(y0, y1, f0, f1, h, s):
     """d/dt of :func:`_herm` (exact to O(h⁴) at the midpoint s = ½, where RK4 stages sit)."""
     s2 = s * s
     return (
@@ -200,7 +200,7 @@ def _dherm(y0, y1, f0, f1, h, s):  # noqa: ANN001, ANN202 - numba kernel
 
 
 @numba.njit(cache=True, inline="always")
-def _hist(j, s, h, th0_i, th0_a, gy, gf, sn_cnt, sn_s, sn_y, sn_f, rate):  # noqa: ANN001, ANN202 - numba kernel
+def _hist(j, s, h, th0_i, th0_a, gy, gf, sn_cnt, sn_s, sn_y, sn_f, rate):
     """(θ_i, θ_a, θ̇_i, θ̇_a) at fraction s of grid step j: the cubic Hermite of the smooth
     piece (between grid points and switch nodes) containing it; θ(0) before t = 0. The rates
     only if ``rate`` (else 0)."""
@@ -236,7 +236,7 @@ def _hist(j, s, h, th0_i, th0_a, gy, gf, sn_cnt, sn_s, sn_y, sn_f, rate):  # noq
 
 
 @numba.njit(cache=True, inline="always")
-def _record_controls(out, s, k, p, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+def _record_controls(out, s, k, p, coef, sat):
     ui, ua, _, _ = _controls(out[4, s, k], out[5, s, k], out[2, s, k], out[3, s, k], p, coef, sat)
     out[6, s, k] = ui
     out[7, s, k] = ua
@@ -245,7 +245,7 @@ def _record_controls(out, s, k, p, coef, sat):  # noqa: ANN001, ANN202 - numba k
 
 
 @numba.njit(cache=True, inline="always")
-def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y, sn_f, prm, coef):  # noqa: ANN001, ANN202, E501
+def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y, sn_f, prm, coef):  # noqa: E501
     """One RK4 step over fractions [sa, sb] of the grid step whose delayed history is grid
     step ``j``; returns the end state, :func:`_eval` there and at the midpoint stage."""
     hs = (sb - sa) * h
@@ -284,7 +284,7 @@ def _substep(mode, fi, fa, y, k1, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn
 
 
 @numba.njit(cache=True)
-def _locate(mode, fi, fa, kind, hi, y, z, k1, q, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y, sn_f, p, coef):  # noqa: ANN001, ANN202, E501
+def _locate(mode, fi, fa, kind, hi, y, z, k1, q, sa, sb, h, j, nodelay, th0, gy, gf, sn_cnt, sn_s, sn_y, sn_f, p, coef):  # noqa: E501
     """Locate the switch of a trial step on its cubic Hermite interpolant by bisection in the
     step fraction (0, ``hi``]; returns (fraction, kind, found). A separate, not inlined
     function: switches are rare and the hot loop stays small."""
@@ -316,7 +316,7 @@ def _locate(mode, fi, fa, kind, hi, y, z, k1, q, sa, sb, h, j, nodelay, th0, gy,
 
 
 @numba.njit(cache=True)
-def kernel_switching(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status, switches):  # noqa: ANN001, ANN202, C901, PLR0912, PLR0915, E501
+def kernel_switching(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status, switches):  # noqa: E501
     """Integrate every sample; ``out`` (10, n, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
     θ_meas,inc, θ_meas,azi, U_inc, U_azi, D, U_tf at ``t_out`` (pre-filled with NaN);
     ``switches`` (n,) the located regime switches (negative: the per-step limit was hit)."""
@@ -490,7 +490,7 @@ def kernel_switching(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi,
 
 
 @numba.njit(cache=True, inline="always")
-def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):  # noqa: ANN001, ANN202 - numba kernel
+def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):
     ui, ua, di, da = _controls(mi, ma, ii, ia, prm, coef, sat)
     rop = prm[0]
     return (
@@ -502,7 +502,7 @@ def _rhs(th_i, th_a, ii, ia, mi, ma, prm, coef, sat):  # noqa: ANN001, ANN202 - 
 
 
 @numba.njit(cache=True)
-def kernel_plain(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status):  # noqa: ANN001, ANN202, C901, E501
+def kernel_plain(prm, h_arr, m_arr, coef, sat, t_out, bound, inc_lo, inc_hi, out, status):
     """The kernel without saturation (one RK4 step per grid step, no switching checks: the
     general kernel computes the same to rounding, measured 3e-15 rad, but ~2× slower).
     Integrate every sample; ``out`` (10, n, n_t) receives θ_inc, θ_azi, ∫e_inc, ∫e_azi,
