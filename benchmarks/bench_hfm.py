@@ -101,11 +101,13 @@ def main() -> None:
     from bpicert.shared.sim.reference.hfm import reference_hfm
 
     batch = _draws(N_SAMPLES)
-    opts = SimOptions(horizon=HORIZON, dt_out=1.0)
-    simulate_hfm(batch.take([0]), SimOptions(horizon=1.0))  # compile / load the numba cache
+    opts = SimOptions(saturate=False, horizon=HORIZON, dt_out=1.0)
+    simulate_hfm(
+        batch.take([0]), SimOptions(saturate=False, horizon=1.0)
+    )  # compile / load the numba cache
 
     fast = _best(lambda: simulate_hfm(batch, opts), repeat=2) / N_SAMPLES
-    base_opts = SimOptions(horizon=BASELINE_HORIZON, dt_out=BASELINE_HORIZON)
+    base_opts = SimOptions(saturate=False, horizon=BASELINE_HORIZON, dt_out=BASELINE_HORIZON)
     base = _best(lambda: reference_hfm(batch, base_opts, dt=BASELINE_DT), repeat=1)
     base = base / N_SAMPLES * (HORIZON / BASELINE_HORIZON)
 

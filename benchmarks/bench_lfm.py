@@ -129,11 +129,13 @@ def main() -> None:
     from bpicert.shared.sim.contract import Batch, SimOptions
     from bpicert.shared.sim.lfm import simulate_lfm
 
-    simulate_lfm(Batch.from_scalars(1), SimOptions(horizon=1.0))
+    simulate_lfm(Batch.from_scalars(1), SimOptions(saturate=False, horizon=1.0))
     print(
         f"first call (numba compile or cache load, plus imports): {time.perf_counter() - t0:.2f} s"
     )
-    options = SimOptions()  # Table 3: BPI, N_c = 3, no saturation, equilibrium start, 400 min
+    options = SimOptions(
+        saturate=False
+    )  # Table 3: BPI, N_c = 3, no saturation, equilibrium start, 400 min
     _measure(
         "paper Table 3 (tau_d = 4.5 min, 400 min)", Batch.from_scalars(N_REF), options, same=True
     )

@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import simpson, solve_ivp
 
+from bpicert.shared import paper
 from bpicert.shared.errors import SolverFailure
 from bpicert.shared.model.plant import carleman, linearised, nonlinear_rates
 from bpicert.shared.sim.contract import Batch, SimOptions, SimResult
-from bpicert.shared.units import DEG_PER_100FT, FT
 
 __all__ = [
     "E1",
@@ -44,13 +44,13 @@ F = NDArray[np.float64]
 class _E1:
     """Paper Table 1: V_rop = 100 ft/h, K_dls = 10°/100 ft, θ_inc(0) = 2.5 rad, U = (0.5, 0.5)."""
 
-    rop: float = 100.0 * FT / 60.0
-    kdls: float = 10.0 * DEG_PER_100FT
-    inc0: float = 2.5
+    rop: float = paper.E1_ROP
+    kdls: float = paper.E1_KDLS
+    inc0: float = paper.E1_INC0
     azi0: float = 0.0
-    u_inc: float = 0.5
-    u_azi: float = 0.5
-    horizon: float = 100.0
+    u_inc: float = paper.E1_U
+    u_azi: float = paper.E1_U
+    horizon: float = paper.E1_HORIZON
     dt: float = 0.1
 
     @property
@@ -137,7 +137,7 @@ def compare_models(terms: Sequence[int] = E1_TERMS, setup: _E1 = E1) -> list[Mod
 
 
 #: the invariance study's initial inclinations (docs/simulation.md §1): π/18, π/9, π/6, π/3, π/2
-INVARIANCE_INC0_RAD = (math.pi / 18, math.pi / 9, math.pi / 6, math.pi / 3, math.pi / 2)
+INVARIANCE_INC0_RAD = paper.INVARIANCE_INC0
 
 
 def invariance_study(

@@ -36,15 +36,40 @@ def test_defaults_write_the_paper_scenario(tmp_path, capsys) -> None:
     meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
     params = json.loads(meta["bpicert.parameters"])
     assert params["rop_m_per_min"] == pytest.approx(200 * FT / 60)
-    assert params["delay_min"] == 4.5 and params["kpa"] == 0.13
+    # the delay is the sensor offset over the ROP: 14.997 ft at 200 ft/h
+    assert params["delay_min"] == pytest.approx(14.997 / 200 * 60, rel=1e-12)
+    # the default gain set is Table 3 read in degrees: 0.13 per degree = 0.13·180/π per rad
+    assert params["kpa"] == pytest.approx(0.13 * 180 / math.pi, rel=1e-12)
+    assert params["kii"] == pytest.approx(0.01 * 180 / math.pi, rel=1e-12)
     assert params["inc0_rad"] == pytest.approx(math.pi / 6)
     assert meta["bpicert.version"] and meta["bpicert.fidelity"] == "lfm"
-    assert meta["bpicert.saturate"] == "false" and meta["bpicert.init"] == "equilibrium"
+    assert meta["bpicert.saturate"] == "true" and meta["bpicert.init"] == "equilibrium"
+    assert meta["bpicert.gains"] == "paper-deg"
     # the file holds the same trajectory as a direct call at Table 3
-    direct = simulate_lfm(Batch.from_scalars(1), SimOptions())
+    deg = {k: v * 180 / math.pi for k, v in dict(kpi=0.15, kii=0.01, kpa=0.13, kia=0.01).items()}
+    batch = Batch.from_scalars(1, delay=14.997 * FT / (200 * FT / 60), **deg)
+    direct = simulate_lfm(batch, SimOptions(saturate=True))
     np.testing.assert_array_equal(table.column("azi_rad").to_numpy(), direct.azi[0])
     text = capsys.readouterr().out
     assert "inclination" in text and "azimuth" in text and "final error" in text
+    assert "gains: paper-deg" in text and "saturation on" in text
+
+
+def test_gain_sets_and_overrides(tmp_path, capsys) -> None:
+    out = tmp_path / "t.parquet"
+    args = ["simulate", "--out", str(out), "--horizon", "20 min", "--gains", "paper-rad"]
+    assert main([*args, "--kpa", "0.2"]) == 0
+    params = json.loads(pq.read_table(out).schema.metadata[b"bpicert.parameters"])
+    assert (params["kpi"], params["kii"], params["kpa"], params["kia"]) == (0.15, 0.01, 0.2, 0.01)
+    assert "gains: paper-rad with kpa overridden" in capsys.readouterr().out
+
+
+def test_delay_and_sensor_offset_together_are_refused(tmp_path, capsys) -> None:
+    out = tmp_path / "t.parquet"
+    args = ["simulate", "--out", str(out), "--delay", "3 min", "--sensor-offset", "10 ft"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --delay:") and "--sensor-offset" in err and not out.exists()
 
 
 def test_flags_take_quantities_and_reach_the_simulator(tmp_path) -> None:
@@ -55,9 +80,11 @@ def test_flags_take_quantities_and_reach_the_simulator(tmp_path) -> None:
     assert main(args) == 0
     t = pq.read_table(out).to_pandas()
     assert len(t) == 51
+    kpi, kii = 0.15 * 180 / math.pi, 0.01 * 180 / math.pi  # the default (degree) reading
     batch = Batch.from_scalars(
-        1, rop=100 * FT / 60, delay=2.0, inc0=60 * DEG, step_azi=-DEG, kpa=7.4, kia=0.57
-    )
+        1, rop=100 * FT / 60, delay=2.0, inc0=60 * DEG, step_azi=-DEG, kpa=7.4, kia=0.57,
+        kpi=kpi, kii=kii,
+    )  # fmt: skip
     direct = simulate_lfm(
         batch, SimOptions(controller="pi", horizon=50.0, saturate=True, init="zero")
     )

@@ -23,20 +23,22 @@ from bpicert.shared.units import DEG, DEG_PER_100FT
 def test_compensator_gain_is_one_over_the_truncated_secant() -> None:
     beta = np.array([0.0, 0.3, -0.7, 1.2])
     inc = math.pi / 2 - beta
-    kb3 = compensator_gain(inc, SimOptions(controller="bpi", compensator_terms=3))
+    kb3 = compensator_gain(inc, SimOptions(saturate=False, controller="bpi", compensator_terms=3))
     np.testing.assert_allclose(kb3, 1 / (1 + beta**2 / 2 + 5 * beta**4 / 24), rtol=1e-15)
-    kb1 = compensator_gain(inc, SimOptions(controller="bpi", compensator_terms=1))
+    kb1 = compensator_gain(inc, SimOptions(saturate=False, controller="bpi", compensator_terms=1))
     np.testing.assert_array_equal(kb1, 1.0)
-    np.testing.assert_array_equal(compensator_gain(inc, SimOptions(controller="pi")), 1.0)
+    np.testing.assert_array_equal(
+        compensator_gain(inc, SimOptions(saturate=False, controller="pi")), 1.0
+    )
     # K_b(0) = 1: PI and BPI act identically at horizontal
-    assert compensator_gain(np.array([math.pi / 2]), SimOptions())[0] == 1.0
+    assert compensator_gain(np.array([math.pi / 2]), SimOptions(saturate=False))[0] == 1.0
 
 
 def test_control_law_values() -> None:
     b = Batch.from_scalars(1)
     e_i, e_a, i_i, i_a = (np.array([x]) for x in (0.01, -0.02, 0.5, 0.3))
     inc_m = np.array([math.pi / 3])
-    u_i, u_a, sat = control_law(e_i, e_a, i_i, i_a, inc_m, b, SimOptions())
+    u_i, u_a, sat = control_law(e_i, e_a, i_i, i_a, inc_m, b, SimOptions(saturate=False))
     assert u_i[0] == pytest.approx(0.15 * 0.01 + 0.01 * 0.5)
     beta = math.pi / 2 - math.pi / 3
     kb = 1 / (1 + beta**2 / 2 + 5 * beta**4 / 24)
@@ -53,14 +55,16 @@ def test_equilibrium_integrators_hold_the_attitude_under_disturbances(controller
         drop=np.linspace(0, 2, n) * DEG_PER_100FT,
         turn=np.linspace(-1, 1, n) * DEG_PER_100FT,
     )
-    opts = SimOptions(controller=controller)
+    opts = SimOptions(saturate=False, controller=controller)
     i_i, i_a = equilibrium_integrators(b, opts)
     zero = np.zeros(n)
     u_i, u_a, _ = control_law(zero, zero, i_i, i_a, b.inc0, b, opts)
     d_inc, d_azi = virtual_rates(b.inc0, u_i, u_a, b.rop, b.kdls, b.drop, b.turn)
     np.testing.assert_allclose(d_inc, 0.0, atol=1e-18)
     np.testing.assert_allclose(d_azi, 0.0, atol=1e-18)
-    zi, za = equilibrium_integrators(b, SimOptions(controller=controller, init="zero"))
+    zi, za = equilibrium_integrators(
+        b, SimOptions(saturate=False, controller=controller, init="zero")
+    )
     assert not zi.any() and not za.any()
 
 

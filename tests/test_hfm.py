@@ -32,7 +32,7 @@ def _paper_batch(scale: float = 1.0, n: int = 1) -> Batch:
 
 def test_result_shapes_extras_and_registry() -> None:
     b = Batch.from_scalars(n=3, delay=[0.0, 0.33, 4.5])
-    o = SimOptions(horizon=5.0, dt_out=0.5)
+    o = SimOptions(saturate=False, horizon=5.0, dt_out=0.5)
     r = simulate("hfm", b, o)
     n_t, n_c = o.t_out.size, 30
     assert np.array_equal(r.t, o.t_out)
@@ -57,13 +57,13 @@ def test_result_shapes_extras_and_registry() -> None:
 def test_bad_input_is_a_spec_or_model_error() -> None:
     b = Batch.from_scalars()
     with pytest.raises(SpecError, match="step"):
-        simulate_hfm(b, SimOptions(horizon=1.0), step=0.0)
+        simulate_hfm(b, SimOptions(saturate=False, horizon=1.0), step=0.0)
     with pytest.raises(SpecError, match="delay"):
-        simulate_hfm(Batch.from_scalars(delay=-1.0), SimOptions(horizon=1.0))
+        simulate_hfm(Batch.from_scalars(delay=-1.0), SimOptions(saturate=False, horizon=1.0))
     with pytest.raises(SpecError, match="actuator.t_a"):
-        simulate_hfm(b, SimOptions(horizon=1.0, actuator=Actuator(t_a=0.0)))
+        simulate_hfm(b, SimOptions(saturate=False, horizon=1.0, actuator=Actuator(t_a=0.0)))
     with pytest.raises(ModelError):
-        simulate_hfm(Batch.from_scalars(inc0=0.05), SimOptions(horizon=1.0))
+        simulate_hfm(Batch.from_scalars(inc0=0.05), SimOptions(saturate=False, horizon=1.0))
 
 
 def test_diverged_and_singular_are_statuses_with_nan_afterwards() -> None:
@@ -79,7 +79,9 @@ def test_diverged_and_singular_are_statuses_with_nan_afterwards() -> None:
         drop=[DEG_PER_100FT, DEG_PER_100FT, 60.0 * DEG_PER_100FT],
         delay=[1.0, 1.0, 1.0],
     )
-    r = simulate_hfm(b, SimOptions(horizon=400.0, dt_out=5.0, init="zero", divergence_bound=0.2))
+    r = simulate_hfm(
+        b, SimOptions(saturate=False, horizon=400.0, dt_out=5.0, init="zero", divergence_bound=0.2)
+    )
     assert list(r.status) == [SampleStatus.OK, SampleStatus.DIVERGED, SampleStatus.SINGULAR]
     for s in (1, 2):
         k = int(np.argmax(np.isnan(r.inc[s])))
@@ -92,7 +94,7 @@ def test_diverged_and_singular_are_statuses_with_nan_afterwards() -> None:
 def test_shards_equal_the_unsharded_run() -> None:
     rng = np.random.default_rng(np.random.SeedSequence(7))
     b = Batch.from_scalars(n=4, delay=rng.uniform(0.0, 2.0, 4), inc0=rng.uniform(0.5, 2.5, 4))
-    o = SimOptions(horizon=10.0)
+    o = SimOptions(saturate=False, horizon=10.0)
     whole = simulate_hfm(b, o)
     parts = [simulate_hfm(b.take(idx), o) for idx in (np.array([0, 1]), np.array([2, 3]))]
     assert np.array_equal(whole.azi, np.concatenate([p.azi for p in parts]))
@@ -153,7 +155,7 @@ def test_free_rotation_is_exact() -> None:
     the oscillation of 1/sin θ_inc against sin φ: its mean rate is −a² cos θ₀ / (2 ω̂_tf sin² θ₀),
     up to a relative O(a/ω̂_tf) ≈ 1e-5."""
     b = Batch.from_scalars(n=2, kpi=0, kii=0, kpa=0, kia=0, drop=0, turn=0, inc0=[0.7, 2.0])
-    o = SimOptions(horizon=30.0, dt_out=0.25, init="zero")
+    o = SimOptions(saturate=False, horizon=30.0, dt_out=0.25, init="zero")
     r = simulate_hfm(b, o)
     w = o.actuator.w_tf
     phi = np.angle(np.exp(1j * w * o.t_out))
@@ -178,7 +180,7 @@ def test_full_duty_holds_the_toolface_and_builds_at_the_analytic_rate() -> None:
     b = Batch.from_scalars(
         n=1, kpi=100.0, kii=0, kpa=60.0, kia=0, drop=0, turn=0, delay=100.0, inc0=1.2, azi0=0.3
     )
-    o = SimOptions(horizon=40.0, dt_out=1.0, init="zero", controller="pi")
+    o = SimOptions(saturate=False, horizon=40.0, dt_out=1.0, init="zero", controller="pi")
     r = simulate_hfm(b, o)
     phi_ref = math.atan2(60.0 * 0.015, 100.0 * 0.015)
     assert np.all(r.duty == 1.0)
@@ -198,14 +200,15 @@ def test_full_duty_holds_the_toolface_and_builds_at_the_analytic_rate() -> None:
 
 
 def test_low_duty_cycles_deliver_less_than_commanded() -> None:
-    """docs/simulation.md §2: with k_p = 1 s⁻¹ and a free-rotation phase, a short steer phase is mostly spent
+    """docs/simulation.md §2: with k_p = 1 s⁻¹ and a free-rotation phase, a short steer phase is
+    mostly spent
     turning towards φ_ref (a first-order position loop with a 0.77 s time constant cannot reach
     within 5° of a reference up to π away in 0.2 s), so the curvature delivered along φ_ref is a
     small fraction of D; a long one reaches it early and delivers nearly D."""
     b = Batch.from_scalars(
         n=2, kpi=[0.02 / 0.015, 0.9 / 0.015], kii=0, kpa=0, kia=0, drop=0, turn=0, delay=100.0
     )
-    r = simulate_hfm(b, SimOptions(horizon=60.0, init="zero"))
+    r = simulate_hfm(b, SimOptions(saturate=False, horizon=60.0, init="zero"))
     reach, eff = r.extras["cycle_reach_fraction"], r.extras["cycle_effective_duty"]
     d = r.extras["cycle_duty"]
     assert np.allclose(d[:, 0], [0.02, 0.9])
@@ -215,7 +218,7 @@ def test_low_duty_cycles_deliver_less_than_commanded() -> None:
     assert 0.8 < np.mean(eff[1]) / 0.9 < 1.0
 
 
-# -- the paper's HFM scenario (docs/simulation.md §2, docs/reproduction.md) -------------------------------------------------------
+# -- the paper's HFM scenario (docs/simulation.md §2, docs/reproduction.md) ---------------------
 
 
 @pytest.mark.slow
@@ -231,7 +234,7 @@ def test_paper_hfm_scenario_does_not_settle_with_either_gain_reading() -> None:
       the free rotation scrambles the delivered curvature: a bounded, irregular oscillation of
       up to about one step that never settles into the 10 % band.
     """
-    o = SimOptions(horizon=400.0, dt_out=1.0)
+    o = SimOptions(saturate=False, horizon=400.0, dt_out=1.0)
     late = o.t_out >= 150.0
     printed = simulate_hfm(_paper_batch(1.0), o)
     deg = simulate_hfm(_paper_batch(DEG_GAINS), o)
@@ -252,7 +255,7 @@ def test_paper_hfm_scenario_does_not_settle_with_either_gain_reading() -> None:
     assert 0.3 < reach < 0.9 and eff < 0.9
 
 
-# -- consistency with the LFM (docs/simulation.md §2) -----------------------------------------------------------
+# -- consistency with the LFM (docs/simulation.md §2) -------------------------------------------
 
 
 @pytest.mark.slow
@@ -260,7 +263,8 @@ def test_hfm_approaches_the_saturated_lfm() -> None:
     """Per level T_a ×0.1, k_p ×10, t_cycle ×½ — and ω̂_tf ×4, k_vi ×4: max |HFM − LFM(saturate)|
     over 150 min shrinks monotonically.
 
-    docs/simulation.md §2 names only T_a, k_p and t_cycle, but with ω̂_tf and k_vi fixed the limit is not the
+    docs/simulation.md §2 names only T_a, k_p and t_cycle, but with ω̂_tf and k_vi fixed the limit is
+    not the
     LFM: turning to φ_ref takes up to π/ω̂_tf (0.5 s) plus the velocity loop's slow mode
     (1 + k_vp)/k_vi (0.25 s) whatever T_a and k_p are, and a neutral phase shorter than a turn
     no longer averages the curvature out, so as t_cycle → 0 the delivered curvature would fall

@@ -1,4 +1,5 @@
-"""The HFM accuracy contract (docs/simulation.md §2): within 1e-5 rad of the same model at a 10× smaller step.
+"""The HFM accuracy contract (docs/simulation.md §2): within 1e-5 rad of the same model at a 10×
+smaller step.
 
 Two comparisons:
 
@@ -90,7 +91,7 @@ def test_paper_scenario_against_a_10x_smaller_step() -> None:
         kpa=[0.13, 0.13 * DEG_GAINS],
         kia=[0.01, 0.01 * DEG_GAINS],
     )
-    err = _against_finer(b, SimOptions(horizon=400.0))
+    err = _against_finer(b, SimOptions(saturate=False, horizon=400.0))
     assert err < CONTRACT, err  # measured 7e-9 rad
 
 

@@ -26,7 +26,7 @@ def _max_err(a, b) -> float:
 def test_paper_scenario_matches_reference(controller: str, gain_scale: float) -> None:
     g = gain_scale
     batch = Batch.from_scalars(1, kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g)
-    options = SimOptions(controller=controller)
+    options = SimOptions(saturate=False, controller=controller)
     lfm, ref = simulate_lfm(batch, options), reference_lfm(batch, options)
     assert lfm.status[0] == SampleStatus.OK
     assert _max_err(lfm, ref) < CONTRACT_RAD
@@ -38,7 +38,7 @@ def test_paper_scenario_matches_reference(controller: str, gain_scale: float) ->
 
 def test_zero_delay_is_a_plain_ode_and_matches_reference() -> None:
     batch = Batch.from_scalars(1, delay=0.0, kpi=2.0, kii=0.3, kpa=2.0, kia=0.3, inc0=1.0)
-    options = SimOptions()
+    options = SimOptions(saturate=False)
     assert _max_err(simulate_lfm(batch, options), reference_lfm(batch, options)) < CONTRACT_RAD
 
 
@@ -68,9 +68,9 @@ def _random_batch(rng: np.random.Generator, n: int) -> Batch:
 @pytest.mark.parametrize(
     ("seed", "options"),
     [
-        (11, SimOptions()),
-        (12, SimOptions(controller="pi")),
-        (13, SimOptions(init="zero", compensator_terms=5)),
+        (11, SimOptions(saturate=False)),
+        (12, SimOptions(saturate=False, controller="pi")),
+        (13, SimOptions(saturate=False, init="zero", compensator_terms=5)),
     ],
 )
 def test_random_draws_match_reference(seed: int, options: SimOptions) -> None:
@@ -86,32 +86,32 @@ def test_random_draws_match_reference(seed: int, options: SimOptions) -> None:
 @pytest.mark.parametrize("inc0", [10 * DEG, math.pi / 6, math.pi / 2, 2.5])
 def test_equilibrium_start_without_step_stays_put(controller: str, inc0: float) -> None:
     batch = Batch.from_scalars(1, inc0=inc0, step_inc=0.0, step_azi=0.0, drop=2 * DEG_PER_100FT)
-    res = simulate_lfm(batch, SimOptions(controller=controller))
+    res = simulate_lfm(batch, SimOptions(saturate=False, controller=controller))
     assert np.max(np.abs(res.inc - inc0)) < 1e-12
     assert np.max(np.abs(res.azi - batch.azi0[0])) < 1e-12
     # the disturbances are really there: with zero integrators the attitude drifts
-    drift = simulate_lfm(batch, SimOptions(controller=controller, init="zero"))
+    drift = simulate_lfm(batch, SimOptions(saturate=False, controller=controller, init="zero"))
     assert np.max(np.abs(drift.inc - inc0)) > 1e-4
 
 
 def test_pi_and_bpi_coincide_at_horizontal() -> None:
     # θ_inc stays at π/2 (no inclination step, no drop), where K_b(0) = 1
     batch = Batch.from_scalars(1, inc0=math.pi / 2, step_inc=0.0, drop=0.0)
-    bpi = simulate_lfm(batch, SimOptions(controller="bpi"))
-    pi = simulate_lfm(batch, SimOptions(controller="pi"))
+    bpi = simulate_lfm(batch, SimOptions(saturate=False, controller="bpi"))
+    pi = simulate_lfm(batch, SimOptions(saturate=False, controller="pi"))
     assert np.max(np.abs(bpi.azi - pi.azi)) < 1e-14
     assert np.max(np.abs(bpi.u_azi - pi.u_azi)) < 1e-14
     assert abs(bpi.azi[0, -1] - bpi.azi[0, 0]) > 0.01
     # away from horizontal they differ
     tilted = Batch.from_scalars(1, inc0=math.pi / 6, step_inc=0.0)
-    a = simulate_lfm(tilted, SimOptions(controller="bpi"))
-    b = simulate_lfm(tilted, SimOptions(controller="pi"))
+    a = simulate_lfm(tilted, SimOptions(saturate=False, controller="bpi"))
+    b = simulate_lfm(tilted, SimOptions(saturate=False, controller="pi"))
     assert np.max(np.abs(a.azi - b.azi)) > 1e-4
 
 
 def test_batch_equals_samples_run_one_by_one() -> None:
     batch = _random_batch(np.random.default_rng(5), 7)
-    options = SimOptions()
+    options = SimOptions(saturate=False)
     whole = simulate_lfm(batch, options)
     for s in range(batch.n):
         one = simulate_lfm(batch.take([s]), options)
@@ -130,7 +130,7 @@ def test_diverging_sample_is_a_status_with_nan_tail() -> None:
         kpa=[0.13, 0.13 * g],
         kia=[0.01, 0.01 * g],
     )
-    res = simulate("lfm", batch, SimOptions())
+    res = simulate("lfm", batch, SimOptions(saturate=False))
     assert res.status[0] == SampleStatus.OK
     assert res.status[1] == SampleStatus.DIVERGED
     assert np.isnan(res.inc[1, -1]) and np.isfinite(res.inc[1, 0])
@@ -141,16 +141,18 @@ def test_leaving_the_inclination_domain_is_singular() -> None:
     # an inclination loop that is unstable under the delay swings θ_inc below 5°
     g = 20 * DEG_GAINS
     batch = Batch.from_scalars(1, inc0=20 * DEG, delay=15.0, kpi=0.15 * g, kii=0.01 * g)
-    res = simulate_lfm(batch, SimOptions(divergence_bound=10.0))
+    res = simulate_lfm(batch, SimOptions(saturate=False, divergence_bound=10.0))
     assert res.status[0] == SampleStatus.SINGULAR
 
 
 def test_inclination_below_limit_is_refused() -> None:
     batch = Batch.from_scalars(1, inc0=3 * DEG)
     with pytest.raises(ModelError, match="5 deg"):
-        simulate_lfm(batch, SimOptions())
+        simulate_lfm(batch, SimOptions(saturate=False))
     with pytest.raises(ModelError, match="5 deg"):
-        simulate_lfm(Batch.from_scalars(1, inc0=6 * DEG, step_inc=-2 * DEG), SimOptions())
+        simulate_lfm(
+            Batch.from_scalars(1, inc0=6 * DEG, step_inc=-2 * DEG), SimOptions(saturate=False)
+        )
 
 
 def test_saturation_clips_duty_and_freezes_integrators() -> None:
@@ -158,7 +160,7 @@ def test_saturation_clips_duty_and_freezes_integrators() -> None:
     batch = Batch.from_scalars(
         1, step_inc=0.3, step_azi=-0.2, kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g
     )
-    free = simulate_lfm(batch, SimOptions())
+    free = simulate_lfm(batch, SimOptions(saturate=False))
     sat = simulate_lfm(batch, SimOptions(saturate=True))
     assert free.duty.max() > 2.0
     assert sat.duty.max() <= 1.0 + 1e-12
@@ -170,7 +172,9 @@ def test_saturation_clips_duty_and_freezes_integrators() -> None:
     assert abs(sat.inc[0, -1] - sat.ref_inc[0]) < 1e-3
 
 
-@pytest.mark.parametrize("options", [SimOptions(), SimOptions(controller="pi", saturate=True)])
+@pytest.mark.parametrize(
+    "options", [SimOptions(saturate=False), SimOptions(controller="pi", saturate=True)]
+)
 def test_kernel_controls_are_the_shared_control_law(options: SimOptions) -> None:
     from bpicert.shared.sim.controllers import control_law, toolface_duty
 
@@ -196,7 +200,7 @@ def test_negative_delay_is_refused() -> None:
     from bpicert.shared.errors import SpecError
 
     with pytest.raises(SpecError, match="delay"):
-        simulate_lfm(Batch.from_scalars(1, delay=-1.0), SimOptions())
+        simulate_lfm(Batch.from_scalars(1, delay=-1.0), SimOptions(saturate=False))
 
 
 @pytest.mark.parametrize("gain_scale", [1.0, DEG_GAINS])
@@ -208,8 +212,8 @@ def test_bpi_azimuth_is_more_invariant_across_inclination_than_pi(gain_scale, de
 
     g = gain_scale
     gains = dict(kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g, delay=delay)
-    bpi = azimuth_spread(invariance_study(SimOptions(controller="bpi"), **gains))
-    pi = azimuth_spread(invariance_study(SimOptions(controller="pi"), **gains))
+    bpi = azimuth_spread(invariance_study(SimOptions(saturate=False, controller="bpi"), **gains))
+    pi = azimuth_spread(invariance_study(SimOptions(saturate=False, controller="pi"), **gains))
     assert bpi < pi
 
 

@@ -40,7 +40,7 @@ def test_sliding_scale_zeroes_the_rate_of_d_squared(controller: str) -> None:
     rng = np.random.default_rng(3)
     n = 40
     batch = Batch.from_scalars(n, **_gains(rng.uniform(1, 60, n)))
-    options = SimOptions(controller=controller)
+    options = SimOptions(saturate=False, controller=controller)
     e_i, e_a = rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n)
     i_i, i_a = rng.uniform(-5, 5, n), rng.uniform(-5, 5, n)
     th = rng.uniform(20, 160, n) * DEG

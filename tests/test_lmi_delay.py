@@ -4,7 +4,8 @@ Reference answers: the published benchmark A = [[−2, 0], [0, −0.9]], A_d = [
 (Seuret & Gouaisbaut 2013: Jensen 4.47, Wirtinger 6.059, exact 6.1726), the paper's Table 2
 quadratic-polytope bound 1.1464, and characteristic roots computed independently here by a
 Chebyshev pseudospectral discretisation of the DDE's infinitesimal generator (Breda, Maset &
-Vermiglio 2005), built from the loop equations of docs/model.md §3, docs/simulation.md §1 written out in this file.
+Vermiglio 2005), built from the loop equations of docs/model.md §3 and docs/simulation.md §1,
+written out here.
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def dde_roots(a: np.ndarray, ad: np.ndarray, h: float, n: int = 40) -> np.ndarra
 
 
 def loop_dde(loop: AzimuthLoop, p: float) -> tuple[np.ndarray, np.ndarray]:
-    """docs/model.md §3, docs/simulation.md §1 written out: e = r − θ(t − h) with r = 0, ė_aa = e (the integrator
+    """docs/model.md §3, docs/simulation.md §1 written out: e = r − θ(t − h) with r = 0, ė_aa = e
+    (the integrator
     integrates the measured error), θ̇ = a p (k_pa e + k_ia e_aa); state [e_aa, θ]."""
     a = loop.build_rate * p
     undelayed = np.array([[0.0, 0.0], [a * loop.kia, 0.0]])

@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-_PAPER_BUILD_RATE = 4.6533e-3  # rad/min, the paper's Table 2
+from bpicert.shared import paper
 
 
 def _loop_from_flags(rop: str | None, kdls: str | None, build_rate: str | None, kpa: float,
@@ -28,7 +28,7 @@ def _loop_from_flags(rop: str | None, kdls: str | None, build_rate: str | None, 
         a = (parse_quantity(rop, "speed", field="--rop")
              * parse_quantity(kdls, "curvature", field="--kdls"))
     else:
-        a = _PAPER_BUILD_RATE
+        a = paper.TABLE2_BUILD_RATE
     return AzimuthLoop(build_rate=a, kpa=kpa, kia=kia, controller=controller,
                        compensator_terms=terms).validate()
 
@@ -135,10 +135,10 @@ def _table(loop: Any, rows: list[dict[str, Any]], incl: list[Any]) -> str:
 @click.option("--kdls", help='Curvature capability, e.g. "8 deg/100ft" (with --rop).')
 @click.option("--build-rate", help='Build rate a directly, e.g. "4.6533e-3 rad/min" '
               "(default: the paper's Table 2 value).")
-@click.option("--kpa", type=float, default=0.13, show_default=True)
-@click.option("--kia", type=float, default=0.01, show_default=True)
-@click.option("--kpi", type=float, default=0.15, show_default=True)
-@click.option("--kii", type=float, default=0.01, show_default=True)
+@click.option("--kpa", type=float, default=paper.GAINS["kpa"], show_default=True)
+@click.option("--kia", type=float, default=paper.GAINS["kia"], show_default=True)
+@click.option("--kpi", type=float, default=paper.GAINS["kpi"], show_default=True)
+@click.option("--kii", type=float, default=paper.GAINS["kii"], show_default=True)
 @click.option("--controller", type=click.Choice(["bpi", "pi"]), default="bpi", show_default=True)
 @click.option("--compensator-terms", type=int, default=3, show_default=True,
               help="BPI compensator order N_c.")

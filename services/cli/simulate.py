@@ -7,17 +7,17 @@ from typing import Any
 
 import click
 
-# flag -> (Batch field, dimension, default, meaning); defaults are the paper's Table 3
+# flag -> (Batch field, dimension, field unit of the default, meaning); the defaults are the
+# paper's Table 3 (bpicert.shared.paper), shown in field units
 _QUANTITIES: dict[str, tuple[str, str, str, str]] = {
-    "--rop": ("rop", "speed", "200 ft/h", "V_rop, rate of penetration"),
-    "--kdls": ("kdls", "curvature", "8 deg/100ft", "K_dls, curvature capability"),
-    "--drop": ("drop", "curvature", "1 deg/100ft", "alpha, drop rate (V_dr = alpha sin inc)"),
-    "--turn": ("turn", "curvature", "0.5 deg/100ft", "V_tr, turn-rate bias"),
-    "--delay": ("delay", "time", "4.5 min", "tau_d, measurement delay"),
-    "--inc0": ("inc0", "angle", "30 deg", "initial inclination"),
-    "--azi0": ("azi0", "angle", "30 deg", "initial azimuth"),
-    "--step-inc": ("step_inc", "angle", "0.015 rad", "inclination set-point step at t = 0"),
-    "--step-azi": ("step_azi", "angle", "0.015 rad", "azimuth set-point step at t = 0"),
+    "--rop": ("rop", "speed", "ft/h", "V_rop, rate of penetration"),
+    "--kdls": ("kdls", "curvature", "deg/100ft", "K_dls, curvature capability"),
+    "--drop": ("drop", "curvature", "deg/100ft", "alpha, drop rate (V_dr = alpha sin inc)"),
+    "--turn": ("turn", "curvature", "deg/100ft", "V_tr, turn-rate bias"),
+    "--inc0": ("inc0", "angle", "deg", "initial inclination"),
+    "--azi0": ("azi0", "angle", "deg", "initial azimuth"),
+    "--step-inc": ("step_inc", "angle", "rad", "inclination set-point step at t = 0"),
+    "--step-azi": ("step_azi", "angle", "rad", "azimuth set-point step at t = 0"),
 }
 _SI_UNITS = {
     "rop": "m_per_min",
@@ -32,11 +32,18 @@ _SI_UNITS = {
 }
 
 
+def _default(name: str, unit: str) -> str:
+    from bpicert.shared import paper
+    from bpicert.shared.units import format_quantity
+
+    return format_quantity(getattr(paper, name.upper()), unit, digits=6)
+
+
 def _quantity_options(func: Any) -> Any:
-    for flag, (_, dim, default, meaning) in reversed(_QUANTITIES.items()):
+    for flag, (name, dim, unit, meaning) in reversed(_QUANTITIES.items()):
         func = click.option(
             flag,
-            default=default,
+            default=_default(name, unit),
             show_default=True,
             help=f"{meaning} ({dim.replace('_', ' ')} with its unit)",
         )(func)
@@ -96,18 +103,41 @@ def _summary(result: Any, settle_band: float) -> list[str]:
 @click.option("--fidelity", type=click.Choice(["lfm", "hfm"]), default="lfm", show_default=True)
 @click.option("--controller", type=click.Choice(["bpi", "pi"]), default="bpi", show_default=True)
 @_quantity_options
+@click.option(
+    "--delay",
+    default=None,
+    help="tau_d, measurement delay (time with its unit) [default: --sensor-offset / --rop]",
+)
+@click.option(
+    "--sensor-offset",
+    default=None,
+    help='d_t, sensor-to-bit distance; the delay is d_t / V_rop [default: "14.997 ft"]',
+)
 @click.option("--horizon", default="400 min", show_default=True, help="time with its unit")
 @click.option("--dt-out", default="1 min", show_default=True, help="output step, time with unit")
-@click.option("--kpi", type=float, default=0.15, show_default=True,
-              help="inclination proportional gain (on errors in rad)")  # fmt: skip
-@click.option("--kii", type=float, default=0.01, show_default=True,
-              help="inclination integral gain, 1/min")  # fmt: skip
-@click.option("--kpa", type=float, default=0.13, show_default=True,
-              help="azimuth proportional gain")  # fmt: skip
-@click.option("--kia", type=float, default=0.01, show_default=True,
-              help="azimuth integral gain, 1/min")  # fmt: skip
+@click.option(
+    "--gains",
+    "gain_set",
+    type=click.Choice(["paper-deg", "paper-rad"]),
+    default="paper-deg",
+    show_default=True,
+    help="the paper's Table 3 gains read as acting on errors in degrees (x 180/pi per radian: "
+    "responses on the paper's time scale) or in radians as printed (almost nothing moves in "
+    "400 min); see docs/model.md §4. --kpi etc. override single gains",
+)
+@click.option(
+    "--kpi", type=float, default=None, help="inclination proportional gain (on errors in rad)"
+)
+@click.option("--kii", type=float, default=None, help="inclination integral gain, 1/min")
+@click.option("--kpa", type=float, default=None, help="azimuth proportional gain")
+@click.option("--kia", type=float, default=None, help="azimuth integral gain, 1/min")
 @click.option("--compensator-terms", type=int, default=3, show_default=True, help="BPI N_c")
-@click.option("--saturate/--no-saturate", default=False, show_default=True)
+@click.option(
+    "--saturate/--no-saturate",
+    default=True,
+    show_default=True,
+    help="clip the duty cycle at 1 with anti-windup (the paper's LFM figures: off)",
+)
 @click.option(
     "--init", type=click.Choice(["equilibrium", "zero"]), default="equilibrium", show_default=True
 )
@@ -121,11 +151,13 @@ def simulate(**kw: Any) -> None:
     """Simulate one trajectory: a set-point step from (inc0, azi0) by (step-inc, step-azi).
 
     Every flag with a unit takes a quantity string, e.g. --rop "150 ft/h", --delay "3 min".
-    Defaults are the paper's Table 3 (LFM scenario), saturation off, equilibrium start.
+    Defaults are the paper's Table 3 (LFM scenario) with its gains read in degrees (the
+    reading under which the responses have the paper's time scale: a first run shows the
+    controller working, not a loop that barely moves), saturation on, equilibrium start.
     """
     import json
 
-    from bpicert.shared import __version__
+    from bpicert.shared import __version__, paper
     from bpicert.shared.errors import SpecError
     from bpicert.shared.sim.contract import Batch, SimOptions
     from bpicert.shared.sim.contract import simulate as run
@@ -140,12 +172,27 @@ def simulate(**kw: Any) -> None:
         raise SpecError("--rop", kw["rop"], "a positive rate of penetration")
     if values["kdls"] <= 0:
         raise SpecError("--kdls", kw["kdls"], "a positive curvature capability")
-    if values["delay"] < 0:
-        raise SpecError("--delay", kw["delay"], "a delay >= 0")
-    gains = {k: float(kw[k]) for k in ("kpi", "kii", "kpa", "kia")}
-    for k, v in gains.items():
-        if not math.isfinite(v):
-            raise SpecError(f"--{k}", v, "a finite gain")
+    if kw["delay"] is not None and kw["sensor_offset"] is not None:
+        raise SpecError(
+            "--delay", kw["delay"], "either --delay or --sensor-offset (the delay is d_t / V_rop)"
+        )
+    if kw["delay"] is not None:
+        values["delay"] = parse_quantity(kw["delay"], "time", field="--delay")
+        if values["delay"] < 0:
+            raise SpecError("--delay", kw["delay"], "a delay >= 0")
+    else:
+        offset = paper.SENSOR_OFFSET
+        if kw["sensor_offset"] is not None:
+            offset = parse_quantity(kw["sensor_offset"], "length", field="--sensor-offset")
+            if offset < 0:
+                raise SpecError("--sensor-offset", kw["sensor_offset"], "a distance >= 0")
+        values["delay"] = offset / values["rop"]
+    gains = dict(paper.GAIN_SETS[kw["gain_set"]])
+    for k in gains:
+        if kw[k] is not None:
+            if not math.isfinite(kw[k]):
+                raise SpecError(f"--{k}", kw[k], "a finite gain")
+            gains[k] = float(kw[k])
     try:
         options = SimOptions(
             controller=kw["controller"],
@@ -177,19 +224,27 @@ def simulate(**kw: Any) -> None:
         "bpicert.compensator_terms": str(kw["compensator_terms"]),
         "bpicert.saturate": str(bool(kw["saturate"])).lower(),
         "bpicert.init": kw["init"],
+        "bpicert.gains": kw["gain_set"],
         "bpicert.status": str(int(result.status[0])),
         "bpicert.parameters": json.dumps(params, sort_keys=True),
     }
     _write_parquet(result, kw["out"], metadata)
     label = f"{kw['fidelity'].upper()} {kw['controller'].upper()}"
+    overridden = [k for k in gains if kw[k] is not None]
+    gain_text = kw["gain_set"] + (f" with {', '.join(overridden)} overridden" if overridden else "")
     click.echo(f"{label}: wrote {result.t.size} rows to {kw['out']}")
+    click.echo(
+        f"gains: {gain_text} (kpi {gains['kpi']:.6g}, kii {gains['kii']:.6g}, "
+        f"kpa {gains['kpa']:.6g}, kia {gains['kia']:.6g}); saturation "
+        f"{'on' if kw['saturate'] else 'off'}; delay {values['delay']:.4g} min"
+    )
     for line in _summary(result, kw["settle_band"]):
         click.echo(line)
     if kw["plot"]:
         from bpicert.shared.report.figures import plot_trajectory
 
         title = (
-            f"{label}, ROP {kw['rop']}, delay {kw['delay']}, "
+            f"{label}, ROP {kw['rop']}, delay {values['delay']:.4g} min, gains {kw['gain_set']}, "
             f"inc0 {kw['inc0']}, step ({kw['step_inc']}, {kw['step_azi']})"
         )
         plot_trajectory(result, kw["plot"], title=title)

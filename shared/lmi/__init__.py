@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from bpicert.shared import paper
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.result import (
     NOTIONS,
@@ -42,7 +43,7 @@ __all__ = [
 ]
 
 #: the loop of the paper's Table 2: a = 4.6533e-3 rad/min, k_pa = 0.13, k_ia = 0.01, BPI N_c = 3
-PAPER_TABLE2_LOOP = AzimuthLoop(build_rate=4.6533e-3, kpa=0.13, kia=0.01)
+PAPER_TABLE2_LOOP = AzimuthLoop(build_rate=paper.TABLE2_BUILD_RATE)
 
 
 def notion_function(name: str) -> Any:
@@ -62,7 +63,8 @@ def certify(name: str, loop: AzimuthLoop, **options: Any) -> LmiResult:
     return notion_function(name)(loop, **options)
 
 
-def inclination_loop_check(build_rate: float, kpi: float = 0.15, kii: float = 0.01,
+def inclination_loop_check(build_rate: float, kpi: float = paper.GAINS["kpi"],
+                           kii: float = paper.GAINS["kii"],
                            gain_reading: str = "rad") -> InclinationCheck:
     """See :func:`bpicert.shared.lmi.inclination.inclination_loop_check`."""
     from bpicert.shared.lmi.inclination import inclination_loop_check as check

@@ -1,6 +1,7 @@
-"""``delay-margin``: the exact delay margin of the frozen azimuth loop (docs/lmi.md, beyond the paper).
+"""``delay-margin``: the exact delay margin of the frozen azimuth loop (docs/lmi.md §4).
 
-The loop with a measurement delay h (docs/simulation.md §1: θ_meas(t) = θ_azi(t − h); the error integrator
+The loop with a measurement delay h (docs/simulation.md §1: θ_meas(t) = θ_azi(t − h); the error
+integrator
 integrates the *delayed* error, the compensator gain is frozen at p):
 
     ė_aa(t)   = −θ_azi(t − h)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bpicert.shared import paper
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.numerics import (
     balance_for,
@@ -53,7 +54,8 @@ class InclinationCheck:
         }
 
 
-def inclination_loop_check(build_rate: float, kpi: float = 0.15, kii: float = 0.01,
+def inclination_loop_check(build_rate: float, kpi: float = paper.GAINS["kpi"],
+                           kii: float = paper.GAINS["kii"],
                            gain_reading: str = "rad") -> InclinationCheck:
     """Check exponential stability of the inclination loop and certify it.
 

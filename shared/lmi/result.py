@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from bpicert.shared import paper
 from bpicert.shared.model.series import lpv_parameter, sec_coefficients
 
 __all__ = ["LmiStatus", "SolverStats", "LmiResult", "AzimuthLoop", "NOTIONS", "notion_names"]
@@ -51,10 +52,10 @@ class AzimuthLoop:
     """
 
     build_rate: float
-    kpa: float = 0.13
-    kia: float = 0.01
+    kpa: float = paper.GAINS["kpa"]
+    kia: float = paper.GAINS["kia"]
     controller: str = "bpi"
-    compensator_terms: int = 3
+    compensator_terms: int = paper.COMPENSATOR_TERMS
 
     @property
     def a1(self) -> float:

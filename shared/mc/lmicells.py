@@ -1,4 +1,4 @@
-"""LMI problems behind each cell and the cell's deterministic LMI verdicts (docs/lmi.md, docs/statistics.md).
+"""LMI problems behind each cell and the cell's deterministic LMI verdicts (docs/lmi.md §5).
 
 A cell is LMI-certified by a notion when its whole inclination range lies inside the
 β̄ that notion certifies (|π/2 − θ_inc| ≤ β̄ for every θ_inc the cell can visit, i.e.

@@ -32,11 +32,12 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from bpicert.shared import paper
 from bpicert.shared.errors import SpecError, SpecErrors
 from bpicert.shared.mc.envelope import PARAMETERS, Distribution
 from bpicert.shared.mc.verdict import required_samples
 from bpicert.shared.sim.contract import MIN_INCLINATION_RAD
-from bpicert.shared.units import DEG_PER_100FT, FT, parse_quantity
+from bpicert.shared.units import parse_quantity
 
 __all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "parse_spec", "load_spec"]
 
@@ -45,22 +46,19 @@ CONTROLLERS = ("bpi", "pi")
 #: relative cost of one output step per fidelity (the HFM resolves the drilling cycle)
 FIDELITY_COST = {"lfm": 1.0, "hfm": 20.0}
 
-#: paper Table 3 nominal values, internal units
+#: nominal values (the paper's Table 3, :mod:`bpicert.shared.paper`), internal units
 NOMINAL: Mapping[str, float] = MappingProxyType(
     {
-        "rop": 200.0 * FT / 60.0,
-        "kdls": 8.0 * DEG_PER_100FT,
-        "drop": 1.0 * DEG_PER_100FT,
-        "turn": 0.5 * DEG_PER_100FT,
-        "sensor_offset": 14.997 * FT,
-        "inc0": math.pi / 6,
-        "azi0": math.pi / 6,
-        "step_inc": 0.015,
-        "step_azi": 0.015,
-        "kpi": 0.15,
-        "kii": 0.01,
-        "kpa": 0.13,
-        "kia": 0.01,
+        "rop": paper.ROP,
+        "kdls": paper.KDLS,
+        "drop": paper.DROP,
+        "turn": paper.TURN,
+        "sensor_offset": paper.SENSOR_OFFSET,
+        "inc0": paper.INC0,
+        "azi0": paper.AZI0,
+        "step_inc": paper.STEP_INC,
+        "step_azi": paper.STEP_AZI,
+        **paper.GAINS,
         "gain_scale": 1.0,
     }
 )
@@ -387,7 +385,9 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
                 _range_checks(c, key, field, Distribution.fixed(v), value)
                 nominal[key] = v
 
-    nc = _integer(c, "gains.compensator_terms", gains.get("compensator_terms", 3), 1, 30)
+    nc = _integer(
+        c, "gains.compensator_terms", gains.get("compensator_terms", paper.COMPENSATOR_TERMS), 1, 30
+    )
     saturate = gains.get("saturate", True)
     if not isinstance(saturate, bool):
         c.add("gains.saturate", saturate, "expected true or false")
@@ -408,7 +408,7 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
             return None
         return v
 
-    horizon = _time(scenario, "scenario.horizon", "horizon", 400.0)
+    horizon = _time(scenario, "scenario.horizon", "horizon", paper.HORIZON)
     dt_out = _time(scenario, "scenario.dt_out", "dt_out", 1.0)
     if horizon is not None and dt_out is not None and dt_out > horizon:
         c.add("scenario.dt_out", scenario.get("dt_out"), "expected an output step ≤ the horizon")

@@ -22,8 +22,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bpicert.shared import paper
 from bpicert.shared.errors import ModelError, SpecError
-from bpicert.shared.units import DEG, DEG_PER_100FT, FT
+from bpicert.shared.units import DEG
 
 __all__ = [
     "Batch",
@@ -93,19 +94,16 @@ class Batch:
     def from_scalars(cls, n: int = 1, **overrides: ArrayLike) -> Batch:
         """A batch at the paper's Table 3 values, with any field overridden."""
         values: dict[str, ArrayLike] = dict(
-            rop=200.0 * FT / 60.0,
-            kdls=8.0 * DEG_PER_100FT,
-            drop=1.0 * DEG_PER_100FT,
-            turn=0.5 * DEG_PER_100FT,
-            delay=4.5,
-            inc0=math.pi / 6,
-            azi0=math.pi / 6,
-            step_inc=0.015,
-            step_azi=0.015,
-            kpi=0.15,
-            kii=0.01,
-            kpa=0.13,
-            kia=0.01,
+            rop=paper.ROP,
+            kdls=paper.KDLS,
+            drop=paper.DROP,
+            turn=paper.TURN,
+            delay=paper.DELAY,
+            inc0=paper.INC0,
+            azi0=paper.AZI0,
+            step_inc=paper.STEP_INC,
+            step_azi=paper.STEP_AZI,
+            **paper.GAINS,
         )
         unknown = set(overrides) - set(values)
         if unknown:
@@ -145,12 +143,12 @@ class Actuator:
     t_cycle : min (10 s);  k_p : 1/min (1 s⁻¹);  k_vp : 1 (0.5)
     """
 
-    t_a: float = 0.05 / 60.0
-    k_vi: float = 6.0 * 60.0
-    w_tf: float = 2.0 * math.pi * 60.0
-    t_cycle: float = 10.0 / 60.0
-    k_p: float = 1.0 * 60.0
-    k_vp: float = 0.5
+    t_a: float = paper.T_A
+    k_vi: float = paper.K_VI
+    w_tf: float = paper.W_TF
+    t_cycle: float = paper.T_CYCLE
+    k_p: float = paper.K_P
+    k_vp: float = paper.K_VP
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,10 +160,12 @@ class SimOptions:
     """
 
     controller: Controller = "bpi"
-    compensator_terms: int = 3
-    saturate: bool = False
+    compensator_terms: int = paper.COMPENSATOR_TERMS
+    #: D clipped to 1 with conditional-integration anti-windup: what a tool does, and the
+    #: default of job specs and ``bpicert simulate`` too; the paper's LFM figures need False
+    saturate: bool = True
     init: Init = "equilibrium"
-    horizon: float = 400.0
+    horizon: float = paper.HORIZON
     dt_out: float = 1.0
     actuator: Actuator = field(default_factory=Actuator)
     min_inclination: float = MIN_INCLINATION_RAD

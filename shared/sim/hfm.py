@@ -1,4 +1,4 @@
-"""The batched high-fidelity simulator (docs/simulation.md §2): drilling cycle and toolface actuator.
+"""The batched high-fidelity simulator (docs/simulation.md §2): drilling cycle, toolface actuator.
 
 Model
 -----

@@ -1,6 +1,7 @@
 """An independent, deliberately simple LFM reference: ``solve_ivp`` by the method of steps.
 
-The closed loop of docs/simulation.md §1 is a delay differential equation with one constant delay τ per
+The closed loop of docs/simulation.md §1 is a delay differential equation with one constant delay
+τ per
 sample. The method of steps integrates it segment by segment, ``[kτ, (k+1)τ]``, using the
 dense output of the already solved segments as the history of the delayed measurement
 (θ(t) = θ(0) for t < 0). Each segment starts exactly on a breakpoint of the solution, so a
