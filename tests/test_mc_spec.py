@@ -17,7 +17,6 @@ controller = ["bpi", "pi"]
 
 [tool]
 kdls = "8 deg/100ft"
-sensor_offset = "14.997 ft"
 
 [gains]
 kpa = 0.13
@@ -50,6 +49,12 @@ def _with(section: str, line: str, text: str = BASE) -> str:
     head = f"[{section}]\n"
     assert head in text
     return text.replace(head, head + line + "\n", 1)
+
+
+#: BASE with the delay derived from the sensor offset instead of sampled
+DERIVED_DELAY = BASE.replace('delay = { log_uniform = ["1 min", "8 min"] }\n', "").replace(
+    "rop = 2\ndelay = 3\n", "rop = 2\n"
+)
 
 
 def _errors(text: str, **kw: object) -> list[SpecError]:
@@ -95,9 +100,22 @@ CASES = [
     ("bare number", BASE.replace('kdls = "8 deg/100ft"', "kdls = 8"), "tool.kdls", "quoted string"),
     (
         "wrong dimension",
-        BASE.replace('sensor_offset = "14.997 ft"', 'sensor_offset = "5 min"'),
+        _with("tool", 'sensor_offset = "5 min"', DERIVED_DELAY),
         "tool.sensor_offset",
         "wrong dimension",
+    ),
+    (
+        "both delay sources",
+        _with("tool", 'sensor_offset = "14.997 ft"'),
+        "envelope.delay",
+        "not both",
+    ),
+    ("negative gain", _with("gains", "kii = -0.1"), "gains.kii", "≥ 0"),
+    (
+        "uncontrolled channel",
+        _with("gains", "kpi = 0\nkii = 0"),
+        "gains.kpi",
+        "not controlled",
     ),
     (
         "negative rop",
@@ -219,3 +237,11 @@ def test_jobs_directory_specs_parse() -> None:
     for path in jobs:
         spec = load_spec(path)
         assert spec.name == path.stem
+
+
+def test_a_zero_gain_is_a_p_only_or_i_only_channel() -> None:
+    assert parse_spec(_with("gains", "kii = 0")).nominal["kii"] == 0.0  # P-only inclination
+    assert (
+        parse_spec(_with("gains", "kpa = 0\nkia = 0.5").replace("kpa = 0.13\n", "")).nominal["kpa"]
+        == 0.0
+    )  # I-only azimuth

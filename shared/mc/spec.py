@@ -1,6 +1,6 @@
 """The job spec: TOML in field units → a frozen, validated :class:`JobSpec` in m, rad, min.
 
-Layout (docs/jobs.md)::
+Layout (docs/jobs.md describes each section)::
 
     name, seed, fidelity, controller          top level
     [tool]      rop, kdls, drop, turn, sensor_offset, delay      (quantity strings)
@@ -77,6 +77,7 @@ _TOP = {
     "certify",
     "lmi",
 }
+_PARAMETER_SECTIONS = ("tool", "gains", "scenario")
 _TOOL_EXTRA: set[str] = set()
 _GAINS_EXTRA = {"compensator_terms", "saturate", "init"}
 _SCENARIO_EXTRA = {"horizon", "dt_out", "min_inclination"}
@@ -333,8 +334,255 @@ def _range_checks(c: _Collector, name: str, field: str, dist: Distribution, show
         c.add(field, shown, f"{name} must be ≥ 0 everywhere")
 
 
+def _time(
+    c: _Collector, table: Mapping[str, Any], section: str, key: str, default: float,
+    *, positive: bool = True,
+) -> float | None:  # fmt: skip
+    """``table[key]`` as a time (min), ``default`` when absent; > 0 (or ≥ 0) required."""
+    if key not in table:
+        return default
+    field = f"{section}.{key}"
+    v = c.run(parse_quantity, table[key], "time", field=field)
+    if v is not None and (v <= 0 if positive else v < 0):
+        c.add(field, table[key], "expected a positive time" if positive else "expected a time ≥ 0")
+        return None
+    return v
+
+
+# -- one parser per section: each records its SpecErrors on the collector --------------------
+
+
+def _top(
+    c: _Collector, doc: Mapping[str, Any]
+) -> tuple[Any, Any, tuple[str, ...], tuple[str, ...]]:
+    """name, seed, fidelity, controller (and unknown top-level keys)."""
+    for k in doc:
+        if k not in _TOP:
+            c.add(k, doc[k], f"unknown key; allowed: {', '.join(sorted(_TOP))}")
+    name = doc.get("name")
+    if not isinstance(name, str) or not _NAME.match(name):
+        c.add("name", name, "expected a name of letters, digits, '_', '.', '-' (≤ 64 chars)")
+    seed = _integer(c, "seed", doc.get("seed"), 0, 2**63 - 1)
+    fidelity = _names(c, "fidelity", doc.get("fidelity", "lfm"), FIDELITIES)
+    controller = _names(c, "controller", doc.get("controller", ["bpi", "pi"]), CONTROLLERS)
+    return name, seed, fidelity, controller
+
+
+def _nominal(c: _Collector, sections: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
+    """Nominal values: Table 3 (:data:`NOMINAL`) overridden by [tool], [gains], [scenario]."""
+    nominal: dict[str, float] = dict(NOMINAL)
+    for section, table in sections.items():
+        for key, value in table.items():
+            if key not in PARAMETERS or PARAMETERS[key].section != section:
+                continue
+            field = f"{section}.{key}"
+            v = _scalar(c, field, key, value)
+            if v is not None:
+                _range_checks(c, key, field, Distribution.fixed(v), value)
+                nominal[key] = v
+    return nominal
+
+
+def _loop_options(c: _Collector, gains: Mapping[str, Any]) -> tuple[Any, Any, Any]:
+    """compensator_terms, saturate, init of [gains]."""
+    nc = _integer(
+        c, "gains.compensator_terms", gains.get("compensator_terms", paper.COMPENSATOR_TERMS), 1, 30
+    )
+    saturate = gains.get("saturate", True)
+    if not isinstance(saturate, bool):
+        c.add("gains.saturate", saturate, "expected true or false")
+    init = gains.get("init", "equilibrium")
+    if init not in ("equilibrium", "zero"):
+        c.add("gains.init", init, "allowed: 'equilibrium', 'zero'")
+    return nc, saturate, init
+
+
+def _run_options(c: _Collector, scenario: Mapping[str, Any]) -> tuple[Any, Any, float]:
+    """horizon, dt_out, min_inclination of [scenario]."""
+    horizon = _time(c, scenario, "scenario", "horizon", paper.HORIZON)
+    dt_out = _time(c, scenario, "scenario", "dt_out", 1.0)
+    if horizon is not None and dt_out is not None and dt_out > horizon:
+        c.add("scenario.dt_out", scenario.get("dt_out"), "expected an output step ≤ the horizon")
+    min_inc = MIN_INCLINATION_RAD
+    if "min_inclination" in scenario:
+        field = "scenario.min_inclination"
+        v = c.run(parse_quantity, scenario["min_inclination"], "angle", field=field)
+        if v is not None and not 0 < v < math.pi / 4:
+            c.add(field, scenario["min_inclination"], "expected an angle in (0, 45 deg)")
+        elif v is not None:
+            min_inc = v
+    return horizon, dt_out, min_inc
+
+
+def _envelope(c: _Collector, env_raw: Mapping[str, Any]) -> dict[str, Distribution]:
+    """The sampled parameters, in canonical order whatever the file's order."""
+    envelope: dict[str, Distribution] = {}
+    for key in PARAMETERS:
+        if key in env_raw:
+            d = _distribution(c, key, env_raw[key])
+            if d is not None:
+                _range_checks(c, key, f"envelope.{key}", d, env_raw[key])
+                envelope[key] = d
+    return envelope
+
+
+def _delay_source(c: _Collector, tool: Mapping[str, Any], env_raw: Mapping[str, Any]) -> None:
+    """The delay is given (``delay``) or derived (``sensor_offset / rop``), never both."""
+    given = [f"{s}.{k}" for s, t in (("tool", tool), ("envelope", env_raw)) for k in ("delay",)
+             if k in t]  # fmt: skip
+    offset = [f"{s}.{k}" for s, t in (("tool", tool), ("envelope", env_raw))
+              for k in ("sensor_offset",) if k in t]  # fmt: skip
+    if given and offset:
+        c.add(
+            given[0],
+            f"both {given[0]} and {offset[0]}",
+            "either a delay or a sensor offset (the delay is then sensor_offset / rop), not both",
+        )
+
+
+def _controlled(c: _Collector, nominal: Mapping[str, float], envelope: Mapping[str, Any]) -> None:
+    """Zero gains are allowed (a P-only or I-only channel), a channel with none is not."""
+    for channel, (kp, ki) in {"inclination": ("kpi", "kii"), "azimuth": ("kpa", "kia")}.items():
+        hi = [envelope[k].hi if k in envelope else nominal[k] for k in (kp, ki)]
+        if max(hi) <= 0:
+            where = f"envelope.{kp}" if kp in envelope else f"gains.{kp}"
+            c.add(
+                where,
+                f"{kp} = {ki} = 0",
+                f"a gain > 0 in the {channel} channel ({kp} or {ki}); with both 0 it is not "
+                "controlled at all",
+            )
+
+
+def _inclination_domain(
+    c: _Collector, nominal: Mapping[str, float], envelope: Mapping[str, Distribution],
+    min_inc: float,
+) -> None:  # fmt: skip
+    """The kinematic model is singular at θ_inc → 0 and π: the envelope must stay clear."""
+    inc0 = envelope.get("inc0", Distribution.fixed(nominal["inc0"]))
+    step = envelope.get("step_inc", Distribution.fixed(nominal["step_inc"]))
+    field = "envelope.inc0" if "inc0" in envelope else "scenario.inc0"
+    lo = min(inc0.lo, inc0.lo + step.lo)
+    hi = max(inc0.hi, inc0.hi + step.hi)
+    if lo < min_inc:
+        c.add(
+            field,
+            f"{math.degrees(lo):.4g} deg (inc0 + step_inc at its lowest)",
+            f"the inclination must stay ≥ {math.degrees(min_inc):.4g} deg (model singular at 0)",
+        )
+    if hi > math.pi - min_inc:
+        c.add(
+            field,
+            f"{math.degrees(hi):.4g} deg (inc0 + step_inc at its highest)",
+            f"the inclination must stay ≤ {180 - math.degrees(min_inc):.4g} deg",
+        )
+
+
+def _regions(
+    c: _Collector, raw: Mapping[str, Any], envelope: Mapping[str, Distribution],
+    env_raw: Mapping[str, Any],
+) -> tuple[tuple[str, int], ...]:  # fmt: skip
+    """The map's axes in the order given; each must be sampled over a range."""
+    regions: list[tuple[str, int]] = []
+    for key, value in raw.items():
+        field = f"regions.{key}"
+        n = _integer(c, field, value, 1, 1000)
+        if n is None:
+            continue
+        d = envelope.get(key)
+        if d is None:
+            if key not in env_raw:  # else its distribution was refused already
+                sampled = sorted(envelope) or "none"
+                c.add(
+                    field, key, f"a region axis must be sampled in [envelope]; sampled: {sampled}"
+                )
+            continue
+        if d.kind == "fixed" or d.width <= 0:
+            c.add(field, key, f"a region axis needs a range in [envelope], not {d.describe()}")
+            continue
+        regions.append((key, n))
+    return tuple(regions)
+
+
+def _criteria(c: _Collector, crit: Mapping[str, Any], horizon: float | None) -> Criteria:
+    settle_band = _number(
+        c, "criteria.settle_band", crit.get("settle_band", 0.1), lo=0, lo_open=True, hi=1
+    )
+    settle_within = _time(c, crit, "criteria", "settle_within", horizon or paper.HORIZON)
+    if settle_within is not None and horizon is not None and settle_within > horizon:
+        c.add(
+            "criteria.settle_within",
+            crit.get("settle_within"),
+            "expected a time ≤ scenario.horizon",
+        )
+    max_overshoot = math.inf
+    if "max_overshoot" in crit:
+        max_overshoot = _number(c, "criteria.max_overshoot", crit["max_overshoot"], lo=0) or 0.0
+    max_abs_err = 0.5
+    if "max_abs_err" in crit:
+        v = c.run(parse_quantity, crit["max_abs_err"], "angle", field="criteria.max_abs_err")
+        if v is not None and v <= 0:
+            c.add("criteria.max_abs_err", crit["max_abs_err"], "expected a positive angle")
+        elif v is not None:
+            max_abs_err = v
+    max_sat = _time(c, crit, "criteria", "max_saturated", math.inf, positive=False)
+    return Criteria(
+        float(settle_band or 0.0), float(settle_within or 0.0), float(max_overshoot),
+        max_abs_err, float(max_sat if max_sat is not None else 0.0),
+    )  # fmt: skip
+
+
+def _certify(c: _Collector, cert: Mapping[str, Any]) -> Certify:
+    eps = _number(
+        c, "certify.epsilon", cert.get("epsilon", 0.05), lo=0, lo_open=True, hi=1, hi_open=True
+    )
+    delta = _number(
+        c, "certify.delta", cert.get("delta", 1e-2), lo=0, lo_open=True, hi=1, hi_open=True
+    )
+    spc = None
+    if "samples_per_cell" in cert:
+        spc = _integer(c, "certify.samples_per_cell", cert["samples_per_cell"], 0, 10**7)
+    chunk = _integer(c, "certify.chunk", cert.get("chunk", 256), 1, 10**7)
+    return Certify(float(eps or 0.05), float(delta or 1e-2), spc, int(chunk or 1))
+
+
+def _lmi(c: _Collector, raw: Mapping[str, Any]) -> LmiConfig:
+    from bpicert.shared.lmi.result import NOTIONS
+
+    notions: tuple[str, ...] = ()
+    if "notions" in raw:
+        names = raw["notions"]
+        notions = () if names == [] else _names(c, "lmi.notions", names, tuple(NOTIONS))
+    tol = _number(c, "lmi.tol", raw.get("tol", 1e-4), lo=1e-8, hi=0.1)
+    batch = _integer(c, "lmi.batch", raw.get("batch", 4), 1, 1000)
+    return LmiConfig(notions, float(tol or 1e-4), int(batch or 1))
+
+
+def _check_work(spec: JobSpec, max_work: float) -> None:
+    """Refuse a job whose :meth:`JobSpec.work` exceeds ``max_work``, naming what drives it."""
+    if spec.work() <= max_work:
+        return
+    driver = (
+        "certify.samples_per_cell"
+        if spec.certify.samples_per_cell is not None
+        else "certify.epsilon"
+    )
+    raise SpecErrors(
+        [
+            SpecError(
+                driver,
+                f"{spec.work():.3g} units of work ({spec.n_cells} cells × "
+                f"{spec.samples_per_cell} samples × {spec.horizon / spec.dt_out:g} steps × "
+                f"{len(spec.fidelity)} fidelities × {len(spec.controller)} controllers)",
+                f"at most {max_work:.3g}: fewer samples or cells, a shorter horizon "
+                "or a larger dt_out",
+            )
+        ]
+    )
+
+
 def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = None) -> JobSpec:
-    """Parse and validate a job spec.
+    """Parse and validate a job spec (docs/jobs.md describes every section).
 
     Parameters
     ----------
@@ -356,173 +604,25 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
     except tomllib.TOMLDecodeError as exc:
         raise SpecErrors([SpecError("spec", source, f"not valid TOML: {exc}")]) from None
     c = _Collector()
-    for k in doc:
-        if k not in _TOP:
-            c.add(k, doc[k], f"unknown key; allowed: {', '.join(sorted(_TOP))}")
-
-    name = doc.get("name")
-    if not isinstance(name, str) or not _NAME.match(name):
-        c.add("name", name, "expected a name of letters, digits, '_', '.', '-' (≤ 64 chars)")
-    seed = _integer(c, "seed", doc.get("seed"), 0, 2**63 - 1)
-    fidelity = _names(c, "fidelity", doc.get("fidelity", "lfm"), FIDELITIES)
-    controller = _names(c, "controller", doc.get("controller", ["bpi", "pi"]), CONTROLLERS)
-
-    tool_keys = {n for n, p in PARAMETERS.items() if p.section == "tool"} | _TOOL_EXTRA
-    gain_keys = {n for n, p in PARAMETERS.items() if p.section == "gains"} | _GAINS_EXTRA
-    scen_keys = {n for n, p in PARAMETERS.items() if p.section == "scenario"} | _SCENARIO_EXTRA
-    tool = c.table(doc, "tool", tool_keys)
-    gains = c.table(doc, "gains", gain_keys)
-    scenario = c.table(doc, "scenario", scen_keys)
-
-    nominal: dict[str, float] = dict(NOMINAL)
-    for section, table in (("tool", tool), ("gains", gains), ("scenario", scenario)):
-        for key, value in table.items():
-            if key not in PARAMETERS or PARAMETERS[key].section != section:
-                continue
-            field = f"{section}.{key}"
-            v = _scalar(c, field, key, value)
-            if v is not None:
-                _range_checks(c, key, field, Distribution.fixed(v), value)
-                nominal[key] = v
-
-    nc = _integer(
-        c, "gains.compensator_terms", gains.get("compensator_terms", paper.COMPENSATOR_TERMS), 1, 30
-    )
-    saturate = gains.get("saturate", True)
-    if not isinstance(saturate, bool):
-        c.add("gains.saturate", saturate, "expected true or false")
-    init = gains.get("init", "equilibrium")
-    if init not in ("equilibrium", "zero"):
-        c.add("gains.init", init, "allowed: 'equilibrium', 'zero'")
-
-    def _time(
-        table: dict[str, Any], field: str, key: str, default: float, positive: bool = True
-    ) -> float | None:
-        if key not in table:
-            return default
-        v = c.run(parse_quantity, table[key], "time", field=field)
-        if v is not None and (v <= 0 if positive else v < 0):
-            c.add(
-                field, table[key], "expected a positive time" if positive else "expected a time ≥ 0"
-            )
-            return None
-        return v
-
-    horizon = _time(scenario, "scenario.horizon", "horizon", paper.HORIZON)
-    dt_out = _time(scenario, "scenario.dt_out", "dt_out", 1.0)
-    if horizon is not None and dt_out is not None and dt_out > horizon:
-        c.add("scenario.dt_out", scenario.get("dt_out"), "expected an output step ≤ the horizon")
-    min_inc = MIN_INCLINATION_RAD
-    if "min_inclination" in scenario:
-        v = c.run(
-            parse_quantity, scenario["min_inclination"], "angle", field="scenario.min_inclination"
-        )
-        if v is not None and not 0 < v < math.pi / 4:
-            c.add(
-                "scenario.min_inclination",
-                scenario["min_inclination"],
-                "expected an angle in (0, 45 deg)",
-            )
-        elif v is not None:
-            min_inc = v
-
+    name, seed, fidelity, controller = _top(c, doc)
+    keys = {s: {n for n, p in PARAMETERS.items() if p.section == s} for s in _PARAMETER_SECTIONS}
+    tool = c.table(doc, "tool", keys["tool"] | _TOOL_EXTRA)
+    gains = c.table(doc, "gains", keys["gains"] | _GAINS_EXTRA)
+    scenario = c.table(doc, "scenario", keys["scenario"] | _SCENARIO_EXTRA)
+    nominal = _nominal(c, {"tool": tool, "gains": gains, "scenario": scenario})
+    nc, saturate, init = _loop_options(c, gains)
+    horizon, dt_out, min_inc = _run_options(c, scenario)
     env_raw = c.table(doc, "envelope", set(PARAMETERS))
-    envelope: dict[str, Distribution] = {}
-    for key in PARAMETERS:  # canonical order, whatever the file's order
-        if key in env_raw:
-            d = _distribution(c, key, env_raw[key])
-            if d is not None:
-                _range_checks(c, key, f"envelope.{key}", d, env_raw[key])
-                envelope[key] = d
-
-    # the kinematic model is singular at θ_inc → 0 and π: the whole envelope must stay clear
-    inc0 = envelope.get("inc0", Distribution.fixed(nominal["inc0"]))
-    step = envelope.get("step_inc", Distribution.fixed(nominal["step_inc"]))
-    inc_field = "envelope.inc0" if "inc0" in envelope else "scenario.inc0"
-    inc_lo = min(inc0.lo, inc0.lo + step.lo)
-    inc_hi = max(inc0.hi, inc0.hi + step.hi)
-    if inc_lo < min_inc:
-        c.add(
-            inc_field,
-            f"{math.degrees(inc_lo):.4g} deg (inc0 + step_inc at its lowest)",
-            f"the inclination must stay ≥ {math.degrees(min_inc):.4g} deg (model singular at 0)",
-        )
-    if inc_hi > math.pi - min_inc:
-        c.add(
-            inc_field,
-            f"{math.degrees(inc_hi):.4g} deg (inc0 + step_inc at its highest)",
-            f"the inclination must stay ≤ {180 - math.degrees(min_inc):.4g} deg",
-        )
-    regions_raw = c.table(doc, "regions", set(PARAMETERS))
-    regions: list[tuple[str, int]] = []
-    for key, value in regions_raw.items():
-        field = f"regions.{key}"
-        n = _integer(c, field, value, 1, 1000)
-        if n is None:
-            continue
-        d = envelope.get(key)
-        if d is None:
-            if key not in env_raw:
-                c.add(
-                    field,
-                    key,
-                    f"a region axis must be sampled in [envelope]; sampled: "
-                    f"{sorted(envelope) or 'none'}",
-                )
-            continue
-        if d.kind == "fixed" or d.width <= 0:
-            c.add(field, key, f"a region axis needs a range in [envelope], not {d.describe()}")
-            continue
-        regions.append((key, n))
-
-    crit = c.table(doc, "criteria", _CRITERIA)
-    settle_band = _number(
-        c, "criteria.settle_band", crit.get("settle_band", 0.1), lo=0, lo_open=True, hi=1
-    )
-    settle_within = _time(crit, "criteria.settle_within", "settle_within", horizon or 400.0)
-    if settle_within is not None and horizon is not None and settle_within > horizon:
-        c.add(
-            "criteria.settle_within",
-            crit.get("settle_within"),
-            "expected a time ≤ scenario.horizon",
-        )
-    max_overshoot = math.inf
-    if "max_overshoot" in crit:
-        max_overshoot = _number(c, "criteria.max_overshoot", crit["max_overshoot"], lo=0) or 0.0
-    max_abs_err = 0.5
-    if "max_abs_err" in crit:
-        v = c.run(parse_quantity, crit["max_abs_err"], "angle", field="criteria.max_abs_err")
-        if v is not None and v <= 0:
-            c.add("criteria.max_abs_err", crit["max_abs_err"], "expected a positive angle")
-        elif v is not None:
-            max_abs_err = v
-    max_sat = _time(crit, "criteria.max_saturated", "max_saturated", math.inf, positive=False)
-
-    cert = c.table(doc, "certify", _CERTIFY)
-    eps = _number(
-        c, "certify.epsilon", cert.get("epsilon", 0.05), lo=0, lo_open=True, hi=1, hi_open=True
-    )
-    delta = _number(
-        c, "certify.delta", cert.get("delta", 1e-2), lo=0, lo_open=True, hi=1, hi_open=True
-    )
-    spc = None
-    if "samples_per_cell" in cert:
-        spc = _integer(c, "certify.samples_per_cell", cert["samples_per_cell"], 0, 10**7)
-    chunk = _integer(c, "certify.chunk", cert.get("chunk", 256), 1, 10**7)
-
-    lmi_raw = c.table(doc, "lmi", _LMI)
-    from bpicert.shared.lmi.result import NOTIONS
-
-    notions: tuple[str, ...] = ()
-    if "notions" in lmi_raw:
-        raw = lmi_raw["notions"]
-        notions = () if raw == [] else _names(c, "lmi.notions", raw, tuple(NOTIONS))
-    tol = _number(c, "lmi.tol", lmi_raw.get("tol", 1e-4), lo=1e-8, hi=0.1)
-    batch = _integer(c, "lmi.batch", lmi_raw.get("batch", 4), 1, 1000)
-
+    envelope = _envelope(c, env_raw)
+    _delay_source(c, tool, env_raw)
+    _controlled(c, nominal, envelope)
+    _inclination_domain(c, nominal, envelope, min_inc)
+    regions = _regions(c, c.table(doc, "regions", set(PARAMETERS)), envelope, env_raw)
+    criteria = _criteria(c, c.table(doc, "criteria", _CRITERIA), horizon)
+    certify = _certify(c, c.table(doc, "certify", _CERTIFY))
+    lmi = _lmi(c, c.table(doc, "lmi", _LMI))
     if c.errors:
         raise SpecErrors(c.errors)
-
     spec = JobSpec(
         name=str(name),
         seed=int(seed),  # type: ignore[arg-type]
@@ -530,40 +630,22 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
         controller=controller,
         nominal=MappingProxyType(nominal),
         envelope=MappingProxyType(envelope),
-        regions=tuple(regions),
+        regions=regions,
         compensator_terms=int(nc),  # type: ignore[arg-type]
         saturate=bool(saturate),
         init=str(init),
         horizon=float(horizon),  # type: ignore[arg-type]
         dt_out=float(dt_out),  # type: ignore[arg-type]
         min_inclination=min_inc,
-        criteria=Criteria(
-            float(settle_band),
-            float(settle_within),
-            float(max_overshoot),  # type: ignore[arg-type]
-            max_abs_err,
-            float(max_sat),
-        ),  # type: ignore[arg-type]
-        certify=Certify(float(eps), float(delta), spc, int(chunk)),  # type: ignore[arg-type]
-        lmi=LmiConfig(notions, float(tol), int(batch)),  # type: ignore[arg-type]
+        criteria=criteria,
+        certify=certify,
+        lmi=lmi,
         text=text,
         sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
         source=source,
     )
-    if max_work is not None and spec.work() > max_work:
-        driver = "certify.samples_per_cell" if spc is not None else "certify.epsilon"
-        raise SpecErrors(
-            [
-                SpecError(
-                    driver,
-                    f"{spec.work():.3g} units of work ({spec.n_cells} cells × "
-                    f"{spec.samples_per_cell} samples × {spec.horizon / spec.dt_out:g} steps × "
-                    f"{len(spec.fidelity)} fidelities × {len(spec.controller)} controllers)",
-                    f"at most {max_work:.3g}: fewer samples or cells, a shorter horizon "
-                    "or a larger dt_out",
-                )
-            ]
-        )
+    if max_work is not None:
+        _check_work(spec, max_work)
     return spec
 
 
