@@ -1,4 +1,4 @@
-"""``bpicert lmi``: table, JSON contract, unavailable notions, one-line errors."""
+"""``bpicert lmi``: table, JSON contract, one-line errors."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import json
 import pytest
 
 from bpicert.services.cli import main
-from bpicert.shared.lmi.result import NOTIONS
 
 
 def _json(capsys: pytest.CaptureFixture[str], *args: str) -> list[dict]:
@@ -37,14 +36,6 @@ def test_delay_notion_gets_the_quadratic_bound(capsys: pytest.CaptureFixture[str
     assert row["delay_beta_bar_rad"] == pytest.approx(1.1464)
     rows = _json(capsys, "--notion", "delay-margin", "--beta-max", "0.5 rad")
     assert rows[0]["delay_beta_bar_rad"] == pytest.approx(0.5)
-
-
-def test_missing_module_shows_unavailable(capsys: pytest.CaptureFixture[str],
-                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(NOTIONS, "falsify-rate", "bpicert.shared.lmi._not_built:falsify_rate")
-    rows = _json(capsys, "--notion", "falsify-rate")
-    assert rows[0]["status"] == "unavailable"
-    assert rows[0]["beta_max_rad"] is None
 
 
 def test_table_reads_like_table2(capsys: pytest.CaptureFixture[str]) -> None:

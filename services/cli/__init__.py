@@ -58,17 +58,7 @@ class _LazyGroup(click.Group):
             return None
         target, short = COMMANDS[cmd_name]
         module, attr = target.split(":")
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-
-            @click.command(cmd_name, help=f"{short} (not available in this build)")
-            def _missing() -> None:
-                raise click.ClickException(f"'{cmd_name}' is not available in this build")
-
-            return _missing
+        mod = importlib.import_module(module)
         cmd: click.Command = getattr(mod, attr)
         if cmd.short_help is None:
             cmd.short_help = short

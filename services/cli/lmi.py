@@ -47,21 +47,15 @@ def _run_all(loop: Any, names: list[str], beta_max: float | None) -> list[dict[s
     delay_beta: float | None = beta_max
     for name in names:
         row: dict[str, Any] = {"notion": name}
-        try:
-            if name.startswith("delay-"):
-                if delay_beta is None:
-                    q = run("quadratic-polytope")
-                    delay_beta = q.beta_max_rad if math.isfinite(q.beta_max_rad) else 0.0
-                res = certify(name, loop, beta_max=delay_beta)
-            elif beta_max is not None:
-                res = certify(name, loop, beta_max=beta_max)
-            else:
-                res = run(name)
-        except ModuleNotFoundError as exc:
-            row.update(status="unavailable", beta_max_rad=None, p_bar=None, solve_time_s=None,
-                       message=f"module {exc.name} not in this build")
-            rows.append(row)
-            continue
+        if name.startswith("delay-"):
+            if delay_beta is None:
+                q = run("quadratic-polytope")
+                delay_beta = q.beta_max_rad if math.isfinite(q.beta_max_rad) else 0.0
+            res = certify(name, loop, beta_max=delay_beta)
+        elif beta_max is not None:
+            res = certify(name, loop, beta_max=beta_max)
+        else:
+            res = run(name)
         row.update(
             status=res.status.value,
             beta_max_rad=_finite(res.beta_max_rad),

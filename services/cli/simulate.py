@@ -205,14 +205,7 @@ def simulate(**kw: Any) -> None:
     except SpecError as exc:  # name the flag, not the dataclass field
         raise SpecError(f"--{exc.field.replace('_', '-')}", exc.value, exc.allowed) from None
     batch = Batch.from_scalars(1, **values, **gains)
-    try:
-        result = run(kw["fidelity"], batch, options)
-    except ModuleNotFoundError as exc:
-        if exc.name != "bpicert.shared.sim.hfm":
-            raise
-        raise SpecError(
-            "--fidelity", "hfm", "the HFM is not available in this build; use lfm"
-        ) from None
+    result = run(kw["fidelity"], batch, options)
 
     params = {f"{k}_{_SI_UNITS[k]}": v for k, v in values.items()}
     params.update(gains)

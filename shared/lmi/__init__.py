@@ -49,8 +49,7 @@ PAPER_TABLE2_LOOP = AzimuthLoop(build_rate=paper.TABLE2_BUILD_RATE)
 def notion_function(name: str) -> Any:
     """The function registered for ``name``.
 
-    Raises SpecError for an unknown name and ModuleNotFoundError when the notion's module
-    is not part of this build (the CLI shows those as "unavailable").
+    Raises SpecError for an unknown name.
     """
     if name not in NOTIONS:
         raise SpecError("notion", name, "one of " + ", ".join(NOTIONS))
