@@ -12,6 +12,7 @@ import textwrap
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -285,3 +286,89 @@ def reference_certificate(
         return out
     finally:
         pm.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# a real browser: Debian's headless Chromium driven by Playwright (no browser download here)
+
+#: the flags that work on a machine with no network beyond loopback (background services
+#: would otherwise keep dialling out and failing); Playwright adds --headless and a fresh
+#: temporary --user-data-dir per launch
+CHROMIUM_FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+#: where the browser tests leave their screenshots (besides each test's tmp dir)
+SCREENSHOTS = Path(os.environ.get("BPICERT_SCREENSHOTS", REPO / "build" / "screenshots"))
+
+
+def chromium_path() -> str:
+    """The system Chromium, or a failure that says how to get it (never a skip)."""
+    import shutil
+
+    exe = os.environ.get("BPICERT_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(exe).is_file():
+        pytest.fail(
+            "the browser tests need headless Chromium: `apt-get install -y chromium` "
+            "(Debian; `make test` does it when run as root), or set BPICERT_CHROMIUM to a "
+            "Chromium binary",
+            pytrace=False,
+        )
+    return exe
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    exe = chromium_path()
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_FLAGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+class Page:
+    """A fresh browser context and page that records console errors and page errors."""
+
+    def __init__(self, browser: Any, shots: Path) -> None:
+        self.context = browser.new_context(viewport={"width": 1280, "height": 900})
+        self.page = self.context.new_page()
+        self.errors: list[str] = []
+        self.requests: list[str] = []
+        self.shots = shots
+        self.page.on(
+            "console", lambda msg: self.errors.append(msg.text) if msg.type == "error" else None
+        )
+        self.page.on("pageerror", lambda exc: self.errors.append(f"page error: {exc}"))
+        self.page.on("request", lambda req: self.requests.append(req.url))
+
+    def screenshot(self, name: str, **kw: Any) -> Path:
+        """Save to the test's directory and to :data:`SCREENSHOTS`; return the latter."""
+        import shutil
+
+        self.shots.mkdir(parents=True, exist_ok=True)
+        path = self.shots / f"{name}.png"
+        self.page.screenshot(path=str(path), **kw)
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+        return Path(shutil.copy(path, SCREENSHOTS / path.name))
+
+    def close(self) -> None:
+        self.context.close()
+
+
+@pytest.fixture
+def page(browser: Any, tmp_path: Path) -> Iterator[Page]:
+    p = Page(browser, tmp_path / "screenshots")
+    try:
+        yield p
+    finally:
+        p.close()

@@ -29,7 +29,12 @@ def _num(x: float, digits: int = 4) -> str:
     help="Where to write the PNGs and summary.md (default: DIRECTORY).",
 )
 @click.option("--no-figures", is_flag=True, help="Only print the terminal summary.")
-def report(directory: Path, out: Path | None, no_figures: bool) -> int:
+@click.option(
+    "--html",
+    is_flag=True,
+    help="Write one self-contained interactive report.html instead of the PNGs (docs/report.md).",
+)
+def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> int:
     """Summarise a certificate: verdict table, LMI bounds, PNG maps, summary.md."""
     from rich.console import Console
     from rich.table import Table
@@ -39,7 +44,7 @@ def report(directory: Path, out: Path | None, no_figures: bool) -> int:
 
     data = read_certificate(directory)
     console = Console()
-    if no_figures:
+    if no_figures or html:
         summary, rep = summarize(data), None
     else:
         rep = make_report(data, out or directory)
@@ -89,6 +94,10 @@ def report(directory: Path, out: Path | None, no_figures: bool) -> int:
         console.print(f"wrote {rep.markdown}")
         for n in rep.notes:
             console.print(f"note: {n}")
+    if html:
+        from bpicert.shared.report.html import write_html_report
+
+        console.print(f"wrote {write_html_report(data, out or directory)}")
     return 0
 
 
