@@ -30,7 +30,7 @@ from bpicert.services.keys import Keys
 
 ROOT = Path(__file__).resolve().parents[1]
 ZDIR = ROOT / "deploy" / "zenoh"
-ROLES = ("worker", "operator", "service", "router")
+ROLES = ("worker", "operator", "service", "dashboard", "router")
 KEYS = Keys("sec")
 
 pytestmark = [pytest.mark.zenoh]

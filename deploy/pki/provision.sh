@@ -5,7 +5,8 @@
 #   deploy/pki/provision.sh OUT ROUTER_NAME [ROUTER_NAME...]
 #
 #   OUT          directory to create (must not exist); laid out like /etc/bpicert:
-#                  OUT/tls/{ca,router,service,worker,operator}.{pem,key}   OUT/tls/ca.key
+#                  OUT/tls/{ca,router,service,worker,operator,dashboard}.{pem,key}
+#                  OUT/tls/ca.key
 #                  OUT/zenoh-users.txt   OUT/zenoh/*.json5   OUT/bpicert.env
 #   ROUTER_NAME  DNS names or IP addresses the clients (and the other site's router) dial;
 #                they go into the router certificate's subjectAltName. The first one also
@@ -17,7 +18,7 @@
 set -euo pipefail
 
 if [ $# -lt 2 ]; then
-    sed -n '2,17p' "$0" >&2
+    sed -n '2,18p' "$0" >&2
     exit 2
 fi
 out=$1
@@ -56,7 +57,7 @@ issue() {  # role, subjectAltName, extendedKeyUsage
 }
 # the router serves clients and dials the other site's router: both usages
 issue router "$san_router" "serverAuth,clientAuth"
-for role in service worker operator; do
+for role in service worker operator dashboard; do
     issue "$role" "DNS:bpicert-$role" "clientAuth"
 done
 rm -f "$out/tls/ca.srl"
@@ -64,7 +65,7 @@ rm -f "$out/tls/ca.srl"
 endpoint="tls/$1:7447"
 [[ $1 == *:* ]] && endpoint="tls/[$1]:7447"
 : >"$out/zenoh-users.txt"
-for role in worker operator service router; do
+for role in worker operator service dashboard router; do
     password=$(openssl rand -hex 24)
     printf '%s:%s\n' "$role" "$password" >>"$out/zenoh-users.txt"
     declare "pw_$role=$password"
@@ -74,6 +75,7 @@ for src in "$here"/zenoh/*.json5; do
     sed -e "s|CHANGE-ME-worker-password|$pw_worker|" \
         -e "s|CHANGE-ME-operator-password|$pw_operator|" \
         -e "s|CHANGE-ME-service-password|$pw_service|" \
+        -e "s|CHANGE-ME-dashboard-password|$pw_dashboard|" \
         -e "s|CHANGE-ME-router-password|$pw_router|" \
         -e "s|tls/router.bpicert.internal:7447|$endpoint|" \
         "$src" >"$dst"

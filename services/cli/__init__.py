@@ -46,6 +46,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "coordinator": ("bpicert.services.cli.cluster:coordinator", "Run the coordinator daemon."),
     "worker": ("bpicert.services.cli.cluster:worker", "Run worker processes."),
     "aggregator": ("bpicert.services.cli.cluster:aggregator", "Run the aggregator daemon."),
+    "dashboard": (
+        "bpicert.services.cli.dashboard:dashboard",
+        "Serve a read-only web view of a running cluster.",
+    ),
 }
 
 

@@ -1,0 +1,417 @@
+"""``bpicert dashboard`` against real daemons, seen through headless Chromium.
+
+The cluster is conftest's ServiceCluster (router, coordinator, aggregator and workers as
+separate processes); the dashboard is started as ``bpicert dashboard`` like an operator
+would. What the page shows is compared with what the coordinator answered the submit
+(units, samples) and with the certificate on disk. The ACL tests extend
+tests/test_security.py's production-router pattern to the read-only ``dashboard`` role.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import signal
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bpicert.services import client
+from bpicert.services import messages as m
+from bpicert.services.web.feed import progress_update, status_update
+from bpicert.services.web.view import ClusterView
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "jobs" / "smoke.toml"
+
+
+# ---------------------------------------------------------------------------------------------
+# the adapter and the model, without a network
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _job(**kw: Any) -> m.JobStatus:
+    base = dict(
+        job_id="j-0123abcd-0a0b0c",
+        name="j",
+        state="running",
+        units_total=10,
+        units_done=0,
+        samples_total=100,
+        samples_done=0,
+        leased=0,
+        created=1.0,
+    )
+    return m.JobStatus(**{**base, **kw})
+
+
+def test_todays_progress_event_is_read_and_unknown_fields_are_ignored() -> None:
+    ev = m.Progress(
+        job_id="j-0123abcd-0a0b0c",
+        state="running",
+        units_done=3,
+        units_total=9,
+        samples_done=30,
+        samples_total=90,
+    )
+    u = progress_update(ev.to_bytes())
+    assert (u.units_done, u.units_total, u.samples_done, u.leased) == (3, 9, 30, None)
+    # a newer coordinator publishing more must not break the dashboard
+    obj = {**ev.to_obj(), "some_future_field": [1, 2], "units_leased": 2, "requeued": 1}
+    u = progress_update(json.dumps(obj).encode())
+    assert (u.leased, u.requeued) == (2, 1)
+    with pytest.raises(m.MessageError, match="units_done"):
+        progress_update(json.dumps({**obj, "units_done": -1}).encode())
+    with pytest.raises(m.MessageError, match="^v: "):
+        progress_update(json.dumps({**obj, "v": 2}).encode())
+
+
+def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
+    clock = Clock()
+    view = ClusterView(clock=clock)
+    view.worker_seen("w1")
+    view.apply(status_update(_job(leased=3, units_done=2, samples_done=20)), from_status=True)
+    clock.t += 1
+    view.worker_gone("w1")
+    # two leases ended without a result (3 -> 0 leased, one result came in): ≥ 2 re-queued
+    view.apply(status_update(_job(leased=0, units_done=3, samples_done=30)), from_status=True)
+    (j,) = view.snapshot()["jobs"]
+    assert j["requeued_at_least"] == 2
+    assert j["counts"] == {"queued": 7, "leased": 0, "done": 3, "failed": 0}
+    assert any(
+        "back in the queue after worker w1 left" in e["text"] for e in view.snapshot()["log"]
+    )
+    # new leases hide returns, never invent them: 0 -> 2 leased, 1 result
+    clock.t += 1
+    view.apply(status_update(_job(leased=2, units_done=4, samples_done=40)), from_status=True)
+    assert view.snapshot()["jobs"][0]["requeued_at_least"] == 2
+    assert view.snapshot()["jobs"][0]["samples_per_s"] == pytest.approx(10.0)
+    clock.t += 1
+    view.apply(
+        status_update(_job(state="done", leased=0, units_done=10, samples_done=100)),
+        from_status=True,
+    )
+    j = view.snapshot()["jobs"][0]
+    assert j["counts"] == {"queued": 0, "leased": 0, "done": 10, "failed": 0}
+    assert j["eta_s"] is None
+
+
+# ---------------------------------------------------------------------------------------------
+# the dashboard process against a real cluster
+
+
+def get_json(url: str) -> Any:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return json.loads(r.read())
+
+
+def start_dashboard(procs: Any, *args: str) -> str:
+    """``bpicert dashboard ARGS`` on a free loopback port; its URL once it serves."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs.start("dashboard", "dashboard", "--listen", f"127.0.0.1:{port}", *args)
+    url = f"http://127.0.0.1:{port}/"
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            get_json(url + "healthz")
+            return url
+        except OSError:
+            if procs.procs["dashboard"].poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(
+                    "dashboard did not serve: " + procs.tail("dashboard")
+                ) from None
+            time.sleep(0.1)
+
+
+def cell(page: Any, job_id: str, key: str) -> str:
+    return page.locator(f"tr[data-job='{job_id}'] td[data-k={key}]").inner_text()
+
+
+def wait_page(page: Any, js: str, arg: Any = None, timeout: float = 120.0) -> None:
+    page.wait_for_function(js, arg=arg, timeout=timeout * 1000)
+
+
+STATE_IS = """([id, s]) => {
+  const td = document.querySelector(`tr[data-job='${id}'] td[data-k=state]`);
+  return td && td.textContent.startsWith(s);
+}"""
+
+
+def submit(cluster: Any) -> m.SubmitReply:
+    return client.submit(cluster.session, cluster.keys, SMOKE.read_text(), source=str(SMOKE))
+
+
+def check_totals(page: Any, reply: m.SubmitReply) -> None:
+    j = reply.job_id
+    assert cell(page, j, "done") == str(reply.n_units)
+    assert [cell(page, j, k) for k in ("queued", "leased", "failed")] == ["0", "0", "0"]
+    assert cell(page, j, "samples") == f"{reply.n_samples}/{reply.n_samples}"
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_the_dashboard_follows_a_job_to_its_totals_and_links_its_report(
+    cluster: Any, procs: Any, page: Any
+) -> None:
+    cluster.router()
+    cluster.coordinator()
+    cluster.aggregator()
+    url = start_dashboard(
+        procs, "--connect", cluster.endpoint, "--certificates", str(cluster.out), "--poll", "0.25"
+    )
+    cluster.worker(0)
+    cluster.worker(1)
+    p = page.page
+    p.goto(url)
+    wait_page(
+        p, "() => document.querySelector('#workers-connected')?.textContent === '2 connected'"
+    )
+    reply = submit(cluster)
+    wait_page(p, STATE_IS, [reply.job_id, "done"])
+    check_totals(p, reply)
+    final = cluster.status(reply.job_id)
+    assert final.state == "done" and final.units_done == reply.n_units
+    # the report link: made on demand from the certificate the aggregator wrote
+    assert (Path(final.certificate) / "regions.parquet").is_file()
+    assert not (Path(final.certificate) / "report.html").exists()
+    page.screenshot("dashboard-done", full_page=True)
+    with p.context.expect_page() as opened:
+        p.locator(f"tr[data-job='{reply.job_id}'] td[data-k=report] a").click()
+    rp = opened.value
+    rp.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    assert rp.title() == "bpicert report: smoke"
+    assert rp.locator("[data-panel] rect.cell").count() == 4  # 2 cells × LFM × BPI, PI
+    assert not (Path(final.certificate) / "report.html").exists(), "it wrote into the certificate"
+    assert page.errors == []
+    # read-only: nothing but GET is served
+    req = urllib.request.Request(url + "api/state", method="POST", data=b"{}")
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=5)
+    assert err.value.code == 405
+    err.value.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_the_dashboard_follows_a_job_through_a_sigkilled_worker(
+    cluster: Any, procs: Any, page: Any
+) -> None:
+    cluster.router()
+    cluster.coordinator()
+    cluster.aggregator()
+    url = start_dashboard(procs, "--connect", cluster.endpoint, "--poll", "0.25")
+    # worker 0 takes a unit and never finishes it (each unit sleeps 60 s)
+    cluster.worker(0, env={"BPICERT_TEST_UNIT_SLEEP": "60"})
+    p = page.page
+    p.goto(url)
+    reply = submit(cluster)
+    j = reply.job_id
+    wait_page(
+        p,
+        "(id) => Number(document.querySelector(`tr[data-job='${id}'] td[data-k=leased]`)"
+        "?.textContent) >= 1",
+        j,
+        timeout=60,
+    )
+    procs.procs["worker-0"].send_signal(signal.SIGKILL)
+    procs.procs["worker-0"].wait(10)
+    # the dashboard sees the worker go and its unit come back to the queue
+    wait_page(
+        p,
+        "(id) => document.querySelector(`tr[data-job='${id}'] td[data-k=requeued]`)"
+        "?.textContent.startsWith('≥')",
+        j,
+        timeout=30,
+    )
+    assert cell(p, j, "leased") == "0" and int(cell(p, j, "requeued").split()[-1]) >= 1
+    assert int(cell(p, j, "queued")) == reply.n_units - int(cell(p, j, "done"))
+    log = p.locator("#log").inner_text()
+    assert "gone (the coordinator re-queues what it held)" in log
+    assert "back in the queue after worker" in log
+    assert p.locator("#workers-connected").inner_text() == "0 connected"
+    page.screenshot("dashboard-killed-worker", full_page=True)
+    # a replacement finishes the job; the counts end at the job's totals
+    cluster.worker(1)
+    wait_page(p, STATE_IS, [j, "done"])
+    check_totals(p, reply)
+    assert int(cell(p, j, "requeued").split()[-1]) >= 1
+    page.screenshot("dashboard-killed-worker-done", full_page=True)
+    assert page.errors == []
+
+
+# ---------------------------------------------------------------------------------------------
+# the dashboard role under the production ACL
+
+
+def _security() -> Any:
+    """tests/test_security.py's PKI, config and router helpers (one source of them)."""
+    spec = importlib.util.spec_from_file_location(
+        "_bpicert_test_security", REPO / "tests" / "test_security.py"
+    )
+    assert spec is not None and spec.loader is not None
+    if spec.name in sys.modules:
+        return sys.modules[spec.name]
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up while being made
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_the_dashboard_role_reads_status_events_and_presence_but_cannot_act(
+    tmp_path: Path,
+) -> None:
+    sec = _security()
+    pki = sec.make_pki(tmp_path / "pki")
+    port = sec.free_port()
+    conf, _ = sec.materialize("router-secure.json5", pki, listen=[f"tls/localhost:{port}"])
+    router = sec.start_router(sec.write_config(conf, tmp_path / "router.json5"))
+    keys = sec.KEYS
+    try:
+        env = sec.Secure(pki, port, router)
+        sec.open_client(env.client("service")).close()
+        svc = sec.Service(env.client("service"))
+        try:
+            with (
+                sec.open_client(env.client("dashboard")) as dash,
+                sec.open_client(env.client("operator")) as op,
+                sec.open_client(env.client("worker")) as worker,
+            ):
+                # granted: status, events, presence
+                assert sec.get_until(dash, keys.status) == [b"ok"]
+                events: list[bytes] = []
+                sub = dash.declare_subscriber(
+                    keys.events("**"), lambda s: events.append(s.payload.to_bytes())
+                )
+
+                def published() -> bool:
+                    svc.session.put(keys.events("j1"), b"progress")
+                    return b"progress" in events
+
+                assert sec.wait_for(published)
+                seen: list[str] = []
+                token = worker.liveliness().declare_token(keys.worker_token("w1"))
+                alive = svc.session.liveliness().declare_token(
+                    keys.service_token("coordinator", "c1")
+                )
+                lsubs = [
+                    dash.liveliness().declare_subscriber(
+                        k, lambda s: seen.append(str(s.key_expr)), history=True
+                    )
+                    for k in (keys.worker_token("*"), keys.service_token("*", "*"))
+                ]
+                assert sec.wait_for(
+                    lambda: (
+                        {keys.worker_token("w1"), keys.service_token("coordinator", "c1")}
+                        <= set(seen)
+                    )
+                )
+                # refused: everything that acts (the operator's submit shows it is served)
+                assert sec.get_until(op, keys.submit) == [b"ok"]
+                before = list(svc.seen)
+                for key in (
+                    keys.submit,
+                    keys.cancel,
+                    keys.lease,
+                    keys.renew,
+                    keys.done,
+                    keys.result,
+                ):
+                    assert sec.get_once(dash, key) == [], key
+                assert sec.get_once(dash, f"{keys.prefix}/coord/release") == []
+                assert sec.get_once(dash, f"{keys.prefix}/**") == []
+                assert svc.seen == before, "a denied query reached the service"
+                # it cannot publish events nor a wake-up, nor pose as a worker or a service
+                op_events: list[bytes] = []
+                op_sub = op.declare_subscriber(
+                    keys.events("**"), lambda s: op_events.append(s.payload.to_bytes())
+                )
+                dash.put(keys.events("j1"), b"forged")
+                dash.put(keys.work, b"forged-wake")
+                fake_worker = dash.liveliness().declare_token(keys.worker_token("fake"))
+                fake_coord = dash.liveliness().declare_token(
+                    keys.service_token("coordinator", "fake")
+                )
+                fake_q = dash.declare_queryable(keys.status, lambda q: q.reply(q.key_expr, b"fake"))
+
+                def next_event() -> bool:
+                    svc.session.put(keys.events("j2"), b"progress-2")
+                    return b"progress-2" in op_events
+
+                assert sec.wait_for(next_event)
+                time.sleep(0.5)  # let anything forged arrive, if the router let it through
+                assert b"forged" not in op_events
+                tokens = [t for t, _ in svc.tokens]
+                assert keys.worker_token("w1") in tokens and keys.worker_token("fake") not in tokens
+                assert sec.get_until(op, keys.status) == [b"ok"]
+                with sec.open_client(env.client("service")) as other:
+                    live = [
+                        str(r.ok.key_expr)
+                        for r in other.liveliness().get(f"{keys.prefix}/alive/**", timeout=1.5)
+                        if r.ok
+                    ]
+                assert keys.service_token("coordinator", "fake") not in live
+                for d in (fake_q, fake_coord, fake_worker, op_sub, sub, token, alive, *lsubs):
+                    d.undeclare()
+        finally:
+            svc.close()
+    finally:
+        sec.stop(router)
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_bpicert_dashboard_on_dashboard_credentials_behind_the_secure_router(
+    procs: Any, tmp_path: Path, page: Any
+) -> None:
+    """The real daemons on service credentials, the dashboard on its own: it sees the
+    services and gets its status queries answered (what it may not do is the test above)."""
+    sec = _security()
+    pki = sec.make_pki(tmp_path / "pki")
+    port = sec.free_port()
+    endpoint = f"tls/localhost:{port}"
+    conf, _ = sec.materialize("router-secure.json5", pki, listen=[endpoint])
+    cfg = tmp_path / "cfg"
+    cfg.mkdir()
+
+    def client_file(role: str) -> Path:
+        c, _ = sec.materialize(f"client-{role}.json5", pki, connect=[endpoint])
+        return sec.write_config(c, cfg / f"{role}.json5")
+
+    procs.start("router", "router", "--config", str(sec.write_config(conf, cfg / "router.json5")))
+    procs.wait_event("router", "ready")
+    service = ["--connect", endpoint, "--config", str(client_file("service"))]
+    procs.start("coordinator", "coordinator", *service, "--state", str(tmp_path / "state"))
+    procs.start("aggregator", "aggregator", *service, "--out", str(tmp_path / "out"))
+    procs.wait_event("coordinator", "ready")
+    procs.wait_event("aggregator", "ready")
+    dash_cfg = client_file("dashboard")
+    url = start_dashboard(procs, "--connect", endpoint, "--config", str(dash_cfg), "--poll", "0.25")
+    p = page.page
+    p.goto(url)
+    wait_page(
+        p,
+        "() => { const t = document.querySelector('#status')?.textContent || '';"
+        " return /services: aggregator, coordinator/.test(t) && /status [0-9.]+ s ago/.test(t); }",
+        timeout=30,
+    )
+    state = get_json(url + "api/state")
+    assert state["status_error"] is None and state["connected"] is True
+    assert page.errors == []
