@@ -7,7 +7,7 @@ JOB    ?= jobs/quickstart.toml
 # workers for `make run`; the embedded cluster defaults to the number of cores
 WORKERS ?=
 
-.PHONY: run test bench lint clean setup setup-test
+.PHONY: run test bench lint clean setup setup-test chromium
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,11 +25,27 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 setup: $(VENV)/.installed
 setup-test: $(VENV)/.installed-test
 
+# The browser tests drive Debian's Chromium through Playwright (which cannot download a
+# browser here). Installed when missing and we can (root with apt, as CI is); otherwise
+# say how. The tests themselves fail, never skip, without it. BPICERT_CHROMIUM overrides.
+CHROMIUM ?= $(or $(BPICERT_CHROMIUM),/usr/bin/chromium)
+chromium:
+	@if [ -x "$(CHROMIUM)" ]; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "installing Debian's chromium for the browser tests"; \
+		export DEBIAN_FRONTEND=noninteractive; \
+		apt-get install -y -q chromium >/dev/null 2>&1 || \
+		{ apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null; } || \
+		echo "warning: could not install chromium; the browser tests will fail"; \
+	else \
+		echo "warning: no $(CHROMIUM): the browser tests need it (sudo apt-get install -y chromium, or set BPICERT_CHROMIUM)"; \
+	fi
+
 run: $(VENV)/.installed
 	$(BIN)/bpicert run $(JOB) $(if $(WORKERS),--workers $(WORKERS))
 	$(BIN)/bpicert report certificates/$(basename $(notdir $(JOB)))
 
-test: $(VENV)/.installed-test
+test: $(VENV)/.installed-test chromium
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: $(VENV)/.installed-test

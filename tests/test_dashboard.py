@@ -415,3 +415,110 @@ def test_bpicert_dashboard_on_dashboard_credentials_behind_the_secure_router(
     state = get_json(url + "api/state")
     assert state["status_error"] is None and state["connected"] is True
     assert page.errors == []
+
+
+@pytest.mark.zenoh
+def test_the_dashboard_shows_what_a_richer_progress_event_carries(
+    cluster: Any, procs: Any, page: Any
+) -> None:
+    """The fields docs/report.md §5 asks the coordinator for, published by this test in
+    the coordinator's place: exact counts and re-queues, holdings, failed units with their
+    errors, and the live cell map with samples done / needed, failures and bound vs ε."""
+    import threading
+
+    from scipy.stats import beta
+
+    from bpicert.shared.mc.pipeline import parse_spec
+
+    cluster.router()
+    url = start_dashboard(procs, "--connect", cluster.endpoint, "--poll", "0.25")
+    spec_text = SMOKE.read_text()
+    spec = parse_spec(spec_text)
+    job_id = "smoke-0123abcd-0a0b0c"
+    cells = [
+        {"cell": 0, "fidelity": "lfm", "controller": "bpi", "n": 8, "failures": 0},
+        {"cell": 1, "fidelity": "lfm", "controller": "bpi", "n": 4, "failures": 1},
+        {"cell": 0, "fidelity": "lfm", "controller": "pi", "n": 0, "failures": 0},
+        {"cell": 1, "fidelity": "lfm", "controller": "pi", "n": 8, "failures": 3},
+    ]
+    event = {
+        **m.Progress(
+            job_id=job_id,
+            state="running",
+            units_done=4,
+            units_total=9,
+            samples_done=20,
+            samples_total=32,
+        ).to_obj(),
+        "name": "smoke",
+        "units_leased": 2,
+        "units_queued": 2,
+        "units_failed": 1,
+        "requeued": 3,
+        "workers": {"w-a": ["sim/c000/lfm/pi/k00", "sim/c001/lfm/pi/k01"]},
+        "failed_units": [
+            {"unit_id": "sim/c001/lfm/bpi/k01", "error": "RuntimeError: boom", "attempts": 3}
+        ],
+        "cells": cells,
+        "spec": spec_text,
+    }
+    session = cluster.session
+    token = session.liveliness().declare_token(cluster.keys.worker_token("w-a"))
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.is_set():
+            session.put(cluster.keys.events(job_id), json.dumps(event).encode())
+            stop.wait(0.2)
+
+    pub = threading.Thread(target=publish)
+    pub.start()
+    try:
+        p = page.page
+        p.goto(url)
+        wait_page(
+            p, "() => document.querySelectorAll('[data-live] rect.cell').length === 4", timeout=30
+        )
+        assert [cell(p, job_id, k) for k in ("queued", "leased", "done", "failed")] == [
+            "2",
+            "2",
+            "4",
+            "1",
+        ]
+        assert cell(p, job_id, "requeued") == "3"
+        assert "RuntimeError: boom" in p.locator("table.failed").inner_text()
+        wait_page(
+            p,
+            "() => (document.querySelector('table.workers')?.textContent || '')"
+            ".includes('sim/c000/lfm/pi/k00')",
+            timeout=10,
+        )
+        level = 1 - spec.delta_cell
+        for c in cells:
+            panel = p.locator(f"[data-live='{c['fidelity']}/{c['controller']}'] rect.cell")
+            for i in range(panel.count()):
+                panel.nth(i).hover()
+                title, rows = tip_rows_of(p)
+                if title.startswith(f"cell {c['cell']} "):
+                    break
+            assert rows["n"].startswith(f"{c['n']} of {spec.samples_per_cell} ")
+            assert rows["failures"] == str(c["failures"])
+            n, k = c["n"], c["failures"]
+            hi = 1.0 if n == 0 or k == n else float(beta.ppf(1 - (1 - level) / 2, k + 1, n - k))
+            shown = float(rows["bound"].split()[0])
+            assert shown == pytest.approx(hi, rel=1e-3), (c, rows["bound"])
+            assert rows["bound"].endswith(f"ε = {spec.certify.epsilon:g}")
+        assert page.errors == []
+        page.screenshot("dashboard-live-map", full_page=True)
+    finally:
+        stop.set()
+        pub.join(5)
+        token.undeclare()
+
+
+def tip_rows_of(page: Any) -> tuple[str, dict[str, str]]:
+    tip = page.locator("#tip")
+    rows = {
+        tr.get_attribute("data-k"): tr.locator("td").inner_text() for tr in tip.locator("tr").all()
+    }
+    return tip.locator(".tip-title").inner_text(), rows

@@ -174,6 +174,8 @@ def test_hovering_every_cell_shows_the_numbers_of_regions_parquet(
         assert rows["lmi"] == ("yes" if row.lmi_certified else "no")
     assert len(seen) == 16
     assert page.errors == [] and refused == []
+    p.evaluate("window.scrollTo(0, 0)")
+    p.locator("[data-panel='lfm/bpi'] rect.cell").nth(1).hover()
     page.screenshot("report-hover")
 
 

@@ -288,6 +288,7 @@ class ClusterView:
                     "hi": hi,
                     "epsilon": spec.certify.epsilon,
                     "axes": [PARAMETERS[a].name for a, _ in spec.regions],
+                    "units": [field_factor(a)[1] for a, _ in spec.regions],
                 }
             )
         return out

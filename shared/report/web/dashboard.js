@@ -5,7 +5,6 @@
   const app = document.getElementById("app");
   const up = (s) => String(s).toUpperCase();
   let selected = null;
-  let lastCells = "";
   let failures = 0;
 
   const head = h("header", {}, app);
@@ -47,7 +46,7 @@
     for (const j of S.jobs) {
       const tr = h("tr", { "data-job": j.job_id, class: j.job_id === selected ? "sel" : "" }, tb);
       const a = h("a", { href: "#", "data-select": j.job_id }, h("td", {}, tr), j.job_id);
-      a.addEventListener("click", (ev) => { ev.preventDefault(); selected = j.job_id; lastCells = ""; draw(S); });
+      a.addEventListener("click", (ev) => { ev.preventDefault(); selected = j.job_id; draw(S); });
       h("td", {}, tr, j.name);
       h("td", { "data-k": "state", class: `state-${j.state}` }, tr, j.state + (j.reason ? `: ${j.reason}` : ""));
       h("td", {}, tr).appendChild(bar(j.counts, j.units_total));
@@ -75,15 +74,18 @@
       h("h3", {}, card, `${up(fid)} × ${up(ctrl)}`);
       const axes = cs[0].axes;
       const lo = (d) => Math.min(...cs.map((c) => c.b[d][0])), hi = (d) => Math.max(...cs.map((c) => c.b[d][1]));
-      const x = axes.length ? { label: axes[0], lo: lo(0), hi: hi(0) } : { label: "", lo: 0, hi: 1 };
-      const y = axes.length > 1 ? { label: axes[1], lo: lo(1), hi: hi(1) } : null;
+      const units = cs[0].units;
+      const label = (d) => axes[d] + (units[d] ? ` [${units[d]}]` : "");
+      const x = axes.length ? { label: label(0), lo: lo(0), hi: hi(0) } : { label: "", lo: 0, hi: 1 };
+      const y = axes.length > 1 ? { label: label(1), lo: lo(1), hi: hi(1) } : null;
       BP.cellMap(card, {
         x, y, width: 460, height: 300,
         cells: cs.map((c, i) => {
           const frac = Math.min(1, c.n / Math.max(1, c.needed));
+          // a failure is a counterexample: the cell is violated whatever comes next
+          // (docs/statistics.md); no failure in n_required samples certifies it
           let fill = `rgba(31,119,180,${0.12 + 0.7 * frac})`;
-          if (c.k > 0 && c.lo > c.epsilon) fill = BP.COLOURS.violated;
-          else if (c.k > 0) fill = "#e6a0a0";
+          if (c.k > 0) fill = BP.COLOURS.violated;
           else if (c.n >= c.n_required) fill = BP.COLOURS.certified;
           return {
             key: `${key}/${i}`, fill, text: `${c.n}/${c.needed}`,
@@ -94,7 +96,7 @@
           const c = cell.c;
           h("div", { class: "tip-title" }, el, `cell ${c.cell} · ${up(c.fidelity)} × ${up(c.controller)}`);
           BP.kv(el, [
-            ...c.axes.map((a, d) => [a, a, `${fmt(c.b[d][0])} – ${fmt(c.b[d][1])}`]),
+            ...c.axes.map((a, d) => [a, a, `${fmt(c.b[d][0])} – ${fmt(c.b[d][1])}${c.units[d] ? " " + c.units[d] : ""}`]),
             ["n", "samples done", `${c.n} of ${c.needed} (${c.n_required} needed to certify)`],
             ["failures", "failures", String(c.k)],
             ["bound", "failure rate bound", `${fmt(c.hi, 4)} vs ε = ${fmt(c.epsilon)}`],
@@ -102,13 +104,19 @@
         }),
         onLeave: () => BP.untip(),
       });
+      const legend = h("div", { class: "legend" }, card);
+      for (const [col, text] of [["rgba(31,119,180,0.5)", "running: shade = samples done of planned"],
+        [BP.COLOURS.violated, "violated (a failure)"], [BP.COLOURS.certified, "certified (no failure in the samples needed)"]]) {
+        const s = h("span", {}, legend);
+        h("i", { class: "swatch", style: `background:${col}` }, s);
+        s.appendChild(document.createTextNode(text));
+      }
     }
   }
 
   function renderJob(S) {
     const j = S.jobs.find((x) => x.job_id === selected) || S.jobs.find((x) => x.state === "running") || S.jobs[0];
     if (!j) { jobEl.replaceChildren(); return; }
-    const cellsKey = JSON.stringify(j.cells);
     jobEl.replaceChildren();
     h("h2", {}, jobEl, `Job ${j.job_id}`);
     const c = j.counts;
@@ -134,7 +142,6 @@
     else h("p", { class: "hint", id: "cells" }, jobEl, j.state === "running"
       ? "This coordinator does not publish per-cell progress yet (docs/report.md §5)."
       : j.report ? "Finished: see its report." : "No per-cell progress published.");
-    lastCells = cellsKey;
   }
 
   function renderWorkers(S) {
