@@ -108,6 +108,41 @@ def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
     assert j["eta_s"] is None
 
 
+@pytest.mark.parametrize(
+    ("args", "field"),
+    [
+        (["--listen", "nonsense"], "--listen"),
+        (["--listen", "127.0.0.1:70000"], "--listen"),
+        (["--poll", "0"], "--poll"),
+        (["--connect", "nowhere"], "--connect"),
+    ],
+)
+def test_bad_dashboard_flags_are_one_line_exit_2(
+    args: list[str], field: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bpicert.services.cli import main
+
+    assert main(["dashboard", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {field}: got "), err
+
+
+def test_a_taken_listen_address_is_refused_before_anything_starts(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import socket
+
+    from bpicert.services.cli import main
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = f"127.0.0.1:{s.getsockname()[1]}"
+        assert main(["dashboard", "--listen", taken]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"error: --listen: got '{taken}'; a free address")
+
+
 # ---------------------------------------------------------------------------------------------
 # the dashboard process against a real cluster
 
