@@ -335,3 +335,70 @@ def test_html_of_a_missing_certificate_is_one_line_and_writes_nothing(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: certificate")
     assert not out.exists()
+
+
+def test_the_lmi_outline_is_the_boundary_of_the_union_of_cells(report: Path, page: Any) -> None:
+    """BP.outline (the page's code) on boxes whose union boundary is known by hand."""
+    p = page.page
+    open_report(p, report)
+
+    def outline(boxes: list[list[float]]) -> list[tuple[str, float, float, float, float]]:
+        segs = p.evaluate("(b) => BP.outline(b)", boxes)
+        return sorted((s["side"], s["x0"], s["y0"], s["x1"], s["y1"]) for s in segs)
+
+    # two unit squares side by side: no edge at x = 1
+    assert outline([[0, 1, 0, 1], [1, 2, 0, 1]]) == sorted(
+        [
+            ("left", 0, 0, 0, 1),
+            ("bottom", 0, 0, 1, 0),
+            ("top", 0, 1, 1, 1),
+            ("right", 2, 0, 2, 1),
+            ("bottom", 1, 0, 2, 0),
+            ("top", 1, 1, 2, 1),
+        ]
+    )
+    # a tall cell beside a short one: only the upper half of x = 1 is boundary
+    segs = outline([[0, 1, 0, 2], [1, 2, 0, 1]])
+    at_x1 = [s for s in segs if s[0] in ("left", "right") and s[1] == 1]
+    assert at_x1 == [("right", 1, 1, 1, 2)]
+    # a big cell beside two refined halves: nothing at x = 2, and the halves' shared
+    # edge at y = 1 is interior
+    segs = outline([[0, 2, 0, 2], [2, 3, 0, 1], [2, 3, 1, 2]])
+    assert not [s for s in segs if s[1] == 2 and s[3] == 2]
+    assert not [s for s in segs if s[0] in ("top", "bottom") and s[2] == 1]
+    assert page.errors == []
+
+
+def test_a_report_embeds_at_most_the_most_severe_trajectories(
+    cert: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, page: Any
+) -> None:
+    import bpicert.shared.report.html as html_mod
+    from bpicert.shared.mc.certificate import read_certificate
+
+    monkeypatch.setattr(html_mod, "MAX_TRAJECTORIES", 1)
+    data = read_certificate(cert)
+    path = html_mod.write_html_report(data, tmp_path / "capped")
+    payload = embedded(path)
+    reg = regions(cert)
+    for panel in payload["panels"]:
+        rows = reg[(reg.fidelity == panel["fidelity"]) & (reg.controller == panel["controller"])]
+        assert len(panel["trajectories"]) == min(1, int(rows.worst_sample.notna().sum()))
+        if panel["trajectories"]:
+            (key,) = panel["trajectories"]
+            (kept,) = [c for c in panel["cells"] if c["key"] == key]
+            sev = rows.worst_severity.astype(float)
+            assert kept["worst"]["severity"] in (None, sev.max())  # None: inf (diverged)
+    # a cell whose trajectory was left out says so when clicked
+    p = page.page
+    open_report(p, path)
+    hfm = payload["panels"][2]
+    left_out = [c for c in hfm["cells"] if "worst" in c and c["key"] not in hfm["trajectories"]]
+    assert left_out
+    rects = p.locator("[data-panel='hfm/bpi'] rect.cell")
+    for i in range(rects.count()):
+        rects.nth(i).hover()
+        if tip_rows(p)[0].startswith(f"cell {left_out[0]['cell']} "):
+            rects.nth(i).click()
+            break
+    assert p.locator("#not-embedded").count() == 1
+    assert page.errors == []

@@ -48,7 +48,13 @@ __all__ = [
     "write_html_report",
     "disagreements",
     "MAX_POINTS",
+    "MAX_TRAJECTORIES",
 ]
+
+#: worst counterexamples re-simulated and embedded per map, the most severe first: each
+#: costs a simulation at report time and ~7 KB of file (401 points), so a job with
+#: thousands of violated cells would otherwise make a report of tens of MB
+MAX_TRAJECTORIES = 100
 
 #: points per trajectory series in the file: a 400-min horizon at dt_out = 1 min is
 #: 401 points and stays whole; finer outputs are thinned keeping each bucket's extremes
@@ -132,6 +138,10 @@ def _trajectories(data: CertificateData, fid: str, ctrl: str, rows: Any) -> dict
     from bpicert.shared.sim.contract import simulate
 
     bad = rows[rows["worst_sample"].notna()]
+    # the most severe first (a diverged sample's severity is inf), then by cell
+    bad = bad.assign(_sev=bad["worst_severity"].astype(float).fillna(-np.inf))
+    bad = bad.sort_values(["_sev", "cell"], ascending=[False, True], kind="stable")
+    bad = bad.head(MAX_TRAJECTORIES)
     if not len(bad):
         return {"t": [], "series": {}}
     params = {n: bad[f"worst_{p.column}"].astype(float).to_numpy() for n, p in PARAMETERS.items()}
@@ -295,6 +305,7 @@ def report_data(data: CertificateData, *, trajectories: bool = True) -> dict[str
             "controller": list(spec.controller),
             "notions": list(spec.lmi.notions),
             "not_proof": sorted(NOT_CERTIFICATES),
+            "max_trajectories": MAX_TRAJECTORIES,
             "spec": spec.text,
         },
         "axes": axes,

@@ -111,19 +111,27 @@ const BP = (() => {
 
   // The outline of a union of boxes [x0, x1, y0, y1]: every box side minus the parts
   // shared with a neighbouring box of the set. Works for boxes of any sizes (adaptive
-  // cells). Returns [{side, x0, y0, x1, y1}] in data units.
+  // cells). Neighbours are found through an index on each side's coordinate, so the cost
+  // is about linear in the number of boxes. Returns [{side, x0, y0, x1, y1}], data units.
   function outline(boxes) {
+    const key = (v) => Number(v).toPrecision(10);
+    const index = [0, 1, 2, 3].map(() => new Map());
+    boxes.forEach((b, i) => b.forEach((v, k) => {
+      const m = index[k], kk = key(v);
+      if (!m.has(kk)) m.set(kk, []);
+      m.get(kk).push(i);
+    }));
+    // boxes j != i whose coordinate k equals pos: their extent along the side
+    const cut = (i, pos, k, alongX) => (index[k].get(key(pos)) || [])
+      .filter((j) => j !== i && close(boxes[j][k], pos))
+      .map((j) => (alongX ? [boxes[j][0], boxes[j][1]] : [boxes[j][2], boxes[j][3]]));
     const segs = [];
     boxes.forEach((b, i) => {
       const [x0, x1, y0, y1] = b;
-      const others = boxes.filter((_, j) => j !== i);
-      const cut = (pos, hiSide, alongX) => others
-        .filter((o) => close(alongX ? (hiSide ? o[2] : o[3]) : (hiSide ? o[0] : o[1]), pos))
-        .map((o) => (alongX ? [o[0], o[1]] : [o[2], o[3]]));
-      for (const [a, c] of subtract(y0, y1, cut(x0, false, false))) segs.push({ side: "left", x0, x1: x0, y0: a, y1: c });
-      for (const [a, c] of subtract(y0, y1, cut(x1, true, false))) segs.push({ side: "right", x0: x1, x1, y0: a, y1: c });
-      for (const [a, c] of subtract(x0, x1, cut(y0, false, true))) segs.push({ side: "bottom", x0: a, x1: c, y0, y1: y0 });
-      for (const [a, c] of subtract(x0, x1, cut(y1, true, true))) segs.push({ side: "top", x0: a, x1: c, y0: y1, y1 });
+      for (const [a, c] of subtract(y0, y1, cut(i, x0, 1, false))) segs.push({ side: "left", x0, x1: x0, y0: a, y1: c });
+      for (const [a, c] of subtract(y0, y1, cut(i, x1, 0, false))) segs.push({ side: "right", x0: x1, x1, y0: a, y1: c });
+      for (const [a, c] of subtract(x0, x1, cut(i, y0, 3, true))) segs.push({ side: "bottom", x0: a, x1: c, y0, y1: y0 });
+      for (const [a, c] of subtract(x0, x1, cut(i, y1, 2, true))) segs.push({ side: "top", x0: a, x1: c, y0: y1, y1 });
     });
     return segs;
   }

@@ -87,14 +87,18 @@
       `severity ${fmt(c.worst.severity, 4)} (re-simulated from its parameters).`);
     const row = h("div", { class: "worst" }, detail);
     const charts = h("div", { class: "charts" }, row);
+    if (!tr) {
+      h("p", { class: "hint", id: "not-embedded" }, charts,
+        `Trajectory not embedded: a report carries the ${J.max_trajectories} most severe counterexamples of each map (docs/report.md §2).`);
+    }
     const bandFor = (step) => (step === null ? null : [-Math.abs(J.settle_band * step), Math.abs(J.settle_band * step)]);
     const stepOf = (name) => { const q = c.worst.params.find((x) => x.name === name); return q ? q.value : null; };
-    for (const [key, name] of [["inc", "inclination"], ["azi", "azimuth"]]) {
-      const t = tr ? (tr.t || p.t) : [];
+    for (const [key, name] of tr ? [["inc", "inclination"], ["azi", "azimuth"]] : []) {
+      const t = tr.t || p.t;
       h("div", { class: "chart-title" }, charts, `${name} error [deg] — band ±${fmt(J.settle_band)} × step, settle within ${fmt(J.settle_within_min)} min`);
       BP.lineChart(charts, {
         x: { label: "time [min]" }, y: { label: `${name} error [deg]` },
-        series: tr ? [{ x: t, y: tr[key], colour: "#d62728" }] : [],
+        series: [{ x: t, y: tr[key], colour: "#d62728" }],
         band: bandFor(stepOf(key === "inc" ? "step_inc" : "step_azi")),
         vline: { x: J.settle_within_min },
         height: 200,
