@@ -84,7 +84,7 @@ def test_quickstart_certificate_and_report(tmp_path: Path) -> None:
     spec = load_spec(JOBS / "quickstart.toml")
     out = write_certificate(run_local(spec), tmp_path / "quickstart", job_id="test")
     data = read_certificate(out)
-    reg = data.regions
+    reg = data.regions_df
     assert len(reg) == 8 * 2 and (reg.n == spec.samples_per_cell).all()
     # the envelope contains the safe region's boundary
     assert (reg.verdict == "certified").any() and (reg.verdict == "violated").any()

@@ -370,4 +370,4 @@ def test_committed_nightly_baseline_is_consistent_with_the_code() -> None:
     again = merge_units(spec, results)
     import pandas as pd
 
-    pd.testing.assert_frame_equal(again.regions.to_pandas(), data.regions, check_exact=True)
+    pd.testing.assert_frame_equal(again.regions.to_pandas(), data.regions_df, check_exact=True)

@@ -26,7 +26,7 @@ def test_paper_table2_job(tmp_path: Path) -> None:
     # conversions to 4.6533e-3 (0.02 %); quadratic β̄ does not depend on a (time scaling)
     assert spec.nominal["rop"] * spec.nominal["kdls"] == pytest.approx(4.6533e-3, rel=3e-4)
     out = write_certificate(run_local(spec), tmp_path / "t2", job_id="t2")
-    lmi = read_certificate(out).lmi.set_index("notion")
+    lmi = read_certificate(out).lmi_df.set_index("notion")
     for notion, beta in PAPER.items():
         assert lmi.loc[notion, "status"] == "certified"
         assert lmi.loc[notion, "beta_max_rad"] == pytest.approx(beta, abs=2e-4), notion

@@ -21,8 +21,8 @@ def _assert_same_certificate(path: str | Path, reference: Path) -> None:
 
     got, ref = read_certificate(path), read_certificate(reference)
     keys = ["cell", "sample", "fidelity", "controller"]
-    assert not got.samples.duplicated(keys).any(), "a sample appears twice"
-    assert len(got.samples) == len(ref.samples), "samples lost"
+    assert not got.samples_df.duplicated(keys).any(), "a sample appears twice"
+    assert got.n_samples == ref.n_samples, "samples lost"
     assert tables_equal(got, ref)
 
 

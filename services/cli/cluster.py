@@ -315,7 +315,7 @@ def _summary(cert_dir: Path) -> str:
     try:
         from bpicert.shared.report.summary import summarize
     except ImportError:
-        counts = data.regions["verdict"].value_counts()
+        counts = data.regions_df["verdict"].value_counts()
         return f"{len(data.regions)} regions: " + ", ".join(
             f"{counts.get(v, 0)} {v}" for v in ("certified", "violated", "inconclusive")
         )

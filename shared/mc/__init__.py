@@ -15,7 +15,6 @@ Modules: :mod:`.spec`, :mod:`.envelope`, :mod:`.sampling`, :mod:`.criteria`,
 
 from bpicert.shared.mc.pipeline import (
     Certificate,
-    CertificateData,
     JobSpec,
     Unit,
     compute_unit,
@@ -31,7 +30,6 @@ from bpicert.shared.mc.pipeline import (
 
 __all__ = [
     "Certificate",
-    "CertificateData",
     "JobSpec",
     "Unit",
     "compute_unit",

@@ -25,20 +25,21 @@ import ctypes
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 
 from bpicert.shared.errors import SchemaError, SpecError
-from bpicert.shared.mc.merge import Certificate
 from bpicert.shared.mc.spec import JobSpec, parse_spec
 
 __all__ = [
     "SCHEMA_VERSION",
     "FILES",
-    "CertificateData",
+    "Certificate",
     "write_certificate",
     "read_certificate",
     "read_metadata",
@@ -49,20 +50,42 @@ FILES = ("samples", "regions", "lmi")
 _PREFIX = "bpicert."
 
 
-@dataclass(frozen=True)
-class CertificateData:
-    """A certificate read back: pandas DataFrames, the spec, and the file metadata."""
+@dataclass(frozen=True, eq=False)
+class Certificate:
+    """A certificate: its spec and three Arrow tables, in memory or read back from disk.
 
-    samples: Any  # pandas.DataFrame
-    regions: Any
-    lmi: Any
+    :func:`~bpicert.shared.mc.merge.merge_units` makes one (``metadata`` empty, ``path``
+    None); :func:`read_certificate` returns one with the files' ``bpicert.*`` metadata and
+    the directory it came from. Readers that want pandas use the ``*_df`` views, which are
+    converted once, on first use.
+    """
+
     spec: JobSpec
-    metadata: dict[str, str]
-    path: Path
+    samples: pa.Table
+    regions: pa.Table
+    lmi: pa.Table
+    metadata: Mapping[str, str] = field(default_factory=dict)
+    path: Path | None = None
 
     @property
     def n_samples(self) -> int:
-        return len(self.samples)
+        """Trajectories in the certificate (all cells × fidelities × controllers)."""
+        return self.samples.num_rows
+
+    @cached_property
+    def samples_df(self) -> Any:
+        """``samples`` as a pandas DataFrame."""
+        return self.samples.to_pandas()
+
+    @cached_property
+    def regions_df(self) -> Any:
+        """``regions`` as a pandas DataFrame."""
+        return self.regions.to_pandas()
+
+    @cached_property
+    def lmi_df(self) -> Any:
+        """``lmi`` as a pandas DataFrame."""
+        return self.lmi.to_pandas()
 
 
 def _metadata(spec: JobSpec, job_id: str) -> dict[str, str]:
@@ -185,7 +208,7 @@ def _check_version(meta: dict[str, str], where: Path) -> None:
         raise SchemaError(f"{where}: unknown schema version {n}")
 
 
-def read_certificate(directory: str | Path) -> CertificateData:
+def read_certificate(directory: str | Path) -> Certificate:
     """Read a certificate directory back.
 
     Raises
@@ -206,7 +229,7 @@ def read_certificate(directory: str | Path) -> CertificateData:
             "certificate", str(root), f"a certificate directory (missing: {', '.join(absent)})"
         )
     metas = {}
-    frames = {}
+    tables = {}
     for name in FILES:
         path = root / f"{name}.parquet"
         try:
@@ -215,7 +238,7 @@ def read_certificate(directory: str | Path) -> CertificateData:
             raise SchemaError(f"{path}: not a readable Parquet file ({exc})") from None
         _check_version(meta, path)
         metas[name] = meta
-        frames[name] = pq.read_table(path).to_pandas()
+        tables[name] = pq.read_table(path)
     first = metas["samples"]
     for name, meta in metas.items():
         for key in ("job_id", "spec_sha256", "seed"):
@@ -225,11 +248,11 @@ def read_certificate(directory: str | Path) -> CertificateData:
     spec = parse_spec(text, source=str(root / "job.toml"))
     if spec.sha256 != first.get("spec_sha256"):
         raise SchemaError(f"{root}: job.toml does not match the spec the tables were made from")
-    return CertificateData(
-        samples=frames["samples"],
-        regions=frames["regions"],
-        lmi=frames["lmi"],
+    return Certificate(
         spec=spec,
+        samples=tables["samples"],
+        regions=tables["regions"],
+        lmi=tables["lmi"],
         metadata=dict(first),
         path=root,
     )

@@ -8,12 +8,12 @@ construction. Regions rows are one per cell × fidelity × controller (plan orde
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 
 from bpicert.shared.errors import SchemaError, SpecError
+from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import (
     NOT_CERTIFICATES,
@@ -26,22 +26,7 @@ from bpicert.shared.mc.spec import JobSpec
 from bpicert.shared.mc.verdict import cell_verdict, clopper_pearson
 from bpicert.shared.mc.work import cells_of, plan_units, problems_of, rows_to_table
 
-__all__ = ["Certificate", "merge_units"]
-
-
-@dataclass(frozen=True)
-class Certificate:
-    """A complete certificate in memory: the spec and three Arrow tables."""
-
-    spec: JobSpec
-    samples: pa.Table
-    regions: pa.Table
-    lmi: pa.Table
-
-    @property
-    def n_samples(self) -> int:
-        """Trajectories in the certificate (all cells × fidelities × controllers)."""
-        return self.samples.num_rows
+__all__ = ["merge_units"]
 
 
 def merge_units(spec: JobSpec, results: Mapping[str, pa.Table]) -> Certificate:

@@ -18,8 +18,8 @@ from typing import Any
 
 import pyarrow as pa
 
-from bpicert.shared.mc.certificate import CertificateData, read_certificate, write_certificate
-from bpicert.shared.mc.merge import Certificate, merge_units
+from bpicert.shared.mc.certificate import Certificate, read_certificate, write_certificate
+from bpicert.shared.mc.merge import merge_units
 from bpicert.shared.mc.spec import JobSpec, load_spec, parse_spec
 from bpicert.shared.mc.work import Unit, compute_unit, plan_units
 
@@ -27,7 +27,6 @@ __all__ = [
     "JobSpec",
     "Unit",
     "Certificate",
-    "CertificateData",
     "parse_spec",
     "load_spec",
     "plan_units",
@@ -59,9 +58,9 @@ def run_local(
     return merge_units(spec, results)
 
 
-def _frames(cert: Certificate | CertificateData) -> dict[str, Any]:
-    if isinstance(cert, Certificate):
-        # through Parquet's type mapping, so in-memory and read-back certificates compare
+def _frames(cert: Certificate) -> dict[str, Any]:
+    if cert.path is None:
+        # in memory: through Parquet's type mapping, so that it compares with one read back
         import io
 
         import pyarrow.parquet as pq
@@ -73,10 +72,10 @@ def _frames(cert: Certificate | CertificateData) -> dict[str, Any]:
             buf.seek(0)
             out[name] = pq.read_table(buf).to_pandas()
         return out
-    return {"samples": cert.samples, "regions": cert.regions, "lmi": cert.lmi}
+    return {"samples": cert.samples_df, "regions": cert.regions_df, "lmi": cert.lmi_df}
 
 
-def tables_equal(a: Certificate | CertificateData, b: Certificate | CertificateData) -> bool:
+def tables_equal(a: Certificate, b: Certificate) -> bool:
     """True when samples, regions and lmi are identical (NaN equal to NaN), ignoring
     :data:`TIMING_COLUMNS` and the job-id metadata."""
     import pandas as pd

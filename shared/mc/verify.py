@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 
-from bpicert.shared.mc.certificate import CertificateData
+from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.envelope import PARAMETERS
 
 __all__ = ["compare"]
@@ -48,8 +48,8 @@ def _key(values: tuple) -> tuple:
 
 
 def compare(
-    current: CertificateData,
-    baseline: CertificateData,
+    current: Certificate,
+    baseline: Certificate,
     *,
     lmi_tol: float = 1e-3,
     delay_rtol: float = 1e-3,
@@ -60,24 +60,25 @@ def compare(
     if v_now != v_base:
         out.append(f"schema: version {v_base} in the baseline, {v_now} now")
     for name in ("samples", "regions", "lmi"):
-        gone = [
-            c for c in getattr(baseline, name).columns if c not in getattr(current, name).columns
-        ]
+        now_cols = set(getattr(current, name).column_names)
+        gone = [c for c in getattr(baseline, name).column_names if c not in now_cols]
         if gone:
             out.append(f"schema: {name}.parquet lost columns {', '.join(gone[:10])}")
 
+    base_regions, now_regions = baseline.regions_df, current.regions_df
+    base_lmi, now_lmi_df = baseline.lmi_df, current.lmi_df
     bounds = [
         c
-        for c in baseline.regions.columns
+        for c in base_regions.columns
         if c.endswith(("_lo", "_hi")) and c[:-3] in {p.column for p in PARAMETERS.values()}
     ]
     now = {
-        (r["cell"], r["fidelity"], r["controller"]): r for r in current.regions.to_dict("records")
+        (r["cell"], r["fidelity"], r["controller"]): r for r in now_regions.to_dict("records")
     }
     lmi_cols = [
-        c for c in baseline.regions.columns if c.startswith("lmi_") and c.endswith("_certified")
+        c for c in base_regions.columns if c.startswith("lmi_") and c.endswith("_certified")
     ]
-    for b in baseline.regions.to_dict("records"):
+    for b in base_regions.to_dict("records"):
         key = (b["cell"], b["fidelity"], b["controller"])
         where = f"cell c{int(b['cell']):03d} {b['fidelity']}/{b['controller']}"
         r = now.get(key)
@@ -99,10 +100,10 @@ def compare(
             if b.get(c) is True and r.get(c) is not True:
                 out.append(f"{where}: {c} was true in the baseline, not now")
 
-    if "notion" in baseline.lmi.columns and len(baseline.lmi):
-        have = [c for c in _LMI_KEY if c in baseline.lmi.columns and c in current.lmi.columns]
-        now_lmi = {_key(tuple(r[c] for c in have)): r for r in current.lmi.to_dict("records")}
-        for b in baseline.lmi.to_dict("records"):
+    if "notion" in base_lmi.columns and len(base_lmi):
+        have = [c for c in _LMI_KEY if c in base_lmi.columns and c in now_lmi_df.columns]
+        now_lmi = {_key(tuple(r[c] for c in have)): r for r in now_lmi_df.to_dict("records")}
+        for b in base_lmi.to_dict("records"):
             k = _key(tuple(b[c] for c in have))
             what = (
                 f"LMI {b['notion']} {b['controller']} at build rate "

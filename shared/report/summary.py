@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from bpicert.shared.mc.certificate import CertificateData
+from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
 from bpicert.shared.units import parse_quantity
@@ -56,13 +56,13 @@ class Report:
     notes: list[str] = field(default_factory=list)
 
 
-def _pairs(data: CertificateData) -> list[tuple[str, str]]:
+def _pairs(data: Certificate) -> list[tuple[str, str]]:
     return [(f, c) for f in data.spec.fidelity for c in data.spec.controller]
 
 
-def summarize(data: CertificateData) -> dict[str, Any]:
+def summarize(data: Certificate) -> dict[str, Any]:
     """Verdict counts per fidelity × controller, the certified cells' extent, LMI bounds."""
-    reg = data.regions
+    reg = data.regions_df
     spec = data.spec
     counts = []
     extents = []
@@ -85,7 +85,7 @@ def summarize(data: CertificateData) -> dict[str, Any]:
         }
         extents.append(ext)
     lmi_rows = []
-    lmi = data.lmi
+    lmi = data.lmi_df
     if len(lmi) and "notion" in lmi:
         for (notion, ctrl), g in lmi.groupby(["notion", "controller"], sort=True):
             beta = g["beta_max_rad"].astype(float)
@@ -108,10 +108,11 @@ def summarize(data: CertificateData) -> dict[str, Any]:
     return {"job": spec.name, "counts": counts, "extents": extents, "lmi": lmi_rows}
 
 
-def _grid(data: CertificateData, fid: str, ctrl: str) -> dict[str, Any]:
+def _grid(data: Certificate, fid: str, ctrl: str) -> dict[str, Any]:
     """Cells of the map: x/y edges (field units) and per cell the collapsed verdict etc."""
     spec = data.spec
-    reg = data.regions[(data.regions.fidelity == fid) & (data.regions.controller == ctrl)]
+    reg = data.regions_df
+    reg = reg[(reg.fidelity == fid) & (reg.controller == ctrl)]
     axes = [a for a, _ in spec.regions][:2]
     edges = []
     for axis in axes:
@@ -157,7 +158,7 @@ def _inset(
     return lo + d, hi - d
 
 
-def plot_map(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path:
+def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
     """The verdict map of one fidelity × controller as a PNG."""
     import matplotlib
 
@@ -244,9 +245,9 @@ def plot_map(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path:
     return path
 
 
-def worst_row(data: CertificateData, fid: str, ctrl: str) -> Any | None:
+def worst_row(data: Certificate, fid: str, ctrl: str) -> Any | None:
     """The regions row holding the most severe counterexample of fid × ctrl, or None."""
-    reg = data.regions
+    reg = data.regions_df
     r = reg[(reg.fidelity == fid) & (reg.controller == ctrl) & (reg.verdict == "violated")]
     if not len(r):
         return None
@@ -254,7 +255,7 @@ def worst_row(data: CertificateData, fid: str, ctrl: str) -> Any | None:
     return r.iloc[int(np.argmax(np.where(np.isnan(sev), -np.inf, sev)))]
 
 
-def plot_worst(data: CertificateData, fid: str, ctrl: str, path: Path) -> Path | None:
+def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | None:
     """Re-simulate and plot the worst counterexample of fid × ctrl; None if there is none."""
     import matplotlib
 
@@ -365,7 +366,7 @@ def _dash(x: float, fmt: str = ".3g") -> str:
 
 
 def write_markdown(
-    data: CertificateData, summary: dict[str, Any], figures: list[Path], out: Path, notes: list[str]
+    data: Certificate, summary: dict[str, Any], figures: list[Path], out: Path, notes: list[str]
 ) -> Path:
     spec = data.spec
     axes = [a for a, _ in spec.regions]
@@ -414,7 +415,7 @@ def write_markdown(
     return path
 
 
-def make_report(data: CertificateData, out: Path) -> Report:
+def make_report(data: Certificate, out: Path) -> Report:
     """Write every map, every worst-trajectory figure and summary.md into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(data)
