@@ -263,7 +263,7 @@ def test_cells_of_any_size_are_drawn_from_their_bounds(
     from bpicert.shared.report.html import write_html_report
 
     data = read_certificate(cert)
-    reg = data.regions.copy()
+    reg = data.regions_df.copy()
     reg["level"], reg["leaf"], reg["parent"] = 0, True, None
     sel = (reg.cell == 0) & (reg.fidelity == "lfm") & (reg.controller == "bpi")
     parent = reg[sel].iloc[0]
@@ -281,8 +281,11 @@ def test_cells_of_any_size_are_drawn_from_their_bounds(
             children.append(child)
     import pandas as pd
 
+    import pyarrow as pa
+
     refined = pd.concat([reg, pd.DataFrame(children)], ignore_index=True)
-    path = write_html_report(dataclasses.replace(data, regions=refined), tmp_path / "refined")
+    table = pa.Table.from_pandas(refined, preserve_index=False)
+    path = write_html_report(dataclasses.replace(data, regions=table), tmp_path / "refined")
     p = page.page
     open_report(p, path)
     rects = p.locator("[data-panel='lfm/bpi'] rect.cell")

@@ -34,8 +34,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
-from bpicert.shared.mc.certificate import CertificateData
+from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
 from bpicert.shared.report.assets import asset
@@ -102,7 +103,7 @@ def _decimate(n: int, keep: list[np.ndarray], max_points: int = MAX_POINTS) -> n
     return np.array(sorted(idx))
 
 
-def _axes(data: CertificateData) -> list[dict[str, Any]]:
+def _axes(data: Certificate) -> list[dict[str, Any]]:
     spec = data.spec
     out = []
     for name, _ in spec.regions:
@@ -131,7 +132,7 @@ def _params(row: Any) -> list[dict[str, Any]]:
     return out
 
 
-def _trajectories(data: CertificateData, fid: str, ctrl: str, rows: Any) -> dict[str, Any]:
+def _trajectories(data: Certificate, fid: str, ctrl: str, rows: Any) -> dict[str, Any]:
     """Re-simulate every worst counterexample of one panel in one batch."""
     from bpicert.shared.mc.sampling import to_batch
     from bpicert.shared.mc.work import sim_options
@@ -178,7 +179,7 @@ def _lmi_cells(row: Any, notions: tuple[str, ...]) -> list[dict[str, Any]]:
     return out
 
 
-def _cells(data: CertificateData, rows: Any, axes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _cells(data: Certificate, rows: Any, axes: list[dict[str, Any]]) -> list[dict[str, Any]]:
     notions = data.spec.lmi.notions
     out = []
     for r in rows.to_dict("records"):
@@ -253,11 +254,11 @@ def disagreements(panels: list[dict[str, Any]], controller: str) -> list[dict[st
     return out
 
 
-def report_data(data: CertificateData, *, trajectories: bool = True) -> dict[str, Any]:
+def report_data(data: Certificate, *, trajectories: bool = True) -> dict[str, Any]:
     """Everything the page shows, as plain JSON-ready data."""
     spec = data.spec
     axes = _axes(data)
-    reg = leaf_rows(data.regions).copy()
+    reg = leaf_rows(data.regions_df).copy()
     reg["_key"] = [f"r{i}" for i in range(len(reg))]
     panels = []
     for fid in spec.fidelity:
@@ -273,7 +274,8 @@ def report_data(data: CertificateData, *, trajectories: bool = True) -> dict[str
             panel["trajectories"] = tr["series"]
             panels.append(panel)
     # counts and extents over the drawn cells (leaves), like the maps
-    summary = summarize(dataclasses.replace(data, regions=reg))
+    leaves = pa.Table.from_pandas(reg.drop(columns=["_key"]), preserve_index=False)
+    summary = summarize(dataclasses.replace(data, regions=leaves))
     lmi_table = [
         {k: _num(v) if isinstance(v, float) else v for k, v in r.items()} for r in summary["lmi"]
     ]
@@ -338,7 +340,7 @@ def render_html(payload: dict[str, Any]) -> str:
     )
 
 
-def write_html_report(data: CertificateData, out: Path) -> Path:
+def write_html_report(data: Certificate, out: Path) -> Path:
     """Write ``out/report.html`` atomically (a temp file renamed into place)."""
     out.mkdir(parents=True, exist_ok=True)
     text = render_html(report_data(data))
