@@ -280,7 +280,6 @@ def test_cells_of_any_size_are_drawn_from_their_bounds(
             child["level"], child["leaf"], child["parent"] = 1, True, 0
             children.append(child)
     import pandas as pd
-
     import pyarrow as pa
 
     refined = pd.concat([reg, pd.DataFrame(children)], ignore_index=True)
