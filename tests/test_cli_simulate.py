@@ -137,7 +137,7 @@ def test_models_compare_json(capsys) -> None:
     assert names[0] == "linear" and names[1:] == [
         f"bilinear-N{n}" for n in (1, 2, 3, 4, 6, 8, 10, 18)
     ]
-    errs = [r["l2_error_rad"] for r in rows[1:]]
+    errs = [r["l2_error_rad_sqrt_min"] for r in rows[1:]]
     assert all(a > b for a, b in zip(errs, errs[1:], strict=False))
 
 

@@ -210,7 +210,7 @@ def test_verdicts_and_worst_counterexample(reference) -> None:
             worst = (
                 rows[~rows.passed]
                 .sort_values(
-                    ["severity", "max_abs_err_rad", "sample"], ascending=[False, False, True]
+                    ["limit_ratio", "max_abs_err_rad", "sample"], ascending=[False, False, True]
                 )
                 .iloc[0]
             )
@@ -269,7 +269,7 @@ def test_write_read_roundtrip_and_metadata(reference, tmp_path) -> None:
     assert tables_equal(data, reference)
     assert data.spec.sha256 == reference.spec.sha256
     meta = pq.read_schema(out / "regions.parquet").metadata
-    assert meta[b"bpicert.schema_version"] == b"1"
+    assert meta[b"bpicert.schema_version"] == b"2"
     assert meta[b"bpicert.job_id"] == b"job-1"
     assert meta[b"bpicert.seed"] == b"20261213"
     assert meta[b"bpicert.spec"].decode() == reference.spec.text
@@ -297,7 +297,7 @@ def test_future_schema_version_is_refused(reference, tmp_path) -> None:
     out = write_certificate(reference, tmp_path / "cert", job_id="j")
     t = pq.read_table(out / "regions.parquet")
     meta = dict(t.schema.metadata)
-    meta[b"bpicert.schema_version"] = b"2"
+    meta[b"bpicert.schema_version"] = b"3"
     pq.write_table(t.replace_schema_metadata(meta), out / "regions.parquet")
     with pytest.raises(SchemaError, match="newer"):
         read_certificate(out)
@@ -348,15 +348,14 @@ def test_committed_nightly_baseline_is_consistent_with_the_code() -> None:
     regions (verdicts, intervals, worst counterexamples, LMI columns) must come out the same."""
     from pathlib import Path
 
-    import pyarrow.parquet as pq
-
     from bpicert.shared.mc.work import problems_of
 
     base = Path(__file__).parent.parent / "jobs" / "baselines" / "nightly"
     data = read_certificate(base)
     spec = data.spec
-    samples = pq.read_table(base / "samples.parquet").replace_schema_metadata(None)
-    lmi = pq.read_table(base / "lmi.parquet").to_pylist()
+    # the tables as read_certificate gives them: upgraded to the current schema
+    samples = data.samples.replace_schema_metadata(None)
+    lmi = data.lmi.to_pylist()
     assert len(lmi) == len(problems_of(spec))
     results = {}
     offset = 0

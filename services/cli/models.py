@@ -41,7 +41,7 @@ def compare(as_json: bool, plot: str | None, terms: tuple[int, ...]) -> None:
     rows = [
         {
             "model": name,
-            "l2_error_rad": l2_error(t, ref, azi),
+            "l2_error_rad_sqrt_min": l2_error(t, ref, azi),
             "max_error_rad": float(abs(ref - azi).max()),
         }
         for name, azi in traj.items()
@@ -52,10 +52,11 @@ def compare(as_json: bool, plot: str | None, terms: tuple[int, ...]) -> None:
     else:
         click.echo(f"{'model':16s} {'L2 error (rad·√min)':>20s} {'max error (rad)':>16s}")
         for r in rows:
-            click.echo(f"{r['model']:16s} {r['l2_error_rad']:20.6e} {r['max_error_rad']:16.6e}")
+            l2, peak = r["l2_error_rad_sqrt_min"], r["max_error_rad"]
+            click.echo(f"{r['model']:16s} {l2:20.6e} {peak:16.6e}")
     if plot:
         from bpicert.shared.report.figures import plot_e1
 
-        plot_e1(t, traj, [(r["model"], r["l2_error_rad"]) for r in rows], plot)
+        plot_e1(t, traj, [(r["model"], r["l2_error_rad_sqrt_min"]) for r in rows], plot)
         if not as_json:
             click.echo(f"plot: {plot}")

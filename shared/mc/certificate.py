@@ -34,6 +34,7 @@ from typing import Any
 import pyarrow as pa
 
 from bpicert.shared.errors import SchemaError, SpecError
+from bpicert.shared.mc.schema import SCHEMA_VERSION, upgrade
 from bpicert.shared.mc.spec import JobSpec, parse_spec
 
 __all__ = [
@@ -45,7 +46,6 @@ __all__ = [
     "read_metadata",
 ]
 
-SCHEMA_VERSION = 1
 FILES = ("samples", "regions", "lmi")
 _PREFIX = "bpicert."
 
@@ -238,7 +238,7 @@ def read_certificate(directory: str | Path) -> Certificate:
             raise SchemaError(f"{path}: not a readable Parquet file ({exc})") from None
         _check_version(meta, path)
         metas[name] = meta
-        tables[name] = pq.read_table(path)
+        tables[name] = upgrade(int(meta["schema_version"]), name, pq.read_table(path))
     first = metas["samples"]
     for name, meta in metas.items():
         for key in ("job_id", "spec_sha256", "seed"):

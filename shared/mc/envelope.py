@@ -69,9 +69,9 @@ PARAMETERS: Final[dict[str, Parameter]] = {
         Parameter("step_inc", "scenario", "angle", "step_inc_rad", "deg"),
         Parameter("step_azi", "scenario", "angle", "step_azi_rad", "deg"),
         Parameter("kpi", "gains", None, "kpi", "", nonneg=True),
-        Parameter("kii", "gains", None, "kii", "", nonneg=True),
+        Parameter("kii", "gains", None, "kii_per_min", "1/min", nonneg=True),
         Parameter("kpa", "gains", None, "kpa", "", nonneg=True),
-        Parameter("kia", "gains", None, "kia", "", nonneg=True),
+        Parameter("kia", "gains", None, "kia_per_min", "1/min", nonneg=True),
         Parameter("gain_scale", "gains", None, "gain_scale", "", positive=True),
     )
 }

@@ -22,8 +22,9 @@ from bpicert.shared.mc.lmicells import (
     cell_problem,
     is_delay_notion,
 )
+from bpicert.shared.mc.schema import fail_rate_bounds
 from bpicert.shared.mc.spec import JobSpec
-from bpicert.shared.mc.verdict import cell_verdict, clopper_pearson
+from bpicert.shared.mc.verdict import cell_verdict
 from bpicert.shared.mc.work import cells_of, plan_units, problems_of, rows_to_table
 
 __all__ = ["merge_units"]
@@ -83,7 +84,7 @@ def _empty_samples() -> pa.Table:
     cols |= {
         "passed": pa.array([], pa.bool_()),
         "failed_criterion": pa.array([], pa.string()),
-        "severity": pa.array([], pa.float64()),
+        "limit_ratio": pa.array([], pa.float64()),
     }
     return pa.table(cols)
 
@@ -98,7 +99,7 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
     fid_col = samples.column("fidelity").to_pylist()
     ctrl_col = samples.column("controller").to_pylist()
     passed = samples.column("passed").to_numpy(zero_copy_only=False)
-    severity = samples.column("severity").to_numpy()
+    severity = samples.column("limit_ratio").to_numpy()
     max_err = (
         samples.column("max_abs_err_rad").to_numpy()
         if "max_abs_err_rad" in samples.column_names
@@ -126,7 +127,7 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
                     where = f"{cell.cell_id}/{fid}/{ctrl}"
                     raise SchemaError(f"samples of {where} are not in plan order")
                 k = int(np.count_nonzero(~passed[idx]))
-                lo, hi = clopper_pearson(k, len(idx), level)
+                lo, hi = fail_rate_bounds(k, len(idx), level)
                 row: dict = {"cell": cell.index, "fidelity": fid, "controller": ctrl}
                 for axis, a_lo, a_hi in cell.bounds:
                     col = PARAMETERS[axis].column
@@ -152,7 +153,7 @@ def _regions(spec: JobSpec, samples: pa.Table, lmi_rows: list[dict]) -> pa.Table
                     worst = int(bad[np.lexsort((sample_col[bad], -e, -severity[bad]))[0]])
                 row["worst_sample"] = None if worst is None else int(sample_col[worst])
                 row["worst_failed_criterion"] = None if worst is None else failed[worst]
-                row["worst_severity"] = None if worst is None else float(severity[worst])
+                row["worst_limit_ratio"] = None if worst is None else float(severity[worst])
                 for c in param_cols:
                     row[f"worst_{c}"] = None if worst is None else float(params[c][worst])
                 row |= {

@@ -28,7 +28,7 @@ _LMI_KEY = (
     "controller",
     "build_rate_rad_per_min",
     "kpa",
-    "kia",
+    "kia_per_min",
     "compensator_terms",
     "beta_query_rad",
 )
@@ -56,9 +56,7 @@ def compare(
 ) -> list[str]:
     """Every regression of ``current`` against ``baseline`` (empty: none)."""
     out: list[str] = []
-    v_now, v_base = current.metadata.get("schema_version"), baseline.metadata.get("schema_version")
-    if v_now != v_base:
-        out.append(f"schema: version {v_base} in the baseline, {v_now} now")
+    # an older schema was upgraded on reading (bpicert.shared.mc.schema): compare columns
     for name in ("samples", "regions", "lmi"):
         now_cols = set(getattr(current, name).column_names)
         gone = [c for c in getattr(baseline, name).column_names if c not in now_cols]

@@ -25,6 +25,7 @@ from bpicert.shared.mc.criteria import evaluate
 from bpicert.shared.mc.envelope import Cell, region_cells
 from bpicert.shared.mc.lmicells import LmiProblem, is_delay_notion, lmi_problems
 from bpicert.shared.mc.sampling import cell_samples, parameter_columns, to_batch
+from bpicert.shared.mc.schema import LMI_COLUMNS, METRIC_COLUMNS, sim_status_array
 from bpicert.shared.mc.spec import FIDELITY_COST, JobSpec
 
 __all__ = [
@@ -266,11 +267,13 @@ def _compute_sim(spec: JobSpec, unit: Unit) -> pa.Table:
     for k, v in parameter_columns(params).items():
         data[k] = pa.array(np.asarray(v, np.float64))
     for k, v in cols.items():
-        if k not in data:
-            data[k] = pa.array(v)
+        if k == "status":
+            data["sim_status"] = sim_status_array(v)
+        elif k not in data:
+            data[METRIC_COLUMNS.get(k, k)] = pa.array(v)
     data["passed"] = pa.array(passed)
     data["failed_criterion"] = pa.array(failed, pa.string())
-    data["severity"] = pa.array(severity)
+    data["limit_ratio"] = pa.array(severity)
     return pa.table(data)
 
 
@@ -312,7 +315,8 @@ def _compute_lmi(spec: JobSpec, unit: Unit) -> pa.Table:
             "beta_query_rad": p.beta_query,
         }
         row = _solve(p, spec.lmi.tol)
-        rows.append(head | {k: v for k, v in row.items() if k not in head})
+        row = head | {k: v for k, v in row.items() if k not in head}
+        rows.append({LMI_COLUMNS.get(k, k): v for k, v in row.items()})
     return rows_to_table(rows)
 
 

@@ -251,7 +251,7 @@ def worst_row(data: Certificate, fid: str, ctrl: str) -> Any | None:
     r = reg[(reg.fidelity == fid) & (reg.controller == ctrl) & (reg.verdict == "violated")]
     if not len(r):
         return None
-    sev = r.worst_severity.astype(float).to_numpy()
+    sev = r.worst_limit_ratio.astype(float).to_numpy()
     return r.iloc[int(np.argmax(np.where(np.isnan(sev), -np.inf, sev)))]
 
 

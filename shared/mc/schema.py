@@ -1,0 +1,140 @@
+"""The certificate schema's versions: column names, and reading an older version.
+
+A certificate's files say which schema they were written with (``bpicert.schema_version``
+in every Parquet file and in ``manifest.json``); docs/certificate.md describes the current
+one column by column. A reader accepts every version up to :data:`SCHEMA_VERSION` and
+upgrades older tables in memory with :func:`upgrade`, so that everything downstream
+(``report``, ``verify`` against an old baseline) sees one schema:
+
+schema 1 → 2
+    - columns renamed so that the name carries the unit or the meaning (:data:`RENAMED`);
+    - ``status`` (int8 codes of the simulator) became ``sim_status``, the names ``ok``,
+      ``diverged``, ``singular``, ``nonfinite``;
+    - ``fail_rate_lo``/``fail_rate_hi`` were a two-sided Clopper–Pearson interval at
+      ``ci_level``; they are now each a one-sided bound at ``ci_level`` (so a certified
+      cell's ``fail_rate_hi`` is ≤ ε). Both are recomputed from ``n``, ``failures`` and
+      ``ci_level`` on reading;
+    - ``manifest.json`` appeared (checked when present; a schema-1 certificate has none, so
+      its bytes cannot be checked, only its values).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from types import MappingProxyType
+
+import numpy as np
+import pyarrow as pa
+
+from bpicert.shared.sim.contract import SampleStatus
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "METRIC_COLUMNS",
+    "LMI_COLUMNS",
+    "RENAMED",
+    "SIM_STATUS",
+    "sim_status_array",
+    "fail_rate_bounds",
+    "upgrade",
+]
+
+#: the schema this bpicert writes
+SCHEMA_VERSION = 2
+
+#: metric (:mod:`bpicert.shared.sim.metrics`) → samples.parquet column, where the metric's
+#: name alone carries neither its unit nor its meaning
+METRIC_COLUMNS: Mapping[str, str] = MappingProxyType(
+    {"iae_inc": "iae_inc_rad_min", "iae_azi": "iae_azi_rad_min", "iae": "iae_rad_min"}
+)
+#: LMI result key → lmi.parquet column, for the same reason
+LMI_COLUMNS: Mapping[str, str] = MappingProxyType(
+    {
+        "kia": "kia_per_min",
+        "loop_kia": "loop_kia_per_min",
+        "loop_build_rate": "loop_build_rate_rad_per_min",
+    }
+)
+
+#: schema 1 → 2: file → {old column: new column}
+RENAMED: Mapping[str, Mapping[str, str]] = MappingProxyType(
+    {
+        "samples": MappingProxyType(
+            {
+                **METRIC_COLUMNS,
+                "kii": "kii_per_min",
+                "kia": "kia_per_min",
+                "severity": "limit_ratio",
+                "status": "sim_status",
+            }
+        ),
+        "regions": MappingProxyType(
+            {
+                "worst_severity": "worst_limit_ratio",
+                "worst_kii": "worst_kii_per_min",
+                "worst_kia": "worst_kia_per_min",
+                "kii_lo": "kii_per_min_lo",
+                "kii_hi": "kii_per_min_hi",
+                "kia_lo": "kia_per_min_lo",
+                "kia_hi": "kia_per_min_hi",
+            }
+        ),
+        "lmi": LMI_COLUMNS,
+    }
+)
+
+#: the names of the simulator's status codes (:class:`~bpicert.shared.sim.contract.SampleStatus`),
+#: index = code: ok, diverged, singular, nonfinite
+SIM_STATUS = tuple(s.name.lower() for s in sorted(SampleStatus))
+
+
+def sim_status_array(codes: np.ndarray) -> pa.DictionaryArray:
+    """Status codes, shape ``(n,)``, as their names (:data:`SIM_STATUS`), dictionary-encoded.
+
+    Raises ``pyarrow.ArrowInvalid`` for a code that is not a status.
+    """
+    return pa.DictionaryArray.from_arrays(
+        pa.array(np.asarray(codes, np.int8)), pa.array(SIM_STATUS, pa.string()), safe=True
+    )
+
+
+def fail_rate_bounds(failures: int, n: int, level: float) -> tuple[float, float]:
+    """(lower, upper) Clopper–Pearson bounds on a cell's failure rate, each one-sided at
+    confidence ``level``: P(rate < lower) ≤ 1 − level and P(rate > upper) ≤ 1 − level.
+
+    With no failure, upper = 1 − (1 − level)^(1/n), which is ≤ ε exactly when n reaches the
+    zero-failure sample count at δ = 1 − level.
+    """
+    from bpicert.shared.mc.verdict import clopper_pearson
+
+    # a two-sided interval at 2·level − 1 puts (1 − level) in each tail
+    return clopper_pearson(failures, n, 2 * level - 1)
+
+
+def upgrade(version: int, name: str, table: pa.Table) -> pa.Table:
+    """``table`` (file ``name`` of a certificate written with schema ``version``) in the
+    current schema."""
+    if version >= SCHEMA_VERSION:
+        return table
+    renames = RENAMED[name]
+    cols = [renames.get(c, c) for c in table.column_names]
+    out = table.rename_columns(cols)
+    if name == "samples" and "sim_status" in out.column_names:
+        i = out.schema.get_field_index("sim_status")
+        codes = out.column(i).to_numpy()
+        out = out.set_column(i, "sim_status", sim_status_array(codes))
+    if name == "regions" and {"n", "failures", "ci_level"} <= set(out.column_names):
+        bounds = [
+            fail_rate_bounds(int(k), int(n), float(level))
+            for k, n, level in zip(
+                out.column("failures").to_pylist(),
+                out.column("n").to_pylist(),
+                out.column("ci_level").to_pylist(),
+                strict=True,
+            )
+        ]
+        for j, col in enumerate(("fail_rate_lo", "fail_rate_hi")):
+            if col in out.column_names:
+                i = out.schema.get_field_index(col)
+                out = out.set_column(i, col, pa.array([b[j] for b in bounds], pa.float64()))
+    return out
