@@ -8,6 +8,7 @@
      ├── ModelError         a model asked to leave its domain (e.g. θ_inc < 5°)
      ├── SolverFailure      an LMI/ODE solver failed (never a pass, never "infeasible")
      ├── SchemaError        a certificate file this version cannot read
+     │    └── IntegrityError  a certificate whose files or values cannot be right
      └── TransportError     something on the wire (services only)
 
 Per-sample trouble inside a batched simulation (divergence, singularity) is *data*
@@ -26,6 +27,7 @@ __all__ = [
     "ModelError",
     "SolverFailure",
     "SchemaError",
+    "IntegrityError",
     "TransportError",
 ]
 
@@ -84,6 +86,11 @@ class SolverFailure(BpicertError):
 
 class SchemaError(BpicertError):
     """A certificate's schema version is unknown or its files are inconsistent."""
+
+
+class IntegrityError(SchemaError):
+    """A certificate whose bytes, files or row counts do not match its manifest, whose
+    files come from different runs, or whose values cannot be right (docs/certificate.md)."""
 
 
 class TransportError(BpicertError):

@@ -3,10 +3,10 @@ simulator (the real simulators go through the same code in test_mc_lfm.py)."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 import bpicert.shared.mc.work as units_mod
@@ -107,34 +107,111 @@ def test_verify_exit_codes(
     assert err.count("\n") == 1 and "Traceback" not in err and "certificate" in err
 
 
+def _rewritten(src: Path, dest: Path, **tables: object) -> Path:
+    """``src`` with some tables replaced, written as a certificate of its own (with its own
+    manifest): how a certificate of another run, or of another bpicert, looks."""
+    from dataclasses import replace
+
+    from bpicert.shared.mc.pipeline import read_certificate
+
+    cert = read_certificate(src)
+    return write_certificate(replace(cert, **tables), dest, job_id="rewritten")
+
+
 def test_verify_reports_schema_and_lmi_changes(
     certs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import shutil
-
-    good, _ = certs
-    changed = tmp_path / "changed"
-    shutil.copytree(good, changed)
-    t = pq.read_table(changed / "lmi.parquet")
-    i = t.schema.get_field_index("delay_max_min")
     import pyarrow as pa
 
+    from bpicert.shared.mc.pipeline import read_certificate
+
+    good, _ = certs
+    t = read_certificate(good).lmi
+    i = t.schema.get_field_index("delay_max_min")
     t = t.set_column(i, "delay_max_min", pa.array(t.column(i).to_numpy() * 0.5))
-    t = t.drop_columns(["p_bar"])
-    pq.write_table(t, changed / "lmi.parquet")
+    changed = _rewritten(good, tmp_path / "changed", lmi=t.drop_columns(["p_bar"]))
     assert main(["verify", str(changed), "--baseline", str(good)]) == 1
     out = capsys.readouterr().out
     assert "lost columns p_bar" in out and "delay margin" in out
+    # the margins are printed with their unit
+    (line,) = [ln for ln in out.splitlines() if "delay margin" in ln][:1]
+    assert re.search(r"delay margin [\d.]+ min in the baseline, [\d.]+ min now", line), line
 
 
-def test_bad_spec_in_certificate_is_one_line_per_problem(
+def test_verify_without_baseline_checks_integrity_alone(
     certs: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
     good, _ = certs
-    (good / "job.toml").write_text(
-        SPEC.replace('"100 ft/h"', '"100"').replace("seed = 5", "seed = -5")
-    )
-    assert main(["report", str(good), "--no-figures"]) == 2
+    assert main(["verify", str(good)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"ok: {good} is intact") and "manifest.json" in out
+
+
+def test_verify_says_first_that_the_jobs_differ_and_how(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(0.1))
+    base = write_certificate(run_local(parse_spec(SPEC)), tmp_path / "base", job_id="base")
+    other = SPEC.replace("seed = 5", "seed = 6").replace('"8 min"', '"9 min"')
+    other = other.replace("epsilon = 0.3", "epsilon = 0.25")
+    now = write_certificate(run_local(parse_spec(other)), tmp_path / "now", job_id="now")
+    assert main(["verify", str(now), "--baseline", str(base)]) in (0, 1)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"spec: {now} is not the job of {base}"), lines[:2]
+    diffs = [ln.strip() for ln in lines[1:4]]
+    assert diffs == [
+        "- top level: seed 5 → 6",
+        '- [envelope]: delay { uniform = ["0 min", "8 min"] } → { uniform = ["0 min", "9 min"] }',
+        "- [certify]: epsilon 0.3 → 0.25",
+    ], diffs
+    # the same job written with other units and comments is the same job
+    same = SPEC.replace('"100 ft/h"', '"30.48 m/h"') + "# a comment\n"
+    again = write_certificate(run_local(parse_spec(same)), tmp_path / "again", job_id="again")
+    assert main(["verify", str(again), "--baseline", str(base)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "the jobs are the same" in out[1], out[:3]
+
+
+def test_a_counterexample_sample_prints_as_an_integer(
+    certs: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    good, worse = certs
+    assert main(["verify", str(worse), "--baseline", str(good)]) == 1
+    out = capsys.readouterr().out
+    samples = re.findall(r"sample (\S+?)\)", out)
+    assert samples and all(s.isdigit() for s in samples), samples
+
+
+def test_report_prints_a_unit_beside_every_lmi_number(
+    certs: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    good, _ = certs
+    assert main(["report", str(good), "--no-figures"]) == 0
+    out = capsys.readouterr().out
+    rows = [ln for ln in out.splitlines() if "delay-margin" in ln]
+    assert rows
+    for row in rows:
+        cells = [c.strip() for c in row.strip("│ ").split("│")]
+        numbers = [c for c in cells[3:] if c != "—"]
+        assert numbers and all(re.fullmatch(r"[\d.]+\s(rad|deg|min)", c) for c in numbers), cells
+
+
+def test_an_intact_certificate_of_another_spec_dialect_is_one_line_per_problem(
+    certs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """job.toml matches the manifest but this bpicert refuses the spec: every problem, one
+    line each (e.g. a certificate written by a bpicert with other spec rules)."""
+    import hashlib
+    from dataclasses import replace
+
+    from bpicert.shared.mc.pipeline import read_certificate
+
+    good, _ = certs
+    cert = read_certificate(good)
+    text = SPEC.replace('"100 ft/h"', '"100"').replace("seed = 5", "seed = -5")
+    spec = replace(cert.spec, text=text, sha256=hashlib.sha256(text.encode()).hexdigest())
+    odd = write_certificate(replace(cert, spec=spec), tmp_path / "odd", job_id="odd")
+    assert main(["report", str(odd), "--no-figures"]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "Traceback" not in "\n".join(err)
     assert {e.split(":")[1].strip() for e in err} == {"seed", "envelope.rop.uniform[0]"}

@@ -6,9 +6,9 @@
                                         └──────▶ shared.lmi ───────┘
                  shared.experiments ──▶ shared.sim, shared.model
 
-Primitives are ``shared.errors``, ``shared.units`` and ``shared.paper``. Nothing in
-``bpicert.shared`` imports zenoh or ``bpicert.services``; ``shared.sim.reference`` (the
-independent integrators) is imported by tests and benchmarks only. ``docs/layout.md``
+Primitives are ``shared.errors``, ``shared.units``, ``shared.paper`` and ``shared.files``.
+Nothing in ``bpicert.shared`` imports zenoh or ``bpicert.services``; ``shared.sim.reference``
+(the independent integrators) is imported by tests and benchmarks only. ``docs/layout.md``
 explains why the layers are cut where they are.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PRIMITIVES = {"errors", "units", "paper", "__init__"}
+PRIMITIVES = {"errors", "units", "paper", "files", "__init__"}
 
 #: layer -> the layers (besides itself and the primitives) it may import
 ALLOWED: dict[str, set[str]] = {

@@ -261,6 +261,7 @@ def test_write_read_roundtrip_and_metadata(reference, tmp_path) -> None:
     assert sorted(p.name for p in out.iterdir()) == [
         "job.toml",
         "lmi.parquet",
+        "manifest.json",
         "regions.parquet",
         "samples.parquet",
     ]
@@ -292,17 +293,15 @@ def test_refuses_to_overwrite_what_is_not_a_certificate(reference, tmp_path) -> 
 
 
 def test_future_schema_version_is_refused(reference, tmp_path) -> None:
-    import pyarrow.parquet as pq
+    from dataclasses import replace
+
+    from bpicert.shared.mc.manifest import Manifest
 
     out = write_certificate(reference, tmp_path / "cert", job_id="j")
-    t = pq.read_table(out / "regions.parquet")
-    meta = dict(t.schema.metadata)
-    meta[b"bpicert.schema_version"] = b"3"
-    pq.write_table(t.replace_schema_metadata(meta), out / "regions.parquet")
+    path = out / "manifest.json"
+    manifest = Manifest.from_bytes(path.read_bytes(), path)
+    path.write_bytes(replace(manifest, schema_version=3).to_bytes())
     with pytest.raises(SchemaError, match="newer"):
-        read_certificate(out)
-    pq.write_table(pa.table({"x": [1]}), out / "lmi.parquet")
-    with pytest.raises(SchemaError):
         read_certificate(out)
 
 

@@ -1,6 +1,6 @@
 """The nightly certification workflow (deploy/ci/nightly.yml) and its commands, run for real.
 
-The workflow is parsed; the ``run:`` commands of its certify, report, verify,
+The workflow is parsed; the ``run:`` commands of its certify, integrity, report, verify,
 baseline-candidate and summary steps are executed verbatim, with the workflow's env and shell, in a
 scratch checkout that holds a reduced copy of jobs/nightly.toml (fewer cells, samples,
 fidelities). The baseline is made the documented way (a manual run with
@@ -64,9 +64,10 @@ def test_workflow_steps_in_order() -> None:
     (py,) = [s for s in steps if s.get("uses", "").startswith("actions/setup-python@")]
     assert str(py["with"]["python-version"]) == "3.11"
     order = [s.get("id") for s in steps if s.get("id")]
-    assert order[:4] == ["install", "certify", "report", "verify"]
+    assert order[:5] == ["install", "certify", "integrity", "report", "verify"]
     run = {k: " ".join(v["run"].split()) for k, v in _steps().items()}
     assert run["certify"] == '.venv/bin/bpicert run jobs/nightly.toml --out "$CERTIFICATE"'
+    assert run["integrity"] == '.venv/bin/bpicert verify "$CERTIFICATE"'
     assert run["report"] == '.venv/bin/bpicert report "$CERTIFICATE"'
     assert run["verify"].startswith(
         '.venv/bin/bpicert verify "$CERTIFICATE" --baseline "$BASELINE"'
@@ -97,7 +98,7 @@ def test_artifacts_are_uploaded_whatever_the_outcome() -> None:
 
 
 def test_run_commands_of_the_executed_steps_use_no_expressions() -> None:
-    for sid in ("certify", "report", "verify", "baseline-candidate", "summary"):
+    for sid in ("certify", "integrity", "report", "verify", "baseline-candidate", "summary"):
         assert "${{" not in _steps()[sid]["run"], sid
 
 
@@ -209,7 +210,7 @@ def test_nightly_commands_on_a_reduced_job(tmp_path: Path) -> None:
     cert = co.root / "certificates" / "nightly"
 
     # 1. the baseline, made on purpose: a manual run with refresh_baseline, candidate committed
-    for sid in ("certify", "report"):
+    for sid in ("certify", "integrity", "report"):
         res = co.step(sid)
         assert res.returncode == 0, f"{sid}: {res.stdout[-1500:]}{res.stderr[-3000:]}"
     res = co.step("verify")
@@ -218,12 +219,19 @@ def test_nightly_commands_on_a_reduced_job(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-2000:]
     shutil.move(co.root / "baseline-candidate", co.root / "jobs" / "baselines" / "nightly")
 
-    # 2. a fresh nightly: certificate, report, clean verify
+    # 2. a fresh nightly: certificate, integrity, report, clean verify
     co.fresh()
-    for sid in ("certify", "report", "verify"):
+    for sid in ("certify", "integrity", "report", "verify"):
         res = co.step(sid)
         assert res.returncode == 0, f"{sid}: {res.stdout[-1500:]}{res.stderr[-3000:]}"
-    for name in ("samples.parquet", "regions.parquet", "lmi.parquet", "job.toml", "summary.md"):
+    for name in (
+        "samples.parquet",
+        "regions.parquet",
+        "lmi.parquet",
+        "job.toml",
+        "manifest.json",
+        "summary.md",
+    ):
         assert (cert / name).is_file(), name
     assert list(cert.glob("*.png")), "the report wrote no map"
     verify_txt = (co.root / "verify.txt").read_text()
@@ -233,20 +241,35 @@ def test_nightly_commands_on_a_reduced_job(tmp_path: Path) -> None:
     regions = pd.read_parquet(cert / "regions.parquet")
     assert (regions["verdict"] == "certified").any(), "the gate would have nothing to lose"
 
-    # 3. the same job with a degraded gain set: verify fails with a readable list
+    # 2b. the same certificate damaged after it was written (bytes inside samples.parquet,
+    # footer intact): the integrity step and verify refuse it in one line naming the file
+    data = bytearray((cert / "samples.parquet").read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(b ^ 0x5A for b in data[mid : mid + 64])
+    (cert / "samples.parquet").write_bytes(bytes(data))
+    for sid in ("integrity", "verify"):
+        res = co.step(sid)
+        err = res.stderr.strip().splitlines()
+        assert res.returncode == 2, (sid, res.returncode, res.stdout, res.stderr[-2000:])
+        assert len(err) == 1 and "samples.parquet" in err[0] and "SHA-256" in err[0], err
+
+    # 3. the same job with a degraded gain set: verify says first that the jobs differ and
+    # how, then fails with a readable list
     co.fresh()
     co.write_job(reduced_nightly(gain_factor=0.1))
-    for sid in ("certify", "report"):
+    for sid in ("certify", "integrity", "report"):
         res = co.step(sid)
         assert res.returncode == 0, f"{sid}: {res.stdout[-1500:]}{res.stderr[-3000:]}"
     res = co.step("verify")
     assert res.returncode == 1, (res.returncode, res.stdout, res.stderr[-2000:])
     lines = (co.root / "verify.txt").read_text().splitlines()
-    assert re.match(r"\d+ regression\(s\) of ", lines[0]), lines[:3]
-    items = [ln.strip() for ln in lines[1:] if ln.strip()]
+    assert lines[0].startswith("spec: ") and "is not the job of" in lines[0], lines[:3]
+    assert lines[1].strip().startswith("- [gains]: kpi "), lines[:3]
+    head = next(i for i, ln in enumerate(lines) if re.match(r"\d+ regression\(s\) of ", ln))
+    items = [ln.strip() for ln in lines[head + 1 :] if ln.strip()]
     assert items and all(ln.startswith("- ") for ln in items), lines
     assert any("certified in the baseline" in ln for ln in items), items
     # and the job summary shows the report and the list
     assert co.step("summary").returncode == 0
     summary = (co.root / "step-summary.md").read_text()
-    assert "## Nightly certification" in summary and lines[0] in summary
+    assert "## Nightly certification" in summary and lines[head] in summary

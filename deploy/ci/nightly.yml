@@ -1,10 +1,13 @@
 # Nightly certification: the CI gate. Copy to .github/workflows/nightly.yml in the repository
 # that CI runs from (deploy/README.md, "Nightly certification").
 #
-# Certifies jobs/nightly.toml on an embedded cluster, writes the report, and compares the
-# certificate with jobs/baselines/nightly/: `bpicert verify` exits 1 on a regression (a
-# region's verdict worse than the baseline's, an LMI margin lost, ...) and the run fails. The
-# certificate, the report and verify's list are uploaded whatever the outcome.
+# Certifies jobs/nightly.toml on an embedded cluster, checks the certificate's integrity
+# (`bpicert verify CERT`: every file against manifest.json, the values against the spec;
+# exit 2 on damage), writes the report, and compares the certificate with
+# jobs/baselines/nightly/: `bpicert verify` checks both certificates the same way first,
+# then exits 1 on a regression (a region's verdict worse than the baseline's, an LMI margin
+# lost, ...) and the run fails. The certificate, the report and verify's list are uploaded
+# whatever the outcome.
 #
 # Refreshing the baseline is deliberate, never automatic: run this workflow by hand with
 # refresh_baseline = true; it uploads the candidate as the "nightly-baseline-candidate"
@@ -58,6 +61,10 @@ jobs:
       - name: Certify jobs/nightly.toml on an embedded cluster
         id: certify
         run: .venv/bin/bpicert run jobs/nightly.toml --out "$CERTIFICATE"
+
+      - name: Check the certificate's integrity (manifest, values)
+        id: integrity
+        run: .venv/bin/bpicert verify "$CERTIFICATE"
 
       - name: Report
         id: report

@@ -36,7 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "verify": (
         "bpicert.services.cli.report:verify",
-        "Compare a certificate against a baseline (CI gate).",
+        "Check a certificate's integrity; compare it with a baseline (CI gate).",
     ),
     "run": ("bpicert.services.cli.cluster:run", "Run a job on an embedded local cluster."),
     "submit": ("bpicert.services.cli.cluster:submit", "Submit a job to a running coordinator."),

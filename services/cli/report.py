@@ -14,10 +14,14 @@ import click
 __all__ = ["report", "verify"]
 
 
-def _num(x: float, digits: int = 4) -> str:
+def _num(x: float | None, digits: int = 4, *, unit: str = "") -> str:
+    """A number with its unit; "—" when there is none."""
     import math
 
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}g}"
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    # a no-break space: a wrapped cell keeps the number and its unit together
+    return f"{x:.{digits}g}" + (f"\u00a0{unit}" if unit else "")
 
 
 @click.command("report")
@@ -42,12 +46,16 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
     from bpicert.shared.mc.certificate import read_certificate
     from bpicert.shared.report.summary import _fmt_extent, make_report, summarize
 
+    from bpicert.shared.files import check_output_dir
+
     data = read_certificate(directory)
+    _legacy_note(data)
     console = Console()
     if no_figures or html:
         summary, rep = summarize(data), None
     else:
-        rep = make_report(data, out or directory)
+        target = check_output_dir("--out" if out is not None else "DIRECTORY", out or directory)
+        rep = make_report(data, target)
         summary = rep.summary
     spec = data.spec
     axes = [a for a, _ in spec.regions]
@@ -75,7 +83,8 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
 
         lt = Table(title="LMI bounds (each cell checked at its worst corner)")
         lt.add_column("notion", no_wrap=True)
-        for col in ("ctrl", "certified", "min β̄ [rad]", "θ_inc ≥ [deg]", "delay margin ≥ [min]"):
+        for col in ("ctrl", "certified", "min β̄", "θ_inc ≥", "delay margin ≥"):
+            # the unit sits beside each number (a narrow terminal cuts headers, not cells)
             lt.add_column(col, justify="right")
         for r in summary["lmi"]:
             name = r["notion"] + (" (not a proof)" if r["notion"] in NOT_CERTIFICATES else "")
@@ -83,9 +92,9 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
                 name,
                 r["controller"],
                 f"{r['certified']}/{r['problems']}",
-                _num(r["beta_max_rad_min"]),
-                _num(r["inclination_min_deg_max"]),
-                _num(r.get("delay_max_min_min", float("nan"))),
+                _num(r["beta_max_rad_min"], unit="rad"),
+                _num(r["inclination_min_deg_max"], unit="deg"),
+                _num(r.get("delay_max_min_min", float("nan")), unit="min"),
             )
         console.print(lt)
     if rep is not None:
@@ -105,9 +114,9 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
 @click.argument("directory", type=click.Path(path_type=Path))
 @click.option(
     "--baseline",
-    required=True,
+    default=None,
     type=click.Path(path_type=Path),
-    help="The baseline certificate directory.",
+    help="The baseline certificate directory (without it: check DIRECTORY's integrity only).",
 )
 @click.option(
     "--lmi-tol",
@@ -123,26 +132,65 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
     type=float,
     help="Allowed relative drop of a certified delay margin.",
 )
-def verify(directory: Path, baseline: Path, lmi_tol: float, delay_rtol: float) -> int:
-    """Exit 0 when nothing regressed against BASELINE, 1 with the list of regressions."""
+def verify(directory: Path, baseline: Path | None, lmi_tol: float, delay_rtol: float) -> int:
+    """Check a certificate's integrity; with --baseline, also list what regressed.
+
+    Exit 0: intact (and nothing regressed), 1: regressions (listed), 2: a certificate is
+    damaged, incomplete or unreadable (one line naming the file), or bad input.
+    """
     from bpicert.shared.errors import SpecError
     from bpicert.shared.mc.certificate import read_certificate
-    from bpicert.shared.mc.verify import compare
+    from bpicert.shared.mc.verify import compare, spec_differences
 
     if not lmi_tol >= 0:
         raise SpecError("--lmi-tol", lmi_tol, "a tolerance ≥ 0 in rad")
     if not 0 <= delay_rtol < 1:
         raise SpecError("--delay-rtol", delay_rtol, "a relative tolerance in [0, 1)")
     current = read_certificate(directory)
+    _legacy_note(current)
+    if baseline is None:
+        click.echo(
+            f"ok: {directory} is intact ({_integrity(current)}; {current.n_samples} samples, "
+            f"{current.regions.num_rows} cells × fidelity × controller, "
+            f"{current.lmi.num_rows} LMI problems; job {current.metadata.get('job_id')})"
+        )
+        return 0
     base = read_certificate(baseline)
+    _legacy_note(base)
+    differs = spec_differences(current.spec, base.spec)
+    if differs:
+        click.echo(
+            f"spec: {directory} is not the job of {baseline} (spec sha256 "
+            f"{current.spec.sha256[:12]}… now, {base.spec.sha256[:12]}… in the baseline):"
+        )
+        for d in differs:
+            click.echo(f"  - {d}")
     problems = compare(current, base, lmi_tol=lmi_tol, delay_rtol=delay_rtol)
     if problems:
         click.echo(f"{len(problems)} regression(s) of {directory} against {baseline}:")
         for p in problems:
             click.echo(f"  - {p}")
         return 1
-    n = len(base.regions)
+    n = base.regions.num_rows
     click.echo(
-        f"ok: nothing regressed against {baseline} ({n} cells, {len(base.lmi)} LMI problems)"
+        f"ok: nothing regressed against {baseline} ({n} cells × fidelity × controller, "
+        f"{base.lmi.num_rows} LMI problems)"
     )
     return 0
+
+
+def _integrity(cert: object) -> str:
+    meta = getattr(cert, "metadata", {})
+    if meta.get("manifest") == "checked":
+        return "every file matches its SHA-256, size and row count in manifest.json; values checked"
+    return "schema 1, no manifest: values checked, bytes not checkable"
+
+
+def _legacy_note(cert: object) -> None:
+    meta = getattr(cert, "metadata", {})
+    if meta.get("manifest") != "checked":
+        click.echo(
+            f"note: {getattr(cert, 'path', '')} is a schema-1 certificate without a manifest: "
+            "its values are consistent, but its bytes cannot be checked (regenerate it)",
+            err=True,
+        )

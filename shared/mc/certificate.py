@@ -1,27 +1,41 @@
-"""Certificate files on disk: the schema's metadata, an atomic writer and a checked reader.
+"""Certificate files on disk: the :class:`Certificate`, an atomic writer, a checked reader.
 
-A certificate is a directory::
+A certificate is a directory (docs/certificate.md describes every file and column)::
 
     samples.parquet   one row per trajectory
     regions.parquet   one row per cell × fidelity × controller
     lmi.parquet       one row per LMI problem
     job.toml          the exact spec text
+    manifest.json     each file's SHA-256, size and rows; job id, spec hash, versions
 
-Each Parquet file carries key-value metadata ``bpicert.schema_version``,
+Each Parquet file also carries key-value metadata ``bpicert.schema_version``,
 ``bpicert.job_id``, ``bpicert.spec_sha256``, ``bpicert.version``, ``bpicert.seed`` and
 ``bpicert.spec`` (the TOML text), so any one file identifies its job.
 
-Writing is atomic: everything goes into a temporary directory beside the target, each
-file and the directory are fsynced, then the directory is renamed into place. An
-existing *certificate* at the target is replaced by an atomic exchange
-(``renameat2(RENAME_EXCHANGE)`` on Linux; elsewhere a rename-aside with a moment where
-the path is absent) and then deleted; anything else at the target is refused, so a
-writer never deletes a directory it did not write.
+Writing is atomic: everything goes into a temporary directory beside the target, the
+manifest last (its hashes are of the bytes on disk), each file and the directory are
+fsynced, then the directory is renamed into place. An existing *certificate* at the target
+is replaced by an atomic exchange (``renameat2(RENAME_EXCHANGE)`` on Linux; elsewhere a
+rename-aside with a moment where the path is absent) and then deleted; anything else at
+the target is refused, so a writer never deletes a directory it did not write.
+
+Reading checks before it trusts anything, and refuses with one line naming the file
+(:class:`~bpicert.shared.errors.IntegrityError`, exit 2 in the CLI):
+
+1. ``manifest.json``: present (a schema-1 certificate has none: see
+   :mod:`bpicert.shared.mc.schema`), valid, matching its own SHA-256, not newer than this
+   bpicert, listing exactly the files above;
+2. each file: present; from the manifest's run (its ``bpicert.job_id`` and
+   ``bpicert.spec_sha256``); its size; its SHA-256; its row count; its schema version;
+3. ``job.toml``: a valid spec whose SHA-256 is the manifest's ``spec_sha256``;
+4. the values (:func:`bpicert.shared.mc.consistency.check_certificate`): what a checksum
+   cannot prove.
 """
 
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import os
 import shutil
 import tempfile
@@ -33,7 +47,9 @@ from typing import Any
 
 import pyarrow as pa
 
-from bpicert.shared.errors import SchemaError, SpecError
+from bpicert.shared.errors import IntegrityError, SchemaError, SpecError
+from bpicert.shared.files import fsync_path
+from bpicert.shared.mc.manifest import MANIFEST, FileEntry, Manifest, sha256_file
 from bpicert.shared.mc.schema import SCHEMA_VERSION, upgrade
 from bpicert.shared.mc.spec import JobSpec, parse_spec
 
@@ -55,8 +71,8 @@ class Certificate:
     """A certificate: its spec and three Arrow tables, in memory or read back from disk.
 
     :func:`~bpicert.shared.mc.merge.merge_units` makes one (``metadata`` empty, ``path``
-    None); :func:`read_certificate` returns one with the files' ``bpicert.*`` metadata and
-    the directory it came from. Readers that want pandas use the ``*_df`` views, which are
+    None); :func:`read_certificate` returns one with the files' ``bpicert.*`` metadata (plus
+    ``manifest``: "checked", or why not) and the directory it came from. Readers that want pandas use the ``*_df`` views, which are
     converted once, on first use.
     """
 
@@ -71,6 +87,13 @@ class Certificate:
     def n_samples(self) -> int:
         """Trajectories in the certificate (all cells × fidelities × controllers)."""
         return self.samples.num_rows
+
+    def __repr__(self) -> str:
+        return (
+            f"Certificate({self.spec.name!r}, {self.samples.num_rows} samples, "
+            f"{self.regions.num_rows} regions rows, {self.lmi.num_rows} LMI rows, "
+            f"path={str(self.path) if self.path else None!r})"
+        )
 
     @cached_property
     def samples_df(self) -> Any:
@@ -101,15 +124,6 @@ def _metadata(spec: JobSpec, job_id: str) -> dict[str, str]:
     }
 
 
-def fsync_path(path: Path) -> None:
-    """fsync a file or a directory (so a rename into it is durable)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _exchange(a: Path, b: Path) -> bool:
     """Atomically swap two paths (Linux renameat2); False where unsupported."""
     try:
@@ -127,7 +141,7 @@ def _is_certificate(path: Path) -> bool:
 
 
 def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) -> Path:
-    """Write ``cert`` atomically to ``directory`` and return the final path.
+    """Write ``cert`` atomically to ``directory``, the manifest last; return the final path.
 
     Raises
     ------
@@ -136,6 +150,8 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
     """
     import pyarrow.parquet as pq
 
+    from bpicert.shared import __version__
+
     final = Path(directory).absolute()
     if final.exists() and not _is_certificate(final):
         raise SpecError("out", str(final), "a new path or an existing certificate to replace")
@@ -143,12 +159,14 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
     meta = {(_PREFIX + k).encode(): v.encode() for k, v in _metadata(cert.spec, job_id).items()}
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
     try:
+        entries: dict[str, FileEntry] = {}
         for name in FILES:
             table: pa.Table = getattr(cert, name)
             table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
+            path = tmp / f"{name}.parquet"
             pq.write_table(
                 table,
-                tmp / f"{name}.parquet",
+                path,
                 compression="zstd",
                 # dictionary-encode the label columns only: trying it on every float
                 # column doubled the write time of samples.parquet and made it 11 %
@@ -159,9 +177,20 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
                     if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)
                 ],
             )
-            fsync_path(tmp / f"{name}.parquet")
+            fsync_path(path)
+            entries[path.name] = FileEntry(*sha256_file(path), rows=table.num_rows)
         (tmp / "job.toml").write_bytes(cert.spec.text.encode("utf-8"))
         fsync_path(tmp / "job.toml")
+        entries["job.toml"] = FileEntry(*sha256_file(tmp / "job.toml"))
+        manifest = Manifest(
+            schema_version=SCHEMA_VERSION,
+            job_id=job_id,
+            spec_sha256=cert.spec.sha256,
+            bpicert_version=__version__,
+            files=entries,
+        )
+        (tmp / MANIFEST).write_bytes(manifest.to_bytes())
+        fsync_path(tmp / MANIFEST)
         fsync_path(tmp)
         if final.exists():
             if not _exchange(tmp, final):
@@ -183,22 +212,25 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     """The ``bpicert.*`` metadata of one Parquet file (prefix stripped)."""
     import pyarrow.parquet as pq
 
-    raw = pq.read_schema(path).metadata or {}
+    return _bpicert_metadata(pq.read_schema(path).metadata)
+
+
+def _bpicert_metadata(raw: Mapping[bytes, bytes] | None) -> dict[str, str]:
     return {
         k.decode()[len(_PREFIX) :]: v.decode()
-        for k, v in raw.items()
+        for k, v in (raw or {}).items()
         if k.decode().startswith(_PREFIX)
     }
 
 
-def _check_version(meta: dict[str, str], where: Path) -> None:
-    v = meta.get("schema_version")
-    if v is None:
+def _version(value: Any, where: Path) -> int:
+    """A schema version this bpicert reads; SchemaError otherwise."""
+    if value is None:
         raise SchemaError(f"{where}: no bpicert.schema_version metadata; not a bpicert certificate")
     try:
-        n = int(v)
-    except ValueError:
-        raise SchemaError(f"{where}: schema version {v!r} is not a number") from None
+        n = int(value)
+    except (TypeError, ValueError):
+        raise SchemaError(f"{where}: schema version {value!r} is not a number") from None
     if n > SCHEMA_VERSION:
         raise SchemaError(
             f"{where}: certificate schema version {n} is newer than this bpicert reads "
@@ -206,53 +238,170 @@ def _check_version(meta: dict[str, str], where: Path) -> None:
         )
     if n < 1:
         raise SchemaError(f"{where}: unknown schema version {n}")
+    return n
 
 
 def read_certificate(directory: str | Path) -> Certificate:
-    """Read a certificate directory back.
+    """Read a certificate directory back, checking it first (module docstring).
 
     Raises
     ------
     SpecError
-        On field ``certificate`` when the directory or a file is missing.
+        On field ``certificate`` when the path is missing or not a directory.
+    IntegrityError
+        When the manifest is missing or damaged, a file is missing, changed, truncated or
+        from another run, or a value cannot be right; the message names the file.
     SchemaError
-        When the schema version is unknown (e.g. from a newer bpicert) or the files
-        disagree about the job.
+        When the schema version is newer than this bpicert reads.
+    SpecErrors
+        When job.toml is intact but is not a valid spec for this bpicert.
     """
+    root = Path(directory)
+    if not root.exists():
+        raise SpecError("certificate", str(root), "an existing certificate directory")
+    if not root.is_dir():
+        raise SpecError("certificate", str(root), "a certificate directory, not a file")
+    if (root / MANIFEST).exists():
+        cert = _read_checked(root)
+    else:
+        cert = _read_legacy(root)
+    from bpicert.shared.mc.consistency import check_certificate
+
+    check_certificate(cert)
+    return cert
+
+
+def _read_manifest(root: Path) -> Manifest:
+    path = root / MANIFEST
+    if not path.is_file():
+        raise IntegrityError(f"{path}: not a file")
+    manifest = Manifest.from_bytes(path.read_bytes(), path)
+    version = _version(manifest.schema_version, path)
+    if version < 2:
+        raise IntegrityError(f"{path}: schema {version} certificates have no manifest")
+    want = {f"{n}.parquet" for n in FILES} | {"job.toml"}
+    if set(manifest.files) != want:
+        extra = sorted(set(manifest.files) - want)
+        missing = sorted(want - set(manifest.files))
+        raise IntegrityError(
+            f"{path}: lists {', '.join(extra) or 'no unknown file'} and not "
+            f"{', '.join(missing) or 'nothing missing'}; expected exactly {', '.join(sorted(want))}"
+        )
+    return manifest
+
+
+def _read_file(root: Path, name: str, manifest: Manifest) -> bytes:
+    """The bytes of one listed file, after size and SHA-256 checks."""
+    path = root / name
+    entry = manifest.files[name]
+    if not path.is_file():
+        what = "a directory" if path.is_dir() else "missing"
+        raise IntegrityError(
+            f"{path}: {what}, but the manifest lists it; the certificate is incomplete"
+        )
+    size = path.stat().st_size
+    if size != entry.size:
+        raise IntegrityError(
+            f"{path}: {size} bytes, the manifest says {entry.size}: truncated or changed "
+            "after it was written"
+        )
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != entry.sha256:
+        raise IntegrityError(
+            f"{path}: its bytes do not match their SHA-256 in the manifest: changed after "
+            "it was written"
+        )
+    return data
+
+
+def _same_run(path: Path, meta: Mapping[str, str], manifest: Manifest) -> None:
+    job, spec = meta.get("job_id"), meta.get("spec_sha256")
+    if job != manifest.job_id or spec != manifest.spec_sha256:
+        raise IntegrityError(
+            f"{path}: from another run (job {job}, spec sha256 {str(spec)[:12]}…); the "
+            f"manifest is of job {manifest.job_id} (spec sha256 {manifest.spec_sha256[:12]}…)"
+        )
+
+
+def _read_checked(root: Path) -> Certificate:
     import pyarrow.parquet as pq
 
-    root = Path(directory)
+    manifest = _read_manifest(root)
+    tables: dict[str, pa.Table] = {}
+    meta: dict[str, str] = {}
+    for name in FILES:
+        path = root / f"{name}.parquet"
+        if path.is_file():
+            # a file swapped in from another run usually differs in size and hash too:
+            # say what it is, not only that it changed
+            try:
+                footer = _bpicert_metadata(pq.read_schema(path).metadata)
+            except (OSError, pa.ArrowException):
+                footer = None
+            if footer is not None:
+                _same_run(path, footer, manifest)
+        data = _read_file(root, path.name, manifest)
+        try:
+            table = pq.read_table(pa.BufferReader(data))
+        except (OSError, pa.ArrowException) as exc:
+            raise IntegrityError(f"{path}: not a readable Parquet file ({exc})") from None
+        meta = _bpicert_metadata(table.schema.metadata)
+        _same_run(path, meta, manifest)
+        rows = manifest.files[path.name].rows
+        if table.num_rows != rows:
+            raise IntegrityError(f"{path}: {table.num_rows} rows, the manifest says {rows}")
+        version = _version(meta.get("schema_version"), path)
+        if version != manifest.schema_version:
+            raise IntegrityError(
+                f"{path}: schema version {version}, the manifest says {manifest.schema_version}"
+            )
+        tables[name] = upgrade(version, name, table)
+    text = _read_file(root, "job.toml", manifest).decode("utf-8", errors="replace")
+    spec = parse_spec(text, source=str(root / "job.toml"))
+    if spec.sha256 != manifest.spec_sha256:
+        raise IntegrityError(f"{root / 'job.toml'}: not the spec the tables were made from")
+    meta["manifest"] = "checked"
+    return Certificate(spec=spec, metadata=meta, path=root, **tables)
+
+
+def _read_legacy(root: Path) -> Certificate:
+    """A certificate without a manifest: only schema 1 (written before manifests) may be one."""
+    import pyarrow.parquet as pq
+
     need = [root / f"{n}.parquet" for n in FILES] + [root / "job.toml"]
     absent = [p.name for p in need if not p.is_file()]
-    if absent:
-        raise SpecError(
-            "certificate", str(root), f"a certificate directory (missing: {', '.join(absent)})"
+    try:
+        version = None if absent else read_metadata(root / "regions.parquet").get("schema_version")
+    except (OSError, pa.ArrowException):
+        version = None
+    if version != "1":
+        have = ", ".join(sorted(p.name for p in root.iterdir())[:8]) or "nothing"
+        raise IntegrityError(
+            f"{root / MANIFEST}: missing, so the certificate cannot be checked (every "
+            f"certificate since schema 2 has one; the directory holds {have})"
         )
-    metas = {}
-    tables = {}
+    metas: dict[str, dict[str, str]] = {}
+    tables: dict[str, pa.Table] = {}
     for name in FILES:
         path = root / f"{name}.parquet"
         try:
-            meta = read_metadata(path)
+            table = pq.read_table(path)
         except (OSError, pa.ArrowException) as exc:
-            raise SchemaError(f"{path}: not a readable Parquet file ({exc})") from None
-        _check_version(meta, path)
-        metas[name] = meta
-        tables[name] = upgrade(int(meta["schema_version"]), name, pq.read_table(path))
+            raise IntegrityError(f"{path}: not a readable Parquet file ({exc})") from None
+        metas[name] = _bpicert_metadata(table.schema.metadata)
+        tables[name] = upgrade(_version(metas[name].get("schema_version"), path), name, table)
     first = metas["samples"]
     for name, meta in metas.items():
-        for key in ("job_id", "spec_sha256", "seed"):
+        for key in ("schema_version", "job_id", "spec_sha256", "seed"):
             if meta.get(key) != first.get(key):
-                raise SchemaError(f"{root}: {name}.parquet has another {key} than samples.parquet")
-    text = (root / "job.toml").read_bytes().decode("utf-8")
+                raise IntegrityError(
+                    f"{root / (name + '.parquet')}: another {key} than samples.parquet: the "
+                    "files come from different runs"
+                )
+    text = (root / "job.toml").read_bytes().decode("utf-8", errors="replace")
     spec = parse_spec(text, source=str(root / "job.toml"))
     if spec.sha256 != first.get("spec_sha256"):
-        raise SchemaError(f"{root}: job.toml does not match the spec the tables were made from")
-    return Certificate(
-        spec=spec,
-        samples=tables["samples"],
-        regions=tables["regions"],
-        lmi=tables["lmi"],
-        metadata=dict(first),
-        path=root,
-    )
+        raise IntegrityError(f"{root / 'job.toml'}: not the spec the tables were made from")
+    meta = dict(first)
+    meta["manifest"] = "absent (schema 1): bytes not checked"
+    return Certificate(spec=spec, metadata=meta, path=root, **tables)

@@ -1,27 +1,35 @@
-"""Compare a certificate against a baseline: what regressed (the nightly CI gate).
+"""Compare a certificate against a baseline: what differs in the jobs, what regressed.
 
-A regression is
+Both certificates have been read (and so checked, docs/certificate.md) before they are
+compared; an older schema was upgraded on reading, so columns compare by their current
+names. :func:`spec_differences` says first whether the two jobs are the same and, if not,
+what differs, section by section of the parsed specs (a change of units or comments alone
+is not a difference). :func:`compare` lists the regressions:
 
-- a schema change: another schema version, or a column of the baseline's tables that
-  the new certificate no longer has;
+- a schema change: a column of the baseline's tables that the new certificate lacks;
 - a cell (cell × fidelity × controller) certified in the baseline and not now, or a
   baseline cell missing or with other bounds (the grid changed);
 - an LMI bound that dropped: a problem certified in the baseline and not now, a
   β̄ smaller by more than ``lmi_tol`` rad, a delay margin smaller by more than
   ``delay_rtol`` relative; and a cell LMI-certified in the baseline and not now.
 
-Improvements are not regressions. The result is a list of readable lines; empty means
-nothing regressed.
+Improvements are not regressions. Results are readable lines; empty means nothing
+regressed (or, for :func:`spec_differences`, the same job).
 """
 
 from __future__ import annotations
 
+import json
 import math
+import tomllib
+from dataclasses import asdict
+from typing import Any
 
 from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.envelope import PARAMETERS
+from bpicert.shared.mc.spec import JobSpec
 
-__all__ = ["compare"]
+__all__ = ["compare", "spec_differences"]
 
 _LMI_KEY = (
     "notion",
@@ -42,9 +50,117 @@ def _f(x: object) -> float:
     return v
 
 
+def _int(x: object) -> str:
+    """A sample or cell index as an integer (pandas hands nullable ints over as floats)."""
+    v = _f(x)
+    return "—" if math.isnan(v) else str(int(v))
+
+
 def _key(values: tuple) -> tuple:
     # NaN never equals NaN: normalise it so that keys match
     return tuple("nan" if isinstance(v, float) and math.isnan(v) else v for v in values)
+
+
+def _norm(x: Any) -> Any:
+    """Comparable form of a parsed value (NaN equal to NaN, dataclasses as dicts)."""
+    if isinstance(x, float) and math.isnan(x):
+        return "nan"
+    if hasattr(x, "__dataclass_fields__"):
+        return _norm(asdict(x))
+    if isinstance(x, dict):
+        return {k: _norm(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_norm(v) for v in x]
+    return x
+
+
+def _parsed(spec: JobSpec) -> dict[str, dict[str, Any]]:
+    """The parsed spec as section → key → value (internal units), the TOML's layout."""
+    out: dict[str, dict[str, Any]] = {
+        "": {
+            "name": spec.name,
+            "seed": spec.seed,
+            "fidelity": spec.fidelity,
+            "controller": spec.controller,
+        },
+        "tool": {},
+        "gains": {
+            "compensator_terms": spec.compensator_terms,
+            "saturate": spec.saturate,
+            "init": spec.init,
+        },
+        "scenario": {
+            "horizon": spec.horizon,
+            "dt_out": spec.dt_out,
+            "min_inclination": spec.min_inclination,
+        },
+        "envelope": dict(spec.envelope),
+        "regions": dict(spec.regions),
+        "criteria": asdict(spec.criteria),
+        "certify": asdict(spec.certify),
+        "lmi": asdict(spec.lmi),
+    }
+    for name, value in spec.nominal.items():
+        out[PARAMETERS[name].section][name] = value
+    return {s: {k: _norm(v) for k, v in keys.items()} for s, keys in out.items()}
+
+
+def _toml(x: Any) -> str:
+    if isinstance(x, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in x.items()) + " }"
+    if isinstance(x, list):
+        return "[" + ", ".join(_toml(v) for v in x) + "]"
+    if isinstance(x, bool):
+        return "true" if x else "false"
+    if isinstance(x, str):
+        return json.dumps(x, ensure_ascii=False)
+    return repr(x)
+
+
+#: field units of the spec keys that are not sampled parameters (for showing defaults)
+_UNITS = {"horizon": "min", "dt_out": "min", "min_inclination": "deg", "settle_within": "min",
+          "max_saturated": "min", "max_abs_err": "rad"}  # fmt: skip
+
+
+def _shown(doc: dict[str, Any], section: str, key: str, parsed: Any) -> str:
+    """The value as the spec's TOML wrote it or, when it did not, the default it took."""
+    from bpicert.shared.units import format_quantity
+
+    table = doc if not section else doc.get(section, {})
+    if isinstance(table, dict) and key in table:
+        return _toml(table[key])
+    if parsed is None:
+        return "(none)"
+    p = PARAMETERS.get(key)
+    unit = p.field_unit if p is not None and p.dimension is not None else _UNITS.get(key)
+    if unit and isinstance(parsed, float) and math.isfinite(parsed):
+        return f"(default {format_quantity(parsed, unit, digits=6)})"
+    return f"(default {_toml(parsed)})"
+
+
+def spec_differences(current: JobSpec, baseline: JobSpec) -> list[str]:
+    """What differs between two jobs, one line per spec section, values as each TOML gave
+    them; ``[]`` when the specs are identical, one line when only their text differs."""
+    if current.sha256 == baseline.sha256:
+        return []
+    now, base = _parsed(current), _parsed(baseline)
+    doc_now, doc_base = tomllib.loads(current.text), tomllib.loads(baseline.text)
+    lines = []
+    for section in now:
+        keys = list(dict.fromkeys([*base[section], *now[section]]))
+        changed = [k for k in keys if base[section].get(k) != now[section].get(k)]
+        if not changed:
+            continue
+        parts = []
+        for k in changed:
+            old = _shown(doc_base, section, k, base[section].get(k))
+            new = _shown(doc_now, section, k, now[section].get(k))
+            parts.append(f"{k} {old} → {new}")
+        where = f"[{section}]" if section else "top level"
+        lines.append(f"{where}: " + "; ".join(parts))
+    if not lines:
+        return ["the spec texts differ (comments, formatting or units) but the jobs are the same"]
+    return lines
 
 
 def compare(
@@ -56,7 +172,6 @@ def compare(
 ) -> list[str]:
     """Every regression of ``current`` against ``baseline`` (empty: none)."""
     out: list[str] = []
-    # an older schema was upgraded on reading (bpicert.shared.mc.schema): compare columns
     for name in ("samples", "regions", "lmi"):
         now_cols = set(getattr(current, name).column_names)
         gone = [c for c in getattr(baseline, name).column_names if c not in now_cols]
@@ -70,9 +185,7 @@ def compare(
         for c in base_regions.columns
         if c.endswith(("_lo", "_hi")) and c[:-3] in {p.column for p in PARAMETERS.values()}
     ]
-    now = {
-        (r["cell"], r["fidelity"], r["controller"]): r for r in now_regions.to_dict("records")
-    }
+    now = {(r["cell"], r["fidelity"], r["controller"]): r for r in now_regions.to_dict("records")}
     lmi_cols = [
         c for c in base_regions.columns if c.startswith("lmi_") and c.endswith("_certified")
     ]
@@ -91,7 +204,8 @@ def compare(
             extra = ""
             if r["verdict"] == "violated":
                 extra = (
-                    f" (failed: {r.get('worst_failed_criterion')}, sample {r.get('worst_sample')})"
+                    f" (failed: {r.get('worst_failed_criterion')}, "
+                    f"sample {_int(r.get('worst_sample'))})"
                 )
             out.append(f"{where}: certified in the baseline, {r['verdict']} now{extra}")
         for c in lmi_cols:
@@ -117,10 +231,12 @@ def compare(
             bb, rb = _f(b.get("beta_max_rad")), _f(r.get("beta_max_rad"))
             if not math.isnan(bb) and (math.isnan(rb) or rb < bb - lmi_tol):
                 out.append(
-                    f"{what}: beta_max {bb:.6f} rad in the baseline, {rb:.6f} now "
-                    f"(tolerance {lmi_tol:g})"
+                    f"{what}: β̄ {bb:.6f} rad in the baseline, {rb:.6f} rad now "
+                    f"(tolerance {lmi_tol:g} rad)"
                 )
             bd, rd = _f(b.get("delay_max_min")), _f(r.get("delay_max_min"))
             if not math.isnan(bd) and (math.isnan(rd) or rd < bd * (1 - delay_rtol)):
-                out.append(f"{what}: delay margin {bd:.6g} min in the baseline, {rd:.6g} now")
+                out.append(
+                    f"{what}: delay margin {bd:.6g} min in the baseline, {rd:.6g} min now"
+                )
     return out
