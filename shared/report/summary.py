@@ -256,7 +256,11 @@ def worst_row(data: Certificate, fid: str, ctrl: str) -> Any | None:
 
 
 def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | None:
-    """Re-simulate and plot the worst counterexample of fid × ctrl; None if there is none."""
+    """Re-simulate and plot the worst counterexample of fid × ctrl; None if there is none.
+
+    A run the simulator stopped (beyond the divergence bound, out of the model's domain,
+    non-finite) ends early: the plot marks where and why, and draws the bound.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -264,7 +268,7 @@ def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | Non
 
     from bpicert.shared.mc.sampling import to_batch
     from bpicert.shared.mc.work import sim_options
-    from bpicert.shared.sim.contract import simulate
+    from bpicert.shared.sim.contract import SampleStatus, simulate
 
     row = worst_row(data, fid, ctrl)
     if row is None:
@@ -273,6 +277,17 @@ def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | Non
     params = {n: np.array([float(row[f"worst_{p.column}"])]) for n, p in PARAMETERS.items()}
     res = simulate(fid, to_batch(params), sim_options(spec, ctrl))
     t = res.t
+    status = SampleStatus(int(res.status[0]))
+    finite = np.isfinite(res.inc[0]) & np.isfinite(res.azi[0])
+    stopped = float(t[finite][-1]) if status != SampleStatus.OK and finite.any() else None
+    bound = math.degrees(spec.criteria.max_abs_err)
+    why = None
+    if stopped is not None:
+        why = f"stopped at t = {stopped:.4g} min: " + {
+            SampleStatus.DIVERGED: f"|error| passed the divergence bound {bound:.3g} deg",
+            SampleStatus.SINGULAR: "the inclination left the model's domain",
+            SampleStatus.NONFINITE: "the state became non-finite",
+        }.get(status, status.name.lower())
     fig, axs = plt.subplots(2, 1, figsize=(7.5, 5.6), dpi=110, sharex=True)
     band = spec.criteria.settle_band
     for ax, name, y, ref, step in (
@@ -289,10 +304,27 @@ def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | Non
             label=f"settle band ±{band:g} × step",
         )
         ax.axvline(spec.criteria.settle_within, color="k", ls=":", lw=1, label="settle_within")
+        if stopped is not None:
+            ax.axvline(stopped, color="#6a3d9a", ls="--", lw=1.2, label="run stopped")
+            if status == SampleStatus.DIVERGED:
+                for sign in (-1, 1):
+                    ax.axhline(sign * bound, color="#6a3d9a", ls="-.", lw=0.8,
+                               label="divergence bound" if sign > 0 else None)  # fmt: skip
+        ax.set_xlim(t[0], t[-1])
         ax.set_ylabel(f"{name} error [deg]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
     axs[1].set_xlabel("time [min]")
+    if why is not None:
+        axs[0].annotate(
+            why + "; nothing is simulated after it",
+            xy=(0.01, 0.97),
+            xycoords="axes fraction",
+            va="top",
+            fontsize=8,
+            color="#6a3d9a",
+            bbox={"boxstyle": "round", "fc": "white", "ec": "#6a3d9a", "alpha": 0.9},
+        )
     parts = []
     for name in ("rop", "delay", "inc0", "kdls", "gain_scale"):
         f, unit = field_factor(name)
@@ -366,8 +398,16 @@ def _dash(x: float, fmt: str = ".3g") -> str:
 
 
 def write_markdown(
-    data: Certificate, summary: dict[str, Any], figures: list[Path], out: Path, notes: list[str]
+    data: Certificate,
+    summary: dict[str, Any],
+    figures: list[Path],
+    out: Path,
+    notes: list[str],
+    *,
+    path: Path | None = None,
 ) -> Path:
+    """Write summary.md (to ``path``, default ``out / "summary.md"``); figures are linked by
+    their names, relative to ``out``."""
     spec = data.spec
     axes = [a for a, _ in spec.regions]
     lines = [
@@ -410,23 +450,35 @@ def write_markdown(
         lines += [f"![{p.stem}]({p.name})", ""]
     for n in notes:
         lines += [f"- {n}"]
-    path = out / "summary.md"
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
+    target = path if path is not None else out / "summary.md"
+    target.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return out / "summary.md"
 
 
 def make_report(data: Certificate, out: Path) -> Report:
-    """Write every map, every worst-trajectory figure and summary.md into ``out``."""
+    """Write every map, every worst-trajectory figure and summary.md into ``out``.
+
+    All of them are written under temporary names and renamed into place together at the
+    end (:func:`bpicert.shared.files.atomic_files`): a failure leaves none of them.
+    """
+    from bpicert.shared.files import atomic_files
+
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(data)
     rep = Report(summary=summary)
-    for fid, ctrl in _pairs(data):
-        rep.figures.append(plot_map(data, fid, ctrl, out / f"map_{fid}_{ctrl}.png"))
-    for fid, ctrl in _pairs(data):
-        w = plot_worst(data, fid, ctrl, out / f"worst_{fid}_{ctrl}.png")
-        if w is None:
-            rep.notes.append(f"{fid} × {ctrl}: no counterexample, so no worst trajectory")
-        else:
-            rep.figures.append(w)
-    rep.markdown = write_markdown(data, summary, rep.figures, out, rep.notes)
+    pairs = _pairs(data)
+    maps = [out / f"map_{fid}_{ctrl}.png" for fid, ctrl in pairs]
+    worst = [out / f"worst_{fid}_{ctrl}.png" for fid, ctrl in pairs]
+    md = out / "summary.md"
+    with atomic_files([*maps, *worst, md]) as temps:
+        tmp = dict(zip([*maps, *worst, md], temps, strict=True))
+        for (fid, ctrl), final in zip(pairs, maps, strict=True):
+            plot_map(data, fid, ctrl, tmp[final])
+            rep.figures.append(final)
+        for (fid, ctrl), final in zip(pairs, worst, strict=True):
+            if plot_worst(data, fid, ctrl, tmp[final]) is None:
+                rep.notes.append(f"{fid} × {ctrl}: no counterexample, so no worst trajectory")
+            else:
+                rep.figures.append(final)
+        rep.markdown = write_markdown(data, summary, rep.figures, out, rep.notes, path=tmp[md])
     return rep
