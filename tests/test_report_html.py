@@ -388,8 +388,8 @@ def test_a_report_embeds_at_most_the_most_severe_trajectories(
         if panel["trajectories"]:
             (key,) = panel["trajectories"]
             (kept,) = [c for c in panel["cells"] if c["key"] == key]
-            sev = rows.worst_severity.astype(float)
-            assert kept["worst"]["severity"] in (None, sev.max())  # None: inf (diverged)
+            sev = rows.worst_limit_ratio.astype(float)
+            assert kept["worst"]["limit_ratio"] in (None, sev.max())  # None: inf (diverged)
     # a cell whose trajectory was left out says so when clicked
     p = page.page
     open_report(p, path)

@@ -139,8 +139,8 @@ def _trajectories(data: Certificate, fid: str, ctrl: str, rows: Any) -> dict[str
     from bpicert.shared.sim.contract import simulate
 
     bad = rows[rows["worst_sample"].notna()]
-    # the most severe first (a diverged sample's severity is inf), then by cell
-    bad = bad.assign(_sev=bad["worst_severity"].astype(float).fillna(-np.inf))
+    # the most severe first (a diverged sample's limit ratio is inf), then by cell
+    bad = bad.assign(_sev=bad["worst_limit_ratio"].astype(float).fillna(-np.inf))
     bad = bad.sort_values(["_sev", "cell"], ascending=[False, True], kind="stable")
     bad = bad.head(MAX_TRAJECTORIES)
     if not len(bad):
@@ -207,7 +207,7 @@ def _cells(data: Certificate, rows: Any, axes: list[dict[str, Any]]) -> list[dic
             cell["worst"] = {
                 "sample": int(r["worst_sample"]),
                 "criterion": r["worst_failed_criterion"],
-                "severity": _num(r["worst_severity"]),
+                "limit_ratio": _num(r["worst_limit_ratio"]),
                 "params": _params(r),
             }
         out.append(cell)

@@ -84,7 +84,7 @@
     if (!c.worst) { h("p", { class: "hint", id: "no-worst" }, detail, `No counterexample in this cell (${c.k} failures of ${c.n}).`); return; }
     const tr = p.trajectories[c.key];
     h("p", {}, detail, `Worst counterexample: sample ${c.worst.sample}, failed ${c.worst.criterion}, ` +
-      `severity ${fmt(c.worst.severity, 4)} (re-simulated from its parameters).`);
+      `largest metric/limit ratio ${fmt(c.worst.limit_ratio, 4)} (re-simulated from its parameters).`);
     const row = h("div", { class: "worst" }, detail);
     const charts = h("div", { class: "charts" }, row);
     if (!tr) {
