@@ -1,4 +1,11 @@
-"""Bisection for the largest certified β̄ and the assembly of an :class:`LmiResult`.
+"""Bisection: the one bracket-narrowing loop of the LMI layer, the lattice search for the
+largest certified β̄, and the assembly of an :class:`LmiResult`.
+
+:func:`bisect` is the loop every search here shares — the β̄ lattice below, the local CQLF
+bound (:mod:`.delay_margin`), the largest certified delay (:mod:`.wirtinger`) and the
+falsifier's secant on β̄ (:mod:`.falsify`). Each caller checks its own end points first and
+says how to split and when to stop; the loop keeps the invariant that ``lo`` passes and
+``hi`` fails.
 
 β̄ is searched on the lattice β̄ = k·tol (k integer), so the answer is deterministic, is
 itself a value that was certified, and is within ``tol`` of the true boundary when the
@@ -17,13 +24,16 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
 
-__all__ = ["Step", "bisect_lattice", "beta_cap", "run_notion", "reject_unknown"]
+__all__ = ["Step", "bisect", "midpoint", "bisect_lattice", "beta_cap", "run_notion",
+           "reject_unknown"]
+
+X = TypeVar("X", int, float)
 
 #: options every notion accepts so one call can be made for all of them (a deterministic
 #: notion has no use for a seed and ignores it)
@@ -63,6 +73,60 @@ def beta_cap(beta_max: float | None, tol: float) -> int:
     return max(k, 0)
 
 
+def midpoint(lo: float, hi: float) -> float:
+    """The plain bisection split (lo + hi) / 2."""
+    return 0.5 * (lo + hi)
+
+
+def bisect(ok: Callable[[X], bool], lo: X, hi: X, *, stop: Callable[[X, X], bool],
+           split: Callable[[X, X], X] | None = None,
+           hi_at: Callable[[X], X] | None = None) -> tuple[X, X]:
+    """Narrow a bracket [lo, hi] with ``ok(lo)`` true and ``ok(hi)`` false.
+
+    Parameters
+    ----------
+    ok : callable
+        The test at one point; True moves ``lo`` there, False moves ``hi``. The caller has
+        already established both ends (they are not re-tested).
+    lo, hi : int or float
+        The bracket.
+    stop : callable
+        ``stop(lo, hi)`` true ends the search (e.g. ``hi - lo <= tol``).
+    split : callable, optional
+        Where to test next, strictly inside the bracket; default :func:`midpoint`. A split
+        may keep state of its own (the falsifier's secant reads the last growth rates).
+    hi_at : callable, optional
+        Where a failing test puts ``hi``: ``hi_at(x)``, for tests that establish failure
+        below ``x`` itself (a destabilising trajectory that peaks below the β̄ searched);
+        default ``x``.
+
+    Returns
+    -------
+    (lo, hi)
+        The final bracket; ``lo`` is the largest point that passed.
+
+    >>> lo, hi = bisect(lambda x: x * x <= 2.0, 1.0, 2.0, stop=lambda lo, hi: hi - lo <= 1e-9)
+    >>> round(lo, 8), hi - lo <= 1e-9  # √2 from below
+    (1.41421356, True)
+    """
+    split_at = split if split is not None else midpoint
+    while not stop(lo, hi):
+        x = split_at(lo, hi)
+        if ok(x):
+            lo = x
+        else:
+            hi = x if hi_at is None else hi_at(x)
+    return lo, hi
+
+
+def _lattice_split(lo: int, hi: int) -> int:
+    return (lo + hi) // 2
+
+
+def _adjacent(lo: int, hi: int) -> bool:
+    return hi - lo <= 1
+
+
 def bisect_lattice(oracle: Callable[[int], Step], k_hi: int) -> tuple[int | None, list[Step]]:
     """Largest k ∈ [0, k_hi] with oracle(k) certified, assuming monotone feasibility.
 
@@ -81,13 +145,7 @@ def bisect_lattice(oracle: Callable[[int], Step], k_hi: int) -> tuple[int | None
         return k_hi, steps
     if k_hi == 0 or not ok(0):
         return None, steps
-    lo, hi = 0, k_hi
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if ok(mid):
-            lo = mid
-        else:
-            hi = mid
+    lo, _ = bisect(ok, 0, k_hi, split=_lattice_split, stop=_adjacent)
     return lo, steps
 
 

@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq
 
 from bpicert.shared.errors import SpecError
+from bpicert.shared.lmi.bisect import bisect
 from bpicert.shared.lmi.result import NOTIONS, AzimuthLoop, LmiResult, LmiStatus, SolverStats
 
 __all__ = [
@@ -214,13 +215,12 @@ def _local_quadratic_bound(loop: AzimuthLoop, tol: float) -> float:
     def ok(beta: float) -> bool:
         return cqlf_exists_2x2(a_lo, loop.A(loop.p_of_beta(beta)))
 
-    lo, hi = 0.0, BETA_LIMIT - 1e-9
-    if ok(hi):
-        return hi
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-    return lo
+    top = BETA_LIMIT - 1e-9
+    if ok(top):
+        return top
+    # lo = 0 is not tested: at β̄ = 0 both vertices are A(1), which has a quadratic Lyapunov
+    # function whenever it is Hurwitz (positive gains)
+    return bisect(ok, 0.0, top, stop=lambda lo, hi: hi - lo <= tol)[0]
 
 
 def quadratic_bound(loop: AzimuthLoop, *, tol: float = 1e-4) -> tuple[float, str]:

@@ -54,6 +54,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
 
 from bpicert.shared.errors import SpecError
+from bpicert.shared.lmi.bisect import bisect
 from bpicert.shared.lmi.delay_margin import check_beta_max, quadratic_bound
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
 from bpicert.shared.model.series import lpv_parameter
@@ -400,6 +401,129 @@ def _destabilising(v: _Verified, rho_margin: float) -> bool:
     return v.rho > 1.0 + rho_margin and v.rho - 1.0 > 10.0 * v.error
 
 
+@dataclass(slots=True)
+class _Searcher:
+    """One verified shape search per call, at one β̄, each seeded ``SeedSequence([seed, n])``
+    with n the number of searches so far (so a run is deterministic)."""
+
+    loop: AzimuthLoop
+    seed: int
+    n_random: int
+    n_refine: int
+    rho_margin: float
+    n_searches: int = 0
+
+    def __call__(self, beta_bar: float, warm: Trajectory | None) -> tuple[_Verified | None, float]:
+        """(the verified destabilising trajectory or None, the growth rate μ of the best shape)."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.n_searches]))
+        self.n_searches += 1
+        # once a destabilising shape is known, continuation from it does most of the work
+        n_rand = self.n_random if warm is None else max(self.n_random // 4, 1)
+        n_ref = self.n_refine if warm is None else max(self.n_refine // 2, 1)
+        traj, rho_grid, mu, _ = _search(self.loop, beta_bar, rng, n_rand, n_ref, None, warm)
+        admissible = (
+            0.0 <= traj.beta_lo <= traj.beta_hi <= beta_bar
+            and min(traj.dwell_lo, traj.dwell_hi) >= 0.0
+            and traj.rate <= self.loop.build_rate
+        )
+        if rho_grid <= 1.0 + self.rho_margin or not admissible:
+            return None, mu
+        v = _verify(self.loop, traj, rho_grid)
+        return (v if _destabilising(v, self.rho_margin) else None), mu
+
+
+@dataclass(slots=True)
+class _Secant:
+    """Where to search next on β̄: a safeguarded Illinois secant on the growth rate μ(β̄).
+
+    ``g_lo`` is μ at the bracket's lower end (nothing found there, μ < 0 expected), ``g_hi``
+    at its upper end (a verified find, μ > 0). Until both are known the split is the
+    midpoint; then the predicted zero of μ, nudged ±0.45·tol towards the side that moved
+    last and kept 5 % inside the bracket. When the same end moves twice in a row, the other
+    end's stale μ is halved (Illinois), which keeps regula falsi from creeping in from one
+    side.
+    """
+
+    tol: float
+    g_lo: float = math.nan
+    g_hi: float = math.nan
+    side: float = 1.0  # +1: lo moved last, −1: hi moved last
+
+    def split(self, lo: float, hi: float) -> float:
+        w = hi - lo
+        if math.isfinite(self.g_lo) and math.isfinite(self.g_hi) and self.g_hi > 0.0 > self.g_lo:
+            x = lo - self.g_lo * w / (self.g_hi - self.g_lo) + self.side * 0.45 * self.tol
+            return min(max(x, lo + 0.05 * w), hi - 0.05 * w)
+        return lo + 0.5 * w
+
+    def lo_moved(self, mu: float) -> None:
+        if self.side > 0:
+            self.g_hi *= 0.5
+        self.side, self.g_lo = 1.0, mu
+
+    def hi_moved(self, mu: float) -> None:
+        if self.side < 0:
+            self.g_lo *= 0.5
+        self.side, self.g_hi = -1.0, mu
+
+
+def _narrow(search: _Searcher, stable: float, first: _Verified,
+            tol: float) -> tuple[_Verified, float]:
+    """The smallest destabilising β̄ in (stable, first's β_hi], to ``tol``.
+
+    Each probe searches at one β̄, continued from the best find so far: a verified find
+    moves the top down to its *own* β_hi (it may peak below the β̄ searched), a failed
+    search moves the bottom up. Returns (the best find, the largest β̄ where the search
+    found nothing).
+    """
+    secant = _Secant(tol)
+    best = first
+
+    def nothing_found(beta_bar: float) -> bool:
+        nonlocal best
+        v, mu = search(beta_bar, best.traj)
+        if v is None:
+            secant.lo_moved(mu)
+            return True
+        secant.hi_moved(mu)
+        best = v
+        return False
+
+    lo, _ = bisect(nothing_found, stable, first.traj.beta_hi, split=secant.split,
+                   stop=lambda lo, hi: hi - lo <= tol, hi_at=lambda _: best.traj.beta_hi)
+    return best, lo
+
+
+def _describe(loop: AzimuthLoop, tag: str, v: _Verified) -> tuple[dict[str, Any], dict[str, F]]:
+    """A verified trajectory as result columns (``{tag}traj_*``, spectral radii, the
+    re-simulated growth) and matrices (samples of β(t), the monodromy)."""
+    extra: dict[str, Any] = {f"{tag}traj_{k}": float(val) for k, val in asdict(v.traj).items()}
+    extra[f"{tag}traj_period_min"] = v.traj.period
+    extra[f"{tag}spectral_radius"] = v.rho
+    extra[f"{tag}spectral_radius_check"] = v.rho_check
+    extra[f"{tag}spectral_radius_grid"] = v.rho_grid
+    t, b = v.traj.samples()
+    matrices = {f"{tag}trajectory_t_min": t, f"{tag}trajectory_beta_rad": b,
+                f"{tag}monodromy": v.phi}
+    # re-simulation with a third integrator from the growing eigenvector: x(kT) = ρᵏ x₀
+    lam, vec = np.linalg.eig(v.phi)
+    x0 = np.real(vec[:, int(np.argmax(np.abs(lam)))])
+    xk = flow(loop, v.traj, x0, periods=RESIM_PERIODS, method="LSODA", rtol=1e-11)
+    extra[f"{tag}resim_growth"] = float(np.linalg.norm(xk) / np.linalg.norm(x0))
+    extra[f"{tag}resim_periods"] = RESIM_PERIODS
+    return extra, matrices
+
+
+def _message(best: _Verified | None, top: float, stable: float, source: str) -> str:
+    if best is not None:
+        return (f"destabilising admissible β(t) with max β = {best.traj.beta_hi:.4f} rad "
+                f"(period {best.traj.period:.4g} min, ρ − 1 = {best.rho - 1.0:.3g})")
+    if top <= stable:
+        return (f"β̄ = {top:.4f} rad is within the quadratic bound {stable:.4f} rad ({source}): "
+                "a common quadratic Lyapunov function rules out any destabilising β(t)")
+    return f"no destabilising trajectory found for β̄ ≤ {top:.4f} rad (proves nothing)"
+
+
 def falsify_rate(
     loop: AzimuthLoop,
     *,
@@ -446,51 +570,9 @@ def falsify_rate(
     top = check_beta_max(beta_max)
     top = PAPER_BETA_MAX if top is None else top
     stable, source = quadratic_bound(loop, tol=tol)
-    n_searches = 0
-
-    def attempt(beta_bar: float, warm: Trajectory | None) -> tuple[_Verified | None, float, float]:
-        nonlocal n_searches
-        rng = np.random.default_rng(np.random.SeedSequence([seed, n_searches]))
-        n_searches += 1
-        # once a destabilising shape is known, continuation from it does most of the work
-        n_rand = n_random if warm is None else max(n_random // 4, 1)
-        n_ref = n_refine if warm is None else max(n_refine // 2, 1)
-        traj, rho_grid, mu, warm_mu = _search(loop, beta_bar, rng, n_rand, n_ref, None, warm)
-        admissible = (
-            0.0 <= traj.beta_lo <= traj.beta_hi <= beta_bar
-            and min(traj.dwell_lo, traj.dwell_hi) >= 0.0
-            and traj.rate <= loop.build_rate
-        )
-        if rho_grid <= 1.0 + rho_margin or not admissible:
-            return None, mu, warm_mu
-        v = _verify(loop, traj, rho_grid)
-        return (v if _destabilising(v, rho_margin) else None), mu, warm_mu
-
-    found_top = attempt(top, None)[0] if top > stable else None
-    best = found_top
-    lo = stable
-    if best is not None:
-        # Safeguarded secant on μ(β̄) (growth rate of the continued shape), probing just
-        # either side of the predicted zero; hi is always a verified destabilising β_hi, lo a
-        # β̄ where the search found nothing (bisection until μ is known on both sides;
-        # Illinois halving keeps regula falsi from creeping in from one side).
-        hi, g_hi, g_lo, side = best.traj.beta_hi, math.nan, math.nan, 1.0
-        while hi - lo > tol:
-            w = hi - lo
-            if math.isfinite(g_lo) and math.isfinite(g_hi) and g_hi > 0.0 > g_lo:
-                x = lo - g_lo * w / (g_hi - g_lo) + side * 0.45 * tol
-                x = min(max(x, lo + 0.05 * w), hi - 0.05 * w)
-            else:
-                x = lo + 0.5 * w
-            v, mu, _ = attempt(x, best.traj)
-            if v is None:
-                if side > 0:  # lo moved twice in a row: Illinois step, halve the stale g_hi
-                    g_hi *= 0.5
-                lo, side, g_lo = x, 1.0, mu
-            else:
-                if side < 0:
-                    g_lo *= 0.5
-                best, hi, g_hi, side = v, v.traj.beta_hi, mu, -1.0
+    search = _Searcher(loop, seed, n_random, n_refine, rho_margin)
+    found_top = search(top, None)[0] if top > stable else None
+    best, lo = (found_top, stable) if found_top is None else _narrow(search, stable, found_top, tol)
     extra: dict[str, Any] = {
         "falsified": best is not None,
         "beta_unstable_rad": best.traj.beta_hi if best else math.nan,
@@ -499,48 +581,24 @@ def falsify_rate(
         "beta_search_failed_rad": lo,  # the largest β̄ where the search found nothing
         "beta_search_top_rad": top,
         "paper_claim_refuted": bool(found_top is not None and top <= PAPER_BETA_MAX),
-        "n_searches": n_searches,
+        "n_searches": search.n_searches,
     }
     matrices: dict[str, F] = {}
     for tag, v in (("", best), ("top_", found_top)):
-        if v is None:
-            continue
-        extra.update({f"{tag}traj_{k}": float(val) for k, val in asdict(v.traj).items()})
-        extra[f"{tag}traj_period_min"] = v.traj.period
-        extra[f"{tag}spectral_radius"] = v.rho
-        extra[f"{tag}spectral_radius_check"] = v.rho_check
-        extra[f"{tag}spectral_radius_grid"] = v.rho_grid
-        t, b = v.traj.samples()
-        matrices[f"{tag}trajectory_t_min"], matrices[f"{tag}trajectory_beta_rad"] = t, b
-        matrices[f"{tag}monodromy"] = v.phi
-        # re-simulation with a third integrator from the growing eigenvector: x(kT) = ρᵏ x₀
-        lam, vec = np.linalg.eig(v.phi)
-        x0 = np.real(vec[:, int(np.argmax(np.abs(lam)))])
-        xk = flow(loop, v.traj, x0, periods=RESIM_PERIODS, method="LSODA", rtol=1e-11)
-        extra[f"{tag}resim_growth"] = float(np.linalg.norm(xk) / np.linalg.norm(x0))
-        extra[f"{tag}resim_periods"] = RESIM_PERIODS
-    status = LmiStatus.NOT_CERTIFIED if best else LmiStatus.INACCURATE
-    margins = {"spectral_radius_excess": best.rho - 1.0 - rho_margin} if best else {}
+        if v is not None:
+            more, mats = _describe(loop, tag, v)
+            extra.update(more)
+            matrices.update(mats)
     return LmiResult(
         notion="falsify-rate",
         loop=loop,
-        status=status,
+        status=LmiStatus.NOT_CERTIFIED if best else LmiStatus.INACCURATE,
         p_bar=loop.p_of_beta(best.traj.beta_hi) if best else math.nan,
-        margins=margins,
+        margins={"spectral_radius_excess": best.rho - 1.0 - rho_margin} if best else {},
         stats=SolverStats(
-            solver="monodromy", n_solves=n_searches, solve_time_s=time.perf_counter() - t0
+            solver="monodromy", n_solves=search.n_searches, solve_time_s=time.perf_counter() - t0
         ),
         matrices=matrices,
         extra=extra,
-        message=(
-            f"destabilising admissible β(t) with max β = {best.traj.beta_hi:.4f} rad "
-            f"(period {best.traj.period:.4g} min, ρ − 1 = {best.rho - 1.0:.3g})"
-            if best
-            else (
-                f"β̄ = {top:.4f} rad is within the quadratic bound {stable:.4f} rad ({source}): "
-                "a common quadratic Lyapunov function rules out any destabilising β(t)"
-                if top <= stable
-                else f"no destabilising trajectory found for β̄ ≤ {top:.4f} rad (proves nothing)"
-            )
-        ),
+        message=_message(best, top, stable, source),
     )

@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 from scipy.linalg import matrix_balance
 
 from bpicert.shared.errors import SpecError
+from bpicert.shared.lmi.bisect import bisect
 from bpicert.shared.lmi.delay_margin import (
     delay_beta_bar,
     delay_matrices,
@@ -245,6 +246,47 @@ def _ok(t: float, margins: dict[str, float], min_margin: float = _FEASIBLE_T) ->
     return t > min_margin and bool(margins) and min(margins.values()) > 0.0
 
 
+def _check_arguments(method: str, variation: str, n_vertices: int) -> None:
+    if method not in METHODS:
+        raise SpecError("method", method, f"one of {', '.join(METHODS)}")
+    if variation not in VARIATIONS:
+        raise SpecError("variation", variation, f"one of {', '.join(VARIATIONS)}")
+    if variation == "rate" and n_vertices != 2:
+        raise SpecError("variation", variation, "'rate' needs exactly two vertices")
+
+
+def _scaled(a_list: Sequence[F], ad_list: Sequence[F]) -> tuple[list[F], list[F], F, float]:
+    """The vertices in balanced coordinates (z = diag(1/d) x, τ = t / c), with d and c."""
+    d, c = _scaling(a_list, ad_list)
+    dm, di = np.diag(d), np.diag(1.0 / d)
+    return [c * (di @ a @ dm) for a in a_list], [c * (di @ a @ dm) for a in ad_list], d, c
+
+
+@dataclass(slots=True)
+class _Point:
+    """One solve: the delay tried (scaled time), its a-posteriori margins and matrices."""
+
+    h: float
+    margins: dict[str, float]
+    matrices: dict[str, F]
+
+
+def _bound(prob: _Problem, h_max: float, status: LmiStatus, h_exact: float,
+           point: _Point | None = None, raw_status: str | None = None) -> DelayBound:
+    """A :class:`DelayBound` in the caller's time unit, with the problem's solve counters."""
+    return DelayBound(
+        h_max,
+        status,
+        h_exact,
+        dict(point.margins) if point else {},
+        dict(point.matrices) if point else {},
+        prob.n_solves,
+        prob.iterations,
+        prob.setup_time_s,
+        prob.raw_status if raw_status is None else raw_status,
+    )
+
+
 def delay_lmi_hmax(
     a_list: Sequence[F],
     ad_list: Sequence[F],
@@ -277,81 +319,53 @@ def delay_lmi_hmax(
     -------
     DelayBound
         h_max in the time unit of the inputs, checked a posteriori.
+
+    Notes
+    -----
+    The search runs in balanced coordinates. It is bracketed by the exact delay margin of
+    the vertices, h_exact, which no valid certificate can reach: a delay of h_exact/1000
+    must certify (else nothing is certified), and a certificate *at* h_exact is reported as
+    ``inaccurate`` rather than trusted. Between the two, :func:`bisect` narrows to
+    ``rel_tol`` × h_exact, keeping the certificate of the largest delay that passed.
     """
-    if method not in METHODS:
-        raise SpecError("method", method, f"one of {', '.join(METHODS)}")
-    if variation not in VARIATIONS:
-        raise SpecError("variation", variation, f"one of {', '.join(VARIATIONS)}")
-    if variation == "rate" and len(a_list) != 2:
-        raise SpecError("variation", variation, "'rate' needs exactly two vertices")
-    d, c = _scaling(a_list, ad_list)
-    dm, di = np.diag(d), np.diag(1.0 / d)
-    sa = [c * (di @ a @ dm) for a in a_list]
-    sad = [c * (di @ a @ dm) for a in ad_list]
+    _check_arguments(method, variation, len(a_list))
+    sa, sad, d, c = _scaled(a_list, ad_list)
     h_exact = min(matrix_delay_margin(a, ad)[0] for a, ad in zip(sa, sad, strict=True))
+    if h_exact == 0.0:
+        return DelayBound(0.0, LmiStatus.NOT_CERTIFIED, 0.0, raw_status="unstable at h = 0")
     prob = _Problem(
         method, sa, sad, variation == "rate", rate * c if variation == "rate" else 0.0, solver
     )
-    if h_exact == 0.0:
-        return DelayBound(0.0, LmiStatus.NOT_CERTIFIED, 0.0, raw_status="unstable at h = 0")
+
+    def solve(h: float) -> tuple[bool, _Point]:
+        t, margins, mats = prob.solve(h)
+        return _ok(t, margins, min_margin), _Point(h, margins, mats)
+
     hi = h_exact if math.isfinite(h_exact) else 100.0
     lo = hi * 1e-3
-    t, margins, mats = prob.solve(lo)
-    if not _ok(t, margins, min_margin):
-        status = (
-            LmiStatus.SOLVER_ERROR
-            if prob.raw_status.startswith("solver")
-            else (LmiStatus.NOT_CERTIFIED)
-        )
-        return DelayBound(
-            0.0,
-            status,
-            h_exact * c,
-            margins,
-            mats,
-            prob.n_solves,
-            prob.iterations,
-            prob.setup_time_s,
-            prob.raw_status,
-        )
-    best = (lo, margins, mats)
-    t_hi, m_hi, mats_hi = prob.solve(hi)
-    if _ok(t_hi, m_hi, min_margin):
+    passed, best = solve(lo)
+    if not passed:
+        status = (LmiStatus.SOLVER_ERROR if prob.raw_status.startswith("solver")
+                  else LmiStatus.NOT_CERTIFIED)
+        return _bound(prob, 0.0, status, h_exact * c, best)
+    passed, at_hi = solve(hi)
+    if passed:
         if math.isfinite(h_exact):  # a valid LKF cannot reach the exact margin
-            return DelayBound(
-                hi * c,
-                LmiStatus.INACCURATE,
-                h_exact * c,
-                m_hi,
-                mats_hi,
-                prob.n_solves,
-                prob.iterations,
-                prob.setup_time_s,
-                "certified at the exact margin: numerically unreliable",
-            )
-        best = (hi, m_hi, mats_hi)
-        lo = hi
-    while hi - lo > rel_tol * min(hi, h_exact):
-        mid = 0.5 * (lo + hi)
-        t, margins, mats = prob.solve(mid)
-        if _ok(t, margins, min_margin):
-            lo, best = mid, (mid, margins, mats)
-        else:
-            hi = mid
-    h, margins, mats = best
+            return _bound(prob, hi * c, LmiStatus.INACCURATE, h_exact * c, at_hi,
+                          raw_status="certified at the exact margin: numerically unreliable")
+        best, lo = at_hi, hi
+
+    def ok(h: float) -> bool:
+        nonlocal best
+        passed, point = solve(h)
+        if passed:
+            best = point
+        return passed
+
+    bisect(ok, lo, hi, stop=lambda lo, hi: hi - lo <= rel_tol * min(hi, h_exact))
     # matrices are for the scaled system z = diag(1/d) x, τ = t / c
-    mats = {**mats, "state_scaling": d, "time_unit": np.array([c])}
-    return DelayBound(
-        float(h * c),
-        LmiStatus.CERTIFIED,
-        h_exact * c,
-        margins,
-        mats,
-        prob.n_solves,
-        prob.iterations,
-        prob.setup_time_s,
-        prob.raw_status,
-    )
+    best.matrices = {**best.matrices, "state_scaling": d, "time_unit": np.array([c])}
+    return _bound(prob, float(best.h * c), LmiStatus.CERTIFIED, h_exact * c, best)
 
 
 def _frozen_hmax(loop: AzimuthLoop, p: float, kw: dict[str, Any]) -> float:
