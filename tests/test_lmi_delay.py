@@ -5,13 +5,15 @@ Reference answers: the published benchmark A = [[−2, 0], [0, −0.9]], A_d = [
 quadratic-polytope bound 1.1464, and characteristic roots computed independently here by a
 Chebyshev pseudospectral discretisation of the DDE's infinitesimal generator (Breda, Maset &
 Vermiglio 2005), built from the loop equations of docs/model.md §3 and docs/simulation.md §1,
-written out here.
+written out here; python-control's ``margin`` (a test-only oracle) for the frozen loop's
+phase margin and crossover.
 """
 
 from __future__ import annotations
 
 import math
 
+import control
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -278,3 +280,85 @@ def test_benchmark_does_not_hinge_on_the_strictness_margin_or_the_solver() -> No
     scs = delay_lmi_hmax([BENCH_A], [BENCH_AD], method="wirtinger", solver="SCS")
     assert scs.status is LmiStatus.CERTIFIED
     assert 0.95 * ref.h_max < scs.h_max <= ref.h_max * (1 + 1e-4)
+
+
+# --- the README's delay numbers -------------------------------------------------------------
+
+
+def _control_delay_margin(loop: AzimuthLoop, p: float) -> float:
+    """PM/ω_c of L(s) = a p (k_pa s + k_ia)/s² by python-control (min)."""
+    a = loop.build_rate * p
+    _, pm_deg, _, wcp = control.margin(control.tf([a * loop.kpa, a * loop.kia], [1.0, 0.0, 0.0]))
+    return math.radians(pm_deg) / wcp
+
+
+def test_exact_margin_agrees_with_python_control() -> None:
+    res = delay_margin(PAPER)  # over β ∈ [0, 1.1464], the quadratic bound
+    assert res.p_bar == pytest.approx(1.2041, abs=5e-5)
+    h_ref = _control_delay_margin(PAPER, res.p_bar)
+    assert res.extra["delay_max_min"] == pytest.approx(h_ref, rel=1e-6)
+    assert round(h_ref, 2) == 12.96  # README: 12.96 min over [0, 1.1464]
+    near_vertical = delay_margin(PAPER, beta_max=1.5707)
+    h_vert = _control_delay_margin(PAPER, near_vertical.p_bar)
+    assert near_vertical.extra["delay_max_min"] == pytest.approx(h_vert, rel=1e-6)
+    assert round(h_vert, 2) == 0.85  # README: 0.85 min at β = 1.5707
+    # the paper's 4.5 min sensor delay: tolerated down to θ_inc ≈ 24°, not near vertical
+    assert h_vert < 4.5 < h_ref
+    assert math.degrees(math.pi / 2 - res.beta_max_rad) == pytest.approx(24.3, abs=0.05)
+
+
+def test_lkf_bounds_over_the_quadratic_polytope() -> None:
+    """README: Wirtinger 12.951 min (99.9 % of the exact margin), Jensen 12.914, and both true:
+    every frozen p ∈ [1, p̄] keeps all characteristic roots (independent spectral
+    discretisation) in the left half-plane at the certified delay."""
+    wir, jen = delay_wirtinger(PAPER), delay_jensen(PAPER)
+    assert wir.status is jen.status is LmiStatus.CERTIFIED
+    assert wir.beta_max_rad == pytest.approx(1.1464, abs=1e-12)
+    h_exact = _control_delay_margin(PAPER, wir.p_bar)
+    assert round(wir.extra["delay_max_min"], 3) == 12.951
+    assert round(jen.extra["delay_max_min"], 3) == 12.914
+    assert 0.999 < wir.extra["delay_max_min"] / h_exact < 1.0
+    for res in (wir, jen):
+        h = res.extra["delay_max_min"]
+        for p in np.linspace(1.0, res.p_bar, 5):
+            assert rightmost(PAPER, float(p), h)[0].real < 0
+
+
+def _wirtinger_rate_lmi(a: np.ndarray, ad: np.ndarray, h: float, P: np.ndarray,
+                        P_dot: np.ndarray, S: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`wirtinger_lmi` plus the term ηᵀṖη of a time-varying P(λ(t)), η = G₁ζ."""
+    n = a.shape[0]
+    i, z = np.eye(n), np.zeros((n, n))
+    g1 = np.vstack([np.hstack([i, z, z]), h * np.hstack([z, z, i])])
+    return wirtinger_lmi(a, ad, h, P, S, R) + g1.T @ P_dot @ g1
+
+
+@pytest.mark.parametrize(("beta_bar", "readme"), [(1.1, 3.15), (1.1464, 0.40)])
+def test_delay_with_p_varying_at_the_maximum_rate(beta_bar: float, readme: float) -> None:
+    """README: with p varying at the maximum rate as well, 3.15 min at β̄ = 1.1, 0.40 at 1.1464.
+    The certificate (P(λ) = λ₁P₀ + λ₂P₁, S, R common) is re-checked here against the
+    Wirtinger LMI written out above plus the Ṗ term, on a dense λ grid at both rate signs,
+    with |λ̇₁| = a f'(β̄)/(f(β̄) − 1) computed here."""
+    res = delay_wirtinger(PAPER, beta_max=beta_bar, variation="rate")
+    assert res.status is LmiStatus.CERTIFIED
+    h = res.extra["delay_max_min"]
+    assert round(h, 2) == readme
+    m = res.matrices
+    d, c = m["state_scaling"], float(m["time_unit"][0])
+
+    def scale(x: np.ndarray) -> np.ndarray:  # the solver's coordinates: z = diag(1/d) x, τ = t/c
+        return c * np.diag(1 / d) @ x @ np.diag(d)
+
+    p_bar = PAPER.p_of_beta(beta_bar)
+    eps = 1e-6
+    dp = (PAPER.p_of_beta(beta_bar + eps) - PAPER.p_of_beta(beta_bar - eps)) / (2 * eps)
+    lam_rate = PAPER.build_rate * dp / (p_bar - 1.0) * c  # |λ̇₁| in the scaled time
+    verts = [loop_dde(PAPER, 1.0), loop_dde(PAPER, p_bar)]
+    for lam in np.linspace(0.0, 1.0, 41):
+        a = scale(lam * verts[0][0] + (1 - lam) * verts[1][0])
+        ad = scale(lam * verts[0][1] + (1 - lam) * verts[1][1])
+        P = lam * m["P0"] + (1 - lam) * m["P1"]
+        for sign in (-1.0, 1.0):
+            lmi = _wirtinger_rate_lmi(a, ad, h / c, P, sign * lam_rate * (m["P0"] - m["P1"]),
+                                      m["S0"], m["R0"])
+            assert np.linalg.eigvalsh(0.5 * (lmi + lmi.T)).max() < 0, (lam, sign)

@@ -183,3 +183,64 @@ def test_search_is_deterministic() -> None:
     assert a.extra["falsified"]
     assert a.extra["beta_unstable_rad"] == b.extra["beta_unstable_rad"]
     assert a.extra["spectral_radius"] == b.extra["spectral_radius"]
+
+
+# --- the README's falsification numbers, re-simulated by a plain RK4 written here -----------
+
+
+def _f(beta: float, controller: str) -> float:
+    """p = f(β) by hand: 1/cos β (PI), 1/(cos β (1 + β²/2 + 5β⁴/24)) (BPI, N_c = 3)."""
+    if controller == "pi":
+        return 1.0 / math.cos(beta)
+    return 1.0 / (math.cos(beta) * (1 + beta**2 / 2 + 5 * beta**4 / 24))
+
+
+def rk4_monodromy(loop: AzimuthLoop, ex: dict, steps: int) -> np.ndarray:
+    """Φ(T) of ẋ = A(f(β(t))) x over one period of the reported trapezoid, classical RK4 with
+    ``steps`` equal steps on each of its four pieces (so no step crosses a kink), in the time
+    unit 1/√(a k_ia) and state diag(1, √(a k_ia)) for conditioning."""
+    w = math.sqrt(loop.build_rate * loop.kia)
+    lo, hi, rate = ex["traj_beta_lo"], ex["traj_beta_hi"], ex["traj_rate"]
+    ramp = (hi - lo) / rate
+    pieces = [(ex["traj_dwell_lo"], lo, 0.0), (ramp, lo, rate), (ex["traj_dwell_hi"], hi, 0.0),
+              (ramp, hi, -rate)]  # (duration min, β at its start, dβ/dt)
+
+    def a_scaled(beta: float) -> np.ndarray:
+        p = _f(beta, loop.controller)
+        return np.array([[0.0, -1.0], [p, -loop.kpa * loop.build_rate * p / w]])
+
+    phi = np.eye(2)
+    for duration, beta0, slope in pieces:
+        if duration <= 0.0:
+            continue
+        dt = duration / steps
+        for k in range(steps):
+            t = k * dt
+            m0, mh, m1 = (a_scaled(beta0 + slope * (t + f * dt)) for f in (0.0, 0.5, 1.0))
+            k1 = m0 @ phi
+            k2 = mh @ (phi + 0.5 * w * dt * k1)
+            k3 = mh @ (phi + 0.5 * w * dt * k2)
+            k4 = m1 @ (phi + w * dt * k3)
+            phi = phi + w * dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return phi
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("controller", "beta_readme"), [("bpi", 1.2568), ("pi", 0.8024)])
+def test_readme_falsification_re_simulated(paper_result, controller: str,
+                                           beta_readme: float) -> None:
+    """README: the BPI loop is destabilised by an admissible β(t) peaking at 1.2568 rad (a
+    trapezoid from 0.555 rad at the full build rate, period 425 min), the PI loop at 0.8024.
+    An RK4 written here, at two step sizes, must find the spectral radius above 1 by far more
+    than its own discretisation error."""
+    loop = PAPER if controller == "bpi" else AzimuthLoop(build_rate=4.6533e-3, controller="pi")
+    res = paper_result if controller == "bpi" else falsify_rate(loop)
+    ex = res.extra
+    assert ex["falsified"] and round(ex["beta_unstable_rad"], 4) == beta_readme
+    assert ex["traj_rate"] == loop.build_rate  # ramps at exactly the maximum build rate
+    rho = [float(np.max(np.abs(np.linalg.eigvals(rk4_monodromy(loop, ex, n))))) for n in (400, 800)]
+    assert rho[1] - 1.0 > 100.0 * abs(rho[1] - rho[0]) > 0.0
+    if controller == "bpi":
+        assert round(ex["traj_beta_lo"], 3) == 0.555
+        assert round(ex["traj_period_min"]) == 425
+        assert rho[1] - 1.0 == pytest.approx(2.7e-5, rel=0.05)

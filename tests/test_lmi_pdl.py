@@ -36,9 +36,14 @@ def test_pdl_is_never_below_quadratic(a: float, kpa: float, kia: float, controll
     assert pdl.beta_max_rad >= quad.beta_max_rad - 1e-4 - 1e-12
 
 
-def test_pdl_certificate_holds_on_a_dense_box() -> None:
-    loop = PAPER_TABLE2_LOOP
+@pytest.mark.parametrize(("a", "readme"), [(4.6533e-3, 1.1464), (1e-5, 0.8802)])
+def test_pdl_certificate_holds_on_a_dense_box(a: float, readme: float) -> None:
+    # the README's pdl-affine numbers: 1.1464 at the paper's build rate (pdlstab's value),
+    # 0.8802 at a = 1e-5 rad/min, where it beats the quadratic 0.6826 (test_lmi_quadratic)
+    loop = AzimuthLoop(build_rate=a)
     res = certify("pdl-affine", loop)
+    assert res.status is LmiStatus.CERTIFIED
+    assert res.beta_max_rad == pytest.approx(readme, abs=1e-12)
     q0, q1 = res.matrices["Q0"], res.matrices["Q1"]
     p_lo, p_hi, pdot = loop.parameter_range(res.beta_max_rad)
     for p in np.linspace(p_lo, p_hi, 101):

@@ -65,8 +65,20 @@ def test_pi_baseline_closed_form() -> None:
     loop = AzimuthLoop(build_rate=4.6533e-3, controller="pi")
     p_star = critical_p(loop)
     beta_star = math.acos(1.0 / p_star)  # p = 1/cos β for the PI
+    assert 0.5907 <= beta_star < 0.5908  # the README's PI bound, from the closed form alone
     res = certify("quadratic-polytope", loop)
     assert res.status is LmiStatus.CERTIFIED
+    assert beta_star - 1e-4 <= res.beta_max_rad <= beta_star
+
+
+def test_slow_build_rate_closed_form() -> None:
+    # the quadratic bound depends on a through the damping a·k_pa/(2√(a·k_ia)): at a = 1e-5
+    # rad/min the closed form puts it at 0.6826 rad (README, beside pdl-affine's 0.8802)
+    loop = AzimuthLoop(build_rate=1e-5)
+    p_star = critical_p(loop)
+    beta_star = brentq(lambda b: loop.p_of_beta(b) - p_star, 0.1, 1.5, xtol=1e-13)
+    assert 0.6826 <= beta_star < 0.6827
+    res = certify("quadratic-polytope", loop)
     assert beta_star - 1e-4 <= res.beta_max_rad <= beta_star
 
 

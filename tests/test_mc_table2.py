@@ -23,7 +23,8 @@ PAPER = {
 def test_paper_table2_job(tmp_path: Path) -> None:
     spec = load_spec(JOB)
     # a = V_rop K_dls at 200 ft/h and 8 deg/100ft: 4.6542e-3 rad/min, the paper rounds its
-    # conversions to 4.6533e-3 (0.02 %); quadratic β̄ does not depend on a (time scaling)
+    # conversions to 4.6533e-3 (0.02 %); the quadratic β̄ depends on a only through the
+    # damping k_pa√a/(2√k_ia), which moves by 0.01 %, far inside the 2e-4 rad tolerance below
     assert spec.nominal["rop"] * spec.nominal["kdls"] == pytest.approx(4.6533e-3, rel=3e-4)
     out = write_certificate(run_local(spec), tmp_path / "t2", job_id="t2")
     lmi = read_certificate(out).lmi_df.set_index("notion")
