@@ -5,7 +5,7 @@ Internal units (docs/model.md §1): metres, radians, minutes. Users write field 
     >>> parse_quantity("200 ft/h", "speed", field="rop")   # m/min
     1.016
     >>> round(parse_quantity("8 deg/100ft", "curvature", field="kdls"), 10)  # rad/m
-    0.0045809974
+    0.0045809167
     >>> parse_quantity("4.5 min", "time", field="delay")
     4.5
 

@@ -49,8 +49,11 @@ def test_table2_quadratic_grid_quantises_to_the_grid() -> None:
     res = certify("quadratic-grid", PAPER_TABLE2_LOOP)
     assert res.status is LmiStatus.CERTIFIED
     assert res.beta_max_rad == pytest.approx(1.14, abs=1e-12)
-    # the next grid point is beyond the polytope bound, the grid one is within it
-    assert 1.14 <= 1.1464 < 1.15
+    # between grid points the grid LMIs do not change: the grid bound is the last grid point
+    # at or below the boundary of the closed form, whatever the polytope search found
+    p_star = critical_p(PAPER_TABLE2_LOOP)
+    beta_star = brentq(lambda b: PAPER_TABLE2_LOOP.p_of_beta(b) - p_star, 0.5, 1.5, xtol=1e-13)
+    assert res.beta_max_rad == pytest.approx(math.floor(beta_star / 0.01) * 0.01, abs=1e-12)
 
 
 def test_polytope_bound_matches_closed_form_boundary() -> None:

@@ -190,8 +190,10 @@ def test_cells_use_distinct_streams_and_delay_can_be_derived() -> None:
     )
     s = cell_samples(derived, cells_of(derived)[0])
     np.testing.assert_allclose(s["delay"], s["sensor_offset"] / s["rop"], rtol=1e-15)
-    # the paper: 14.997 ft at 200 ft/h is 4.5 min
-    assert 14.997 * 0.3048 / (200 * 0.3048 / 60) == pytest.approx(4.4991)
+    # the paper's nominal: 14.997 ft behind the bit at 200 ft/h is 14.997/200 h = 4.4991 min
+    nominal = parse_spec('name = "nominal"\nseed = 1\n[certify]\nsamples_per_cell = 2\n')
+    d = cell_samples(nominal, cells_of(nominal)[0])["delay"]
+    np.testing.assert_allclose(d, 14.997 / 200 * 60, rtol=1e-12)
 
 
 def test_verdicts_and_worst_counterexample(reference) -> None:
@@ -217,8 +219,9 @@ def test_verdicts_and_worst_counterexample(reference) -> None:
             assert r.worst_sample == worst["sample"]
             assert r.worst_delay_min == worst.delay_min
         else:
-            # 12 samples are far below the n_required for eps 0.05 at delta_cell 1e-2/6
-            assert r.verdict == "inconclusive" and r.n_required == 125
+            # 12 samples are far below N = ⌈ln(1/δ_cell)/ln(1/(1 − ε))⌉ at ε 0.05, δ_cell 1e-2/6
+            assert r.verdict == "inconclusive"
+            assert r.n_required == math.ceil(math.log(6 / 1e-2) / math.log(1 / 0.95))
     assert (reg.verdict == "violated").any() and (reg.verdict == "inconclusive").any()
     # failed_criterion is set exactly on the failed rows
     assert (smp.failed_criterion.isna() == smp.passed).all()

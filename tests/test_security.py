@@ -446,9 +446,15 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
             KEYS.events("**"), lambda s: wevents.append(s.payload.to_bytes())
         )
         worker.put(KEYS.events("j1"), b"forged")
+        # fences instead of a sleep: a router handles one link's messages in order, and one
+        # link's messages arrive in order. The worker's allowed round trip means the router has
+        # handled the forged put before the service publishes progress-2; progress-2 arriving at
+        # the operator means anything routed to it before has arrived too; the worker's second
+        # round trip is answered by the service after progress-2, so it arrives after it
+        assert get_once(worker, KEYS.lease) == [b"ok"]
         service.session.put(KEYS.events("j2"), b"progress-2")
         assert wait_for(lambda: b"progress-2" in events)
-        time.sleep(0.5)
+        assert get_once(worker, KEYS.lease) == [b"ok"]
         assert b"progress-2" not in wevents and b"forged" not in events
         # the coordinator's wake-up reaches workers; a worker cannot forge one for the others
         wakes: list[bytes] = []
@@ -464,9 +470,9 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
 
         assert wait_for(woken)
         worker.put(KEYS.work, b"forged-wake")
+        assert get_once(worker, KEYS.lease) == [b"ok"]  # the router has handled the forged put
         service.session.put(KEYS.work, b"wake-2")
-        assert wait_for(lambda: b"wake-2" in wakes)
-        time.sleep(0.5)
+        assert wait_for(lambda: b"wake-2" in wakes)  # so a forwarded forgery would be here
         assert b"forged-wake" not in wakes
         token.undeclare()
         assert wait_for(lambda: (KEYS.worker_token("w1"), "SampleKind.DELETE") in service.tokens)
@@ -477,7 +483,7 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
 
 
 @pytest.mark.slow
-def test_a_worker_cannot_impersonate_the_coordinator(secure: Secure) -> None:
+def test_a_worker_cannot_impersonate_the_coordinator(secure: Secure, service: Service) -> None:
     with (
         open_client(secure.client("worker")) as rogue,
         open_client(secure.client("operator")) as op,
@@ -487,8 +493,11 @@ def test_a_worker_cannot_impersonate_the_coordinator(secure: Secure) -> None:
             KEYS.submit, lambda query: (seen.append("x"), query.reply(query.key_expr, b"fake"))
         )
         t = rogue.liveliness().declare_token(f"{KEYS.prefix}/alive/coordinator/fake")
-        time.sleep(0.5)
-        assert get_once(op, KEYS.submit) == [] and seen == []
+        # the router handles the rogue's link in order: once its allowed lease round trip is
+        # answered, the declarations before it have been accepted or refused (no sleep)
+        assert get_until(rogue, KEYS.lease) == [b"ok"]
+        # only the real service answers a submit; the rogue's queryable never sees it
+        assert get_until(op, KEYS.submit) == [b"ok"] and seen == []
         with open_client(secure.client("service")) as svc:
             alive = [
                 str(r.ok.key_expr)
