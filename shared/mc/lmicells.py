@@ -5,11 +5,13 @@ A cell is LMI-certified by a notion when its whole inclination range lies inside
 inc0 and inc0 + step_inc) and, for delay notions, when the cell's largest delay lies
 below the certified delay margin.
 
-Each cell is certified at its *worst corner*: the largest build rate a = V_rop·K_dls and
-the largest azimuth gains (k_pa, k_ia times gain_scale) the cell allows. Quadratic β̄
-does not depend on the build rate (time scaling); rate and delay notions get worse
-with a faster loop, which is why the upper corner is the one checked. Delay notions are
-asked for their margin over exactly the cell's β range (``beta_max`` = the cell's need).
+Each cell is certified at its *upper corner*: the largest build rate a = V_rop·K_dls and
+the largest azimuth gains (k_pa, k_ia times gain_scale) the cell allows. That is the worst
+case for the delay notions (the margin falls with a, the gains and p). It is not for the
+delay-free ones: their β̄ depends on the loop through ζ = k_pa√a/(2√k_ia) and grows with a
+and gain_scale, so their per-notion verdicts are optimistic for cells spanning a range of
+those (docs/lmi.md §5, an open limitation). Delay notions are asked for their margin over
+exactly the cell's β range (``beta_max`` = the cell's need).
 
 The aggregate ``lmi_certified`` of a cell is true when some notion that proves
 stability of the cell's loop certifies it: a delay notion, or a delay-free notion when
