@@ -51,7 +51,7 @@ def _bisection_cost() -> None:
 def _monodromy_cost() -> None:
     from scipy.linalg import expm
 
-    from bpicert.shared.lmi.falsify import RampGrid, Trajectory, expm2, monodromy
+    from bpicert.shared.lmi.periodic import RampGrid, Trajectory, expm2, monodromy
     from bpicert.shared.lmi.result import AzimuthLoop
 
     loop = AzimuthLoop(build_rate=4.6533e-3)

@@ -18,15 +18,8 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from bpicert.shared.lmi import certify
-from bpicert.shared.lmi.falsify import (
-    PAPER_BETA_MAX,
-    RampGrid,
-    Trajectory,
-    expm2,
-    falsify_rate,
-    monodromy,
-    search_destabilising,
-)
+from bpicert.shared.lmi.falsify import PAPER_BETA_MAX, falsify_rate, search_destabilising
+from bpicert.shared.lmi.periodic import RampGrid, Trajectory, expm2, monodromy
 from bpicert.shared.lmi.result import AzimuthLoop, LmiStatus
 from bpicert.shared.model.series import lpv_parameter
 

@@ -10,20 +10,18 @@ spectral radius ρ > 1: then x(kT) = Φ(T)^k x₀ grows without bound, which pro
 stable for that β̄. The smallest such β̄ found is an upper bound on the true margin; with
 ``rate-polytope`` (a lower bound) it brackets it, and tells whether the paper's 1.5707 holds.
 
-Trajectory family: a trapezoid wave — dwell ``dwell_lo`` at β_lo, ramp up to β_hi at exactly the
-maximal rate a, dwell ``dwell_hi`` at β_hi, ramp down at rate a (period T = dwell_lo + dwell_hi +
-2(β_hi − β_lo)/a). The slopes are continuous ramps, never staircase steps, so |β̇| ≤ a holds.
-Because det Φ(T) = exp(−a₂∫p dt) < 1, a complex pair always has modulus < 1: ρ > 1 means a real
+Trajectory family: the trapezoid waves of :mod:`.periodic` (dwell at β_lo, ramp at exactly
+the maximal rate a to β_hi, dwell, ramp back), so |β̇| ≤ a holds. Because
+det Φ(T) = exp(−a₂∫p dt) < 1, a complex pair always has modulus < 1: ρ > 1 means a real
 eigenvalue, whose eigenvector grows by exactly ρ per period.
 
-Search: in balanced, time-scaled coordinates (z = diag(1, √a₁)⁻¹x, time unit 1/√a₁), the ramp
-propagators are precomputed on a β grid refined towards π/2 (where f blows up) with a
-4th-order Magnus step, so a candidate's Φ(T) costs a few 2×2 exponentials (closed form). The
-objective is the growth rate μ = log ρ / T (positive iff ρ > 1; unlike ρ it has no degenerate
-maximum ρ → 1 at zero period): a seeded random search over the shape, refined by Nelder–Mead.
-Verification (a posteriori, not trusting the grid): Φ(T) is recomputed by ``solve_ivp``
-DOP853 (rtol 1e-12) and Radau (rtol 1e-10) segment by segment; a trajectory is reported only
-when both give ρ > 1 + ``rho_margin`` and the margin exceeds 10× their disagreement.
+Search: on the precomputed ramp propagators of :class:`~.periodic.RampGrid` a candidate's Φ(T)
+costs a few closed-form 2×2 exponentials. The objective is the growth rate μ = log ρ / T
+(positive iff ρ > 1; unlike ρ it has no degenerate maximum ρ → 1 at zero period): a seeded
+random search over the shape, refined by Nelder–Mead. Verification (a posteriori, not
+trusting the grid): Φ(T) is recomputed by ``solve_ivp`` DOP853 (rtol 1e-12) and Radau
+(rtol 1e-10) segment by segment; a trajectory is reported only when both give
+ρ > 1 + ``rho_margin`` and the margin exceeds 10× their disagreement.
 
 β̄ search: the interval starts at [quadratic bound, top] (top = 1.5707 rad by default, the
 paper's claim; a CQLF below the quadratic bound proves no destabilising trajectory exists
@@ -34,7 +32,7 @@ secant on μ(β̄), just either side of its predicted zero, until the bracket is
 The result is an upper bound on the true margin for this trajectory family; a failed search
 proves nothing.
 
-Status (documented for the lead; falsification never certifies): ``not-certified`` with
+Status (docs/lmi.md §3; falsification never certifies): ``not-certified`` with
 ``extra["falsified"] = True`` when a destabilising admissible trajectory was found and verified;
 ``inaccurate`` with ``falsified = False`` when none was found (absence of a counterexample
 proves nothing). ``beta_max_rad`` stays NaN; ``extra["beta_unstable_rad"]`` is the smallest
@@ -50,226 +48,19 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
 
 from bpicert.shared.errors import SpecError
 from bpicert.shared.lmi.bisect import bisect
 from bpicert.shared.lmi.delay_margin import check_beta_max, quadratic_bound
+from bpicert.shared.lmi.periodic import RampGrid, Trajectory, flow, monodromy, spectral_radius
 from bpicert.shared.lmi.result import AzimuthLoop, LmiResult, LmiStatus, SolverStats
-from bpicert.shared.model.series import lpv_parameter
 
-__all__ = [
-    "Trajectory",
-    "expm2",
-    "flow",
-    "monodromy",
-    "RampGrid",
-    "search_destabilising",
-    "falsify_rate",
-]
+__all__ = ["PAPER_BETA_MAX", "search_destabilising", "falsify_rate"]
 
 F = NDArray[np.float64]
 PAPER_BETA_MAX = 1.5707  # the paper's rate-polytope claim (docs/lmi.md)
 RESIM_PERIODS = 20
-_G = math.sqrt(3.0) / 6.0  # Gauss–Legendre nodes at 1/2 ∓ √3/6
-
-
-@dataclass(frozen=True, slots=True)
-class Trajectory:
-    """One period of the trapezoid wave β(t) (rad, min, rad/min); starts at β_lo at t = 0."""
-
-    beta_lo: float
-    beta_hi: float
-    dwell_lo: float
-    dwell_hi: float
-    rate: float
-
-    @property
-    def ramp(self) -> float:
-        return (self.beta_hi - self.beta_lo) / self.rate
-
-    @property
-    def period(self) -> float:
-        return self.dwell_lo + self.dwell_hi + 2.0 * self.ramp
-
-    def beta(self, t: F) -> F:
-        """β(t) for t (min) of any shape, periodic."""
-        s = np.mod(np.asarray(t, float), self.period)
-        t1 = self.dwell_lo
-        t2 = t1 + self.ramp
-        t3 = t2 + self.dwell_hi
-        up = self.beta_lo + self.rate * (s - t1)
-        down = self.beta_hi - self.rate * (s - t3)
-        return np.where(
-            s < t1, self.beta_lo, np.where(s < t2, up, np.where(s < t3, self.beta_hi, down))
-        )
-
-    def samples(self, n: int = 401) -> tuple[F, F]:
-        """(t, β) over one period, shape (n,) each."""
-        t = np.linspace(0.0, self.period, n)
-        return t, self.beta(t)
-
-
-def _scale(loop: AzimuthLoop) -> tuple[float, float]:
-    """(√a₁, a₂/√a₁): in z, τ = √a₁ t the loop is [[0, −1], [p, −κp]] with κ = a₂/√a₁."""
-    r = math.sqrt(loop.a1)
-    return r, loop.a2 / r
-
-
-def _a_scaled(p: F, kappa: float) -> F:
-    p = np.asarray(p, float)
-    out = np.zeros(p.shape + (2, 2))
-    out[..., 0, 1] = -1.0
-    out[..., 1, 0] = p
-    out[..., 1, 1] = -kappa * p
-    return out
-
-
-def expm2(m: F) -> F:
-    """exp of stacked real 2×2 matrices, shape (..., 2, 2), in closed form.
-
-    exp(M) = e^μ (c(q) I + s(q) (M − μI)) with μ = tr/2, q = μ² − det, c = cosh √q and
-    s = sinh √q / √q (cos, sin for q < 0); scipy's Padé ``expm`` costs ~100× more per call on
-    these tiny matrices, and the search evaluates millions of them.
-    """
-    m = np.asarray(m, float)
-    mu = 0.5 * (m[..., 0, 0] + m[..., 1, 1])
-    det = m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0]
-    q = mu * mu - det
-    r = np.sqrt(np.abs(q))
-    small = r < 1e-6
-    rs = np.where(small, 1.0, r)
-    c = np.where(q >= 0, np.cosh(r), np.cos(r))
-    sq = np.where(q >= 0, np.sinh(rs) / rs, np.sin(rs) / rs)
-    s = np.where(small, 1.0 + q / 6.0, sq)
-    e = np.exp(mu)
-    out = (e * s)[..., None, None] * m
-    diag = e * (c - s * mu)
-    out[..., 0, 0] += diag
-    out[..., 1, 1] += diag
-    return out
-
-
-def _magnus(a1: F, a2: F, tau: F) -> F:
-    """exp of the 4th-order Magnus term of one step; a1, a2 at the Gauss nodes in time order."""
-    tau = np.asarray(tau, float)[..., None, None]
-    comm = a2 @ a1 - a1 @ a2
-    return expm2(0.5 * tau * (a1 + a2) + (math.sqrt(3.0) / 12.0) * tau**2 * comm)
-
-
-class RampGrid:
-    """Max-rate ramp propagators of one loop on a β grid ending at β̄ (scaled coordinates)."""
-
-    def __init__(
-        self, loop: AzimuthLoop, beta_bar: float, *, dbeta: float = 2e-3, frac: float = 0.02
-    ):
-        self.loop = loop
-        self.sqrt_a1, self.kappa = _scale(loop)
-        self.rate = loop.build_rate / self.sqrt_a1  # dβ/dτ at the maximal rate
-        nodes = [0.0]
-        while nodes[-1] < beta_bar:
-            nodes.append(nodes[-1] + min(dbeta, frac * (0.5 * math.pi - nodes[-1])))
-        nodes[-1] = beta_bar
-        self.nodes = np.array(nodes)
-        self.up_cum, self.down_cum = self._cumulative(self.nodes[:-1], self.nodes[1:])
-
-    def _p(self, beta: F) -> F:
-        return lpv_parameter(beta, self.loop.controller, self.loop.compensator_terms)
-
-    def _steps(self, b0: F, b1: F) -> tuple[F, F]:
-        """Up (b0 → b1) and down (b1 → b0) propagators over [b0, b1], shape (m, 2, 2)."""
-        d = b1 - b0
-        lo = _a_scaled(self._p(b0 + (0.5 - _G) * d), self.kappa)
-        hi = _a_scaled(self._p(b0 + (0.5 + _G) * d), self.kappa)
-        tau = d / self.rate
-        return _magnus(lo, hi, tau), _magnus(hi, lo, tau)
-
-    def _cumulative(self, b0: F, b1: F) -> tuple[F, F]:
-        up, down = self._steps(b0, b1)
-        n = len(b0) + 1
-        psi = np.empty((n, 2, 2))
-        xi = np.empty((n, 2, 2))
-        psi[0] = xi[0] = np.eye(2)
-        for k in range(1, n):
-            psi[k] = up[k - 1] @ psi[k - 1]  # state at β_0 → state at β_k
-            xi[k] = xi[k - 1] @ down[k - 1]  # state at β_k → state at β_0
-        return psi, xi
-
-    def psi_xi(self, beta: F) -> tuple[F, F]:
-        """Ψ(β) (β_0 → β along the up ramp) and Ξ(β) (β → β_0 down), shape (m, 2, 2)."""
-        beta = np.clip(np.atleast_1d(np.asarray(beta, float)), 0.0, self.nodes[-1])
-        k = np.clip(np.searchsorted(self.nodes, beta, side="right") - 1, 0, len(self.nodes) - 1)
-        bk = self.nodes[k]
-        up, down = self._steps(bk, np.maximum(beta, bk + 1e-300))
-        return up @ self.up_cum[k], self.down_cum[k] @ down
-
-    def monodromy(self, beta_lo: F, beta_hi: F, tau_lo: F, tau_hi: F) -> F:
-        """Φ(T) for stacked shapes (m,), scaled dwell times; shape (m, 2, 2)."""
-        b = np.concatenate([np.atleast_1d(beta_lo), np.atleast_1d(beta_hi)])
-        psi, xi = self.psi_xi(b)
-        m = len(b) // 2
-        up = psi[m:] @ np.linalg.inv(psi[:m])
-        down = np.linalg.inv(xi[:m]) @ xi[m:]
-        e_lo = expm2(
-            _a_scaled(self._p(b[:m]), self.kappa) * np.asarray(tau_lo, float)[..., None, None]
-        )
-        e_hi = expm2(
-            _a_scaled(self._p(b[m:]), self.kappa) * np.asarray(tau_hi, float)[..., None, None]
-        )
-        return down @ e_hi @ up @ e_lo
-
-
-def _rho(phi: F) -> F:
-    return np.max(np.abs(np.linalg.eigvals(phi)), axis=-1)
-
-
-def flow(
-    loop: AzimuthLoop,
-    traj: Trajectory,
-    x0: F,
-    *,
-    periods: int = 1,
-    method: str = "DOP853",
-    rtol: float = 1e-12,
-) -> F:
-    """x(periods·T) of ẋ = A(f(β(t))) x from x(0) = x0 by ``solve_ivp``, split at every kink.
-
-    x0 has shape (2,) or (2, k) (several initial states at once), in x = [e_aa, θ_azi].
-    Independent of :class:`RampGrid`; integrated in scaled time (1/√a₁) for conditioning.
-    """
-    r, kappa = _scale(loop)
-    d = np.diag([1.0, r])
-    z = np.linalg.solve(d, np.asarray(x0, float))
-    shape = z.shape
-    knots = np.cumsum([0.0, traj.dwell_lo, traj.ramp, traj.dwell_hi, traj.ramp]) * r
-    n_col = 1 if z.ndim == 1 else shape[1]
-
-    def rhs(tau: float, y: F) -> F:
-        p = float(
-            lpv_parameter(traj.beta(np.array(tau / r)), loop.controller, loop.compensator_terms)
-        )
-        return (_a_scaled(np.array(p), kappa) @ y.reshape(2, n_col)).ravel()
-
-    y = z.ravel()
-    for k in range(periods):
-        off = k * knots[-1]
-        for t0, t1 in zip(knots[:-1], knots[1:], strict=True):
-            if t1 <= t0:
-                continue
-            atol = rtol * 1e-2 * max(float(np.abs(y).max()), 1e-300)
-            sol = solve_ivp(rhs, (off + t0, off + t1), y, method=method, rtol=rtol, atol=atol)
-            if not sol.success:
-                raise RuntimeError(f"solve_ivp {method} failed: {sol.message}")
-            y = sol.y[:, -1]
-    return d @ y.reshape(shape)
-
-
-def monodromy(
-    loop: AzimuthLoop, traj: Trajectory, *, method: str = "DOP853", rtol: float = 1e-12
-) -> F:
-    """Φ(T) in the loop's own coordinates x = [e_aa, θ_azi], shape (2, 2) (see :func:`flow`)."""
-    return flow(loop, traj, np.eye(2), method=method, rtol=rtol)
 
 
 def _unpack(x: F, grid: RampGrid, beta_bar: float) -> tuple[F, F, F, F]:
@@ -277,8 +68,8 @@ def _unpack(x: F, grid: RampGrid, beta_bar: float) -> tuple[F, F, F, F]:
     u = 0.5 * (1.0 + np.tanh(x))
     beta_hi = beta_bar * u[..., 1]
     beta_lo = beta_hi * u[..., 0]
-    w_lo = np.sqrt(grid._p(beta_lo))
-    w_hi = np.sqrt(grid._p(beta_hi))
+    w_lo = np.sqrt(grid.p(beta_lo))
+    w_hi = np.sqrt(grid.p(beta_hi))
     return beta_lo, beta_hi, 2.0 * math.pi * u[..., 2] / w_lo, 2.0 * math.pi * u[..., 3] / w_hi
 
 
@@ -287,8 +78,8 @@ def _pack(traj: Trajectory, grid: RampGrid, beta_bar: float) -> F:
     b_hi = min(traj.beta_hi, beta_bar)
     b_lo = min(traj.beta_lo, b_hi)
     r = grid.sqrt_a1
-    w_lo = math.sqrt(float(grid._p(np.array(b_lo))))
-    w_hi = math.sqrt(float(grid._p(np.array(b_hi))))
+    w_lo = math.sqrt(float(grid.p(np.array(b_lo))))
+    w_hi = math.sqrt(float(grid.p(np.array(b_hi))))
     u = np.array(
         [
             b_lo / b_hi if b_hi > 0 else 0.5,
@@ -346,7 +137,7 @@ def _search(
 
     def rate(v: F) -> tuple[F, F]:
         b_lo, b_hi, t_lo, t_hi = _unpack(v, grid, beta_bar)
-        rho = _rho(grid.monodromy(b_lo, b_hi, t_lo, t_hi))
+        rho = spectral_radius(grid.monodromy(b_lo, b_hi, t_lo, t_hi))
         period = t_lo + t_hi + 2.0 * (b_hi - b_lo) / grid.rate
         return np.log(np.maximum(rho, 1e-300)) / np.maximum(period, 1e-6), rho
 
@@ -394,7 +185,8 @@ class _Verified:
 def _verify(loop: AzimuthLoop, traj: Trajectory, rho_grid: float) -> _Verified:
     phi = monodromy(loop, traj, method="DOP853", rtol=1e-12)
     phi_r = monodromy(loop, traj, method="Radau", rtol=1e-10)
-    return _Verified(traj, rho_grid, float(_rho(phi)), float(_rho(phi_r)), phi)
+    return _Verified(traj, rho_grid, float(spectral_radius(phi)), float(spectral_radius(phi_r)),
+                     phi)
 
 
 def _destabilising(v: _Verified, rho_margin: float) -> bool:

@@ -127,11 +127,11 @@ class AzimuthLoop:
         if np.all(np.diff(p) >= 0):
             p_min, p_max = float(p[0]), float(p[-1])
         else:  # interior extremes: refine each around its grid argmin/argmax
-            p_min = min(p_min, _refine(lambda b: self.p_of_beta(b), grid, int(p.argmin()), +1))
-            p_max = max(p_max, -_refine(lambda b: -self.p_of_beta(b), grid, int(p.argmax()), +1))
+            p_min = min(p_min, _refine(self.p_of_beta, grid, int(p.argmin())))
+            p_max = max(p_max, -_refine(lambda b: -self.p_of_beta(b), grid, int(p.argmax())))
         j = int(dp.argmax())
         if 0 < j < n_grid - 1:
-            dp_max = max(dp_max, -_refine(lambda b: -abs(float(self.dp_dbeta(b))), grid, j, +1))
+            dp_max = max(dp_max, -_refine(lambda b: -abs(float(self.dp_dbeta(b))), grid, j))
         return p_min, p_max, dp_max * self.build_rate
 
 
@@ -180,7 +180,7 @@ class LmiResult:
         return row
 
 
-def _refine(fn: Any, grid: np.ndarray, j: int, _sign: int) -> float:
+def _refine(fn: Any, grid: np.ndarray, j: int) -> float:
     """min of fn on [grid[j−1], grid[j+1]] (bounded Brent), never worse than fn(grid[j])."""
     from scipy.optimize import minimize_scalar
 
