@@ -88,7 +88,64 @@ def test_quickstart_certificate_and_report(tmp_path: Path) -> None:
     assert len(reg) == 8 * 2 and (reg.n == spec.samples_per_cell).all()
     # the envelope contains the safe region's boundary
     assert (reg.verdict == "certified").any() and (reg.verdict == "violated").any()
+    _readme_map_holds(spec, data)
     assert main(["report", str(out)]) == 0
     for ctrl in ("bpi", "pi"):
         assert (out / f"map_lfm_{ctrl}.png").stat().st_size > 10_000
     assert (out / "summary.md").is_file()
+
+
+def _readme_map_holds(spec, data) -> None:
+    """README: for the quickstart job BPI is certified in 3 of 8 cells (100–200 ft/h with
+    0–3 min delay, 200–300 ft/h with 0–6 min), PI in 2 (0–3 min at either ROP). Where they
+    differ (200–300 ft/h, 3–6 min) the verdicts are re-checked on the solve_ivp reference
+    integrator with the criteria evaluated here: the PI's stored counterexample really fails,
+    the BPI's samples nearest to failing really pass."""
+    from bpicert.shared.mc.sampling import cell_samples, to_batch
+    from bpicert.shared.mc.work import cells_of, sim_options
+    from bpicert.shared.sim.reference.lfm import reference_lfm
+    from bpicert.shared.units import FT
+
+    reg, smp = data.regions, data.samples
+    to_fth = 60 / FT
+    certified = {
+        (r.controller, round(r.rop_m_per_min_lo * to_fth), round(r.rop_m_per_min_hi * to_fth),
+         round(r.delay_min_lo), round(r.delay_min_hi))
+        for r in reg.itertuples() if r.verdict == "certified"
+    }
+    assert certified == {
+        ("bpi", 100, 200, 0, 3), ("bpi", 200, 300, 0, 3), ("bpi", 200, 300, 3, 6),
+        ("pi", 100, 200, 0, 3), ("pi", 200, 300, 0, 3),
+    }
+    row = reg[(reg.controller == "pi") & (reg.rop_m_per_min_lo * to_fth > 150)
+              & (reg.delay_min_lo > 2)].iloc[0]
+    cell = cells_of(spec)[int(row.cell)]
+    params = cell_samples(spec, cell)
+    crit = spec.criteria
+
+    def passes(controller: str, sample: int) -> bool:
+        one = {k: v[[sample]] for k, v in params.items()}
+        res = reference_lfm(to_batch(one), sim_options(spec, controller))
+        assert res.status[0] == 0
+        ok = True
+        for theta, ref in ((res.inc[0], res.ref_inc[0]), (res.azi[0], res.ref_azi[0])):
+            step = ref - theta[0]
+            err = ref - theta
+            outside = np.flatnonzero(np.abs(err) > crit.settle_band * abs(step))
+            if outside.size == 0:
+                settle = 0.0
+            elif outside[-1] == res.t.size - 1:
+                settle = np.inf  # outside the band at the horizon
+            else:
+                settle = res.t[outside[-1] + 1]
+            overshoot = max(0.0, float(np.max(-err * np.sign(step)))) / abs(step)
+            ok &= bool(np.abs(err).max() <= crit.max_abs_err and settle <= crit.settle_within
+                       and overshoot <= crit.max_overshoot)
+        return ok
+
+    assert row.verdict == "violated" and not passes("pi", int(row.worst_sample))
+    bpi = smp[(smp.cell == row.cell) & (smp.controller == "bpi")]
+    assert bpi.passed.all()
+    for sample in bpi.sort_values("severity", ascending=False)["sample"].iloc[:2]:
+        assert passes("bpi", int(sample))
+
