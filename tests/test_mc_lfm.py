@@ -106,7 +106,7 @@ def _readme_map_holds(spec, data) -> None:
     from bpicert.shared.sim.reference.lfm import reference_lfm
     from bpicert.shared.units import FT
 
-    reg, smp = data.regions, data.samples
+    reg, smp = data.regions_df, data.samples_df
     to_fth = 60 / FT
     certified = {
         (r.controller, round(r.rop_m_per_min_lo * to_fth), round(r.rop_m_per_min_hi * to_fth),
@@ -146,6 +146,6 @@ def _readme_map_holds(spec, data) -> None:
     assert row.verdict == "violated" and not passes("pi", int(row.worst_sample))
     bpi = smp[(smp.cell == row.cell) & (smp.controller == "bpi")]
     assert bpi.passed.all()
-    for sample in bpi.sort_values("severity", ascending=False)["sample"].iloc[:2]:
+    for sample in bpi.sort_values("limit_ratio", ascending=False)["sample"].iloc[:2]:
         assert passes("bpi", int(sample))
 
