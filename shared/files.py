@@ -99,18 +99,23 @@ def check_output_file(field: str, path: str | Path) -> Path:
     return p
 
 
-def check_output_dir(field: str, path: str | Path) -> Path:
+def check_output_dir(field: str, path: str | Path, *, shown: str | Path | None = None) -> Path:
     """``path`` is a directory files can be written to, or can be created as one (with its
-    missing parents; nothing is created here). Returns it as a Path."""
+    missing parents; nothing is created here). Returns it as a Path.
+
+    ``shown`` is the value the user gave, when ``path`` was derived from it (e.g. its parent).
+    """
     p = Path(path)
+    given = Path(shown) if shown is not None else p
     if p.exists() and not p.is_dir():
-        raise SpecError(field, str(p), "a directory, not a file")
+        why = "" if given == p else f" ({p} is a file)"
+        raise SpecError(field, str(given), f"a directory, not a file{why}")
     existing = p
     while not existing.exists():
         existing = existing.parent
     if not existing.is_dir():
-        raise SpecError(field, str(p), f"a path under a directory ({existing} is a file)")
-    _probe(field, existing, p)
+        raise SpecError(field, str(given), f"a path under a directory ({existing} is a file)")
+    _probe(field, existing, given)
     return p
 
 

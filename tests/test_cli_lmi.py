@@ -55,7 +55,11 @@ def test_table_reads_like_table2(capsys: pytest.CaptureFixture[str]) -> None:
         (["--build-rate", "0.0046"], "--build-rate"),
         (["--build-rate", "1 rad/min", "--rop", "200 ft/h"], "--build-rate"),
         (["--notion", "no-such"], "--notion"),
-        (["--kia", "-1", "--notion", "quadratic-polytope"], "kia"),
+        (["--kia", "-1", "--notion", "quadratic-polytope"], "--kia"),
+        (["--kpa", "0", "--notion", "quadratic-polytope"], "--kpa: got 0.0; a finite gain > 0"),
+        (["--kpa", "-0.5"], "--kpa"),
+        (["--kii", "0"], "--kii"),
+        (["--kpi", "nan"], "--kpi"),
         (["--beta-max", "2 rad"], "--beta-max"),
     ],
 )

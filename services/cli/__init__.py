@@ -36,7 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "verify": (
         "bpicert.services.cli.report:verify",
-        "Check a certificate's integrity; compare it with a baseline (CI gate).",
+        "Check a certificate; compare it with a baseline (CI gate).",
     ),
     "run": ("bpicert.services.cli.cluster:run", "Run a job on an embedded local cluster."),
     "submit": ("bpicert.services.cli.cluster:submit", "Submit a job to a running coordinator."),
@@ -75,8 +75,19 @@ def cli() -> None:
     """bpicert — Monte Carlo and LMI certification of drilling attitude controllers."""
 
 
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point: run the CLI, turning domain errors into one line."""
+    """Console-script entry point: run the CLI; every error is one line on stderr.
+
+    Bad input (a BpicertError, a click usage error, an unusable path) exits 2; an error
+    nobody anticipated is a bug and exits 1 with its type and message (set
+    ``BPICERT_TRACEBACK=1`` to see the traceback as well).
+    """
+    import os
+
     from bpicert.shared.errors import BpicertError, SpecErrors
 
     try:
@@ -84,16 +95,38 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         return 130
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.UsageError as exc:
+        where = exc.ctx.command_path if exc.ctx is not None else "bpicert"
+        click.echo(
+            f"error: {_one_line(exc.format_message())} (see '{where} --help')", err=True
+        )
+        return 2
     except click.ClickException as exc:
-        exc.show()
+        click.echo(f"error: {_one_line(exc.format_message())}", err=True)
         return exc.exit_code if exc.exit_code else 2
     except SpecErrors as exc:
         for err in exc.errors:
             click.echo(f"error: {err}", err=True)
         return 2
     except BpicertError as exc:
-        click.echo(f"error: {exc}", err=True)
+        click.echo(f"error: {_one_line(str(exc))}", err=True)
         return 2
+    except OSError as exc:
+        # a path the command could not use; the commands check theirs first, this is the net
+        what = f"{exc.filename}: " if exc.filename else ""
+        click.echo(f"error: {what}{exc.strerror or exc}", err=True)
+        return 2
+    except Exception as exc:
+        if os.environ.get("BPICERT_TRACEBACK"):
+            raise
+        click.echo(
+            f"error: internal error, a bug in bpicert: {type(exc).__name__}: "
+            f"{_one_line(str(exc))[:500]} (BPICERT_TRACEBACK=1 shows where)",
+            err=True,
+        )
+        return 1
     return rv if isinstance(rv, int) else 0
 
 

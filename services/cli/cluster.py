@@ -142,7 +142,9 @@ def coordinator(
     """Run the coordinator (job queue and ledger)."""
     from bpicert.services.coordinator import CoordinatorOptions, run_coordinator
     from bpicert.shared.errors import SpecError
+    from bpicert.shared.files import check_output_dir
 
+    check_output_dir("--state", state_dir)
     _positive("--lease-seconds", lease_seconds)
     if max_attempts < 1:
         raise SpecError("--max-attempts", max_attempts, "an integer >= 1")
@@ -213,7 +215,9 @@ def worker(
 def aggregator(connect: tuple[str, ...], config_file: str | None, namespace: str, out: str) -> int:
     """Run the aggregator (persists results, writes certificates)."""
     from bpicert.services.aggregator import AggregatorOptions, run_aggregator
+    from bpicert.shared.files import check_output_dir
 
+    check_output_dir("--out", out)
     return run_aggregator(
         _settings(connect, config_file, namespace), AggregatorOptions(out=Path(out))
     )
@@ -373,6 +377,11 @@ def run(
         raise SpecError("--workers", n, "an integer in [1, 256]")
     dest = Path(out) if out else Path("certificates") / spec.name
     dest = dest.absolute()
+    from bpicert.shared.files import check_output_dir
+
+    check_output_dir("--out", dest.parent, shown=out or dest)
+    if state_dir is not None:
+        check_output_dir("--state", state_dir)
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists() and not (dest / "job.toml").is_file():
         raise SpecError("--out", str(dest), "a new path or an existing certificate to replace")

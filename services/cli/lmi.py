@@ -129,10 +129,14 @@ def _table(loop: Any, rows: list[dict[str, Any]], incl: list[Any]) -> str:
 @click.option("--kdls", help='Curvature capability, e.g. "8 deg/100ft" (with --rop).')
 @click.option("--build-rate", help='Build rate a directly, e.g. "4.6533e-3 rad/min" '
               "(default: the paper's Table 2 value).")
-@click.option("--kpa", type=float, default=paper.GAINS["kpa"], show_default=True)
-@click.option("--kia", type=float, default=paper.GAINS["kia"], show_default=True)
-@click.option("--kpi", type=float, default=paper.GAINS["kpi"], show_default=True)
-@click.option("--kii", type=float, default=paper.GAINS["kii"], show_default=True)
+@click.option("--kpa", type=float, default=paper.GAINS["kpa"], show_default=True,
+              help="Azimuth proportional gain, > 0.")
+@click.option("--kia", type=float, default=paper.GAINS["kia"], show_default=True,
+              help="Azimuth integral gain, 1/min, > 0.")
+@click.option("--kpi", type=float, default=paper.GAINS["kpi"], show_default=True,
+              help="Inclination proportional gain (inclination-loop check), > 0.")
+@click.option("--kii", type=float, default=paper.GAINS["kii"], show_default=True,
+              help="Inclination integral gain, 1/min (inclination-loop check), > 0.")
 @click.option("--controller", type=click.Choice(["bpi", "pi"]), default="bpi", show_default=True)
 @click.option("--compensator-terms", type=int, default=3, show_default=True,
               help="BPI compensator order N_c.")
@@ -149,6 +153,15 @@ def lmi(rop: str | None, kdls: str | None, build_rate: str | None, kpa: float, k
     from bpicert.shared.lmi import inclination_loop_check, notion_names
     from bpicert.shared.units import parse_quantity
 
+    for flag, gain in (("--kpa", kpa), ("--kia", kia), ("--kpi", kpi), ("--kii", kii)):
+        if not (math.isfinite(gain) and gain > 0):
+            raise SpecError(
+                flag,
+                gain,
+                "a finite gain > 0: with a zero proportional or integral gain the loop's "
+                "closed-loop matrix has an eigenvalue on the imaginary axis, which no "
+                "stability certificate can prove stable (negative gains destabilise it)",
+            )
     loop = _loop_from_flags(rop, kdls, build_rate, kpa, kia, controller, compensator_terms)
     names = notion_names() if not notions or "all" in notions else list(notions)
     for name in names:

@@ -35,7 +35,9 @@ def compare(as_json: bool, plot: str | None, terms: tuple[int, ...]) -> None:
     import json
 
     from bpicert.shared.experiments import e1_trajectories, l2_error
+    from bpicert.shared.files import atomic_files, check_output_file
 
+    target = check_output_file("--plot", plot) if plot else None
     t, traj = e1_trajectories(terms)
     ref = traj["nonlinear"]
     rows = [
@@ -54,9 +56,10 @@ def compare(as_json: bool, plot: str | None, terms: tuple[int, ...]) -> None:
         for r in rows:
             l2, peak = r["l2_error_rad_sqrt_min"], r["max_error_rad"]
             click.echo(f"{r['model']:16s} {l2:20.6e} {peak:16.6e}")
-    if plot:
+    if target is not None:
         from bpicert.shared.report.figures import plot_e1
 
-        plot_e1(t, traj, [(r["model"], r["l2_error_rad_sqrt_min"]) for r in rows], plot)
+        with atomic_files([target]) as (tmp,):
+            plot_e1(t, traj, [(r["model"], r["l2_error_rad_sqrt_min"]) for r in rows], tmp)
         if not as_json:
             click.echo(f"plot: {plot}")

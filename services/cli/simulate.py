@@ -50,7 +50,7 @@ def _quantity_options(func: Any) -> Any:
     return func
 
 
-def _write_parquet(result: Any, path: str, metadata: dict[str, str]) -> None:
+def _write_parquet(result: Any, path: Any, metadata: dict[str, str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -126,11 +126,19 @@ def _summary(result: Any, settle_band: float) -> list[str]:
     "400 min); see docs/model.md §4. --kpi etc. override single gains",
 )
 @click.option(
-    "--kpi", type=float, default=None, help="inclination proportional gain (on errors in rad)"
+    "--kpi",
+    type=float,
+    default=None,
+    help="inclination proportional gain (on errors in rad), >= 0; 0 turns the proportional "
+    "action off (an I-only channel), as long as --kii is > 0",
 )
-@click.option("--kii", type=float, default=None, help="inclination integral gain, 1/min")
-@click.option("--kpa", type=float, default=None, help="azimuth proportional gain")
-@click.option("--kia", type=float, default=None, help="azimuth integral gain, 1/min")
+@click.option(
+    "--kii", type=float, default=None, help="inclination integral gain, 1/min, >= 0 (0: P-only)"
+)
+@click.option("--kpa", type=float, default=None, help="azimuth proportional gain, >= 0 (0: I-only)")
+@click.option(
+    "--kia", type=float, default=None, help="azimuth integral gain, 1/min, >= 0 (0: P-only)"
+)
 @click.option("--compensator-terms", type=int, default=3, show_default=True, help="BPI N_c")
 @click.option(
     "--saturate/--no-saturate",
@@ -159,10 +167,16 @@ def simulate(**kw: Any) -> None:
 
     from bpicert.shared import __version__, paper
     from bpicert.shared.errors import SpecError
+    from bpicert.shared.files import atomic_files, check_output_file
     from bpicert.shared.sim.contract import Batch, SimOptions
     from bpicert.shared.sim.contract import simulate as run
     from bpicert.shared.units import parse_quantity
 
+    # both outputs are checked before anything runs, and written together at the end
+    out = check_output_file("--out", kw["out"])
+    plot = check_output_file("--plot", kw["plot"]) if kw["plot"] else None
+    if plot is not None and plot.absolute() == out.absolute():
+        raise SpecError("--plot", kw["plot"], "another path than --out")
     values: dict[str, float] = {}
     for flag, (name, dim, _, _) in _QUANTITIES.items():
         values[name] = parse_quantity(kw[flag[2:].replace("-", "_")], dim, field=flag)
@@ -190,9 +204,15 @@ def simulate(**kw: Any) -> None:
     gains = dict(paper.GAIN_SETS[kw["gain_set"]])
     for k in gains:
         if kw[k] is not None:
-            if not math.isfinite(kw[k]):
-                raise SpecError(f"--{k}", kw[k], "a finite gain")
+            if not (math.isfinite(kw[k]) and kw[k] >= 0):
+                raise SpecError(f"--{k}", kw[k], "a finite gain >= 0 (a negative gain pushes "
+                                "the attitude away from its set-point)")  # fmt: skip
             gains[k] = float(kw[k])
+    for channel, (kp, ki) in {"inclination": ("kpi", "kii"), "azimuth": ("kpa", "kia")}.items():
+        if gains[kp] == 0 and gains[ki] == 0:
+            flag = f"--{kp}" if kw[kp] is not None else f"--{ki}"
+            raise SpecError(flag, 0.0, f"a gain > 0 in the {channel} channel (--{kp} or "
+                            f"--{ki}); with both 0 it is not controlled at all")  # fmt: skip
     try:
         options = SimOptions(
             controller=kw["controller"],
@@ -221,8 +241,17 @@ def simulate(**kw: Any) -> None:
         "bpicert.status": str(int(result.status[0])),
         "bpicert.parameters": json.dumps(params, sort_keys=True),
     }
-    _write_parquet(result, kw["out"], metadata)
     label = f"{kw['fidelity'].upper()} {kw['controller'].upper()}"
+    with atomic_files([out] + ([plot] if plot is not None else [])) as temps:
+        _write_parquet(result, temps[0], metadata)
+        if plot is not None:
+            from bpicert.shared.report.figures import plot_trajectory
+
+            title = (
+                f"{label}, ROP {kw['rop']}, delay {values['delay']:.4g} min, gains "
+                f"{kw['gain_set']}, inc0 {kw['inc0']}, step ({kw['step_inc']}, {kw['step_azi']})"
+            )
+            plot_trajectory(result, temps[1], title=title)
     overridden = [k for k in gains if kw[k] is not None]
     gain_text = kw["gain_set"] + (f" with {', '.join(overridden)} overridden" if overridden else "")
     click.echo(f"{label}: wrote {result.t.size} rows to {kw['out']}")
@@ -233,12 +262,5 @@ def simulate(**kw: Any) -> None:
     )
     for line in _summary(result, kw["settle_band"]):
         click.echo(line)
-    if kw["plot"]:
-        from bpicert.shared.report.figures import plot_trajectory
-
-        title = (
-            f"{label}, ROP {kw['rop']}, delay {values['delay']:.4g} min, gains {kw['gain_set']}, "
-            f"inc0 {kw['inc0']}, step ({kw['step_inc']}, {kw['step_azi']})"
-        )
-        plot_trajectory(result, kw["plot"], title=title)
+    if plot is not None:
         click.echo(f"plot: {kw['plot']}")
