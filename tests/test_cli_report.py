@@ -271,3 +271,53 @@ def test_safe_region_text_is_exact_not_a_bounding_box() -> None:
     )
     assert describe_safe(cells.iloc[[0, 4]], ["rop"]) == "rop 100–200, 300–400 ft/h"
     assert describe_safe(cells.iloc[:0], ["rop"]) == "no certified cell"
+
+
+def test_worst_plot_marks_where_a_run_stopped_at_the_divergence_bound(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The legacy fixture's worst PI counterexample diverged: the plot says where and why.
+    The stop time is checked against the same sample re-run without a divergence bound."""
+    from dataclasses import replace
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bpicert.shared.mc.envelope import PARAMETERS
+    from bpicert.shared.mc.pipeline import read_certificate
+    from bpicert.shared.mc.sampling import to_batch
+    from bpicert.shared.mc.work import sim_options
+    from bpicert.shared.report.summary import plot_worst, worst_row
+    from bpicert.shared.sim.contract import simulate
+
+    cert = read_certificate(Path(__file__).parent / "data" / "legacy-schema1")
+    row = worst_row(cert, "lfm", "pi")
+    assert row.worst_failed_criterion == "diverged"
+    figures = []
+    real_close = plt.close
+
+    def close(fig=None):
+        figures.append(fig)
+        real_close(fig)
+
+    monkeypatch.setattr(plt, "close", close)
+    assert plot_worst(cert, "lfm", "pi", tmp_path / "w.png") is not None
+    (fig,) = figures
+    notes = [t.get_text() for ax in fig.axes for t in ax.texts]
+    assert any("stopped at t =" in t and "divergence bound" in t for t in notes), notes
+    lines = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}
+    assert {"run stopped", "divergence bound"} <= set(lines)
+    stopped = float(lines["run stopped"].get_xdata()[0])
+    # independently: the same sample without a divergence bound is inside the bound up to
+    # the stop and leaves it within the next two output steps (the simulator stops between
+    # output times, so the last output it writes is the one before the crossing)
+    params = {n: np.array([float(row[f"worst_{p.column}"])]) for n, p in PARAMETERS.items()}
+    free = replace(sim_options(cert.spec, "pi"), divergence_bound=1e6)
+    res = simulate("lfm", to_batch(params), free)
+    err = np.maximum(np.abs(res.inc[0] - res.ref_inc[0]), np.abs(res.azi[0] - res.ref_azi[0]))
+    bound = cert.spec.criteria.max_abs_err
+    first = float(res.t[np.argmax(err > bound)])
+    assert (err[res.t <= stopped] <= bound).all()
+    assert stopped < first <= stopped + 2 * cert.spec.dt_out + 1e-9, (stopped, first)

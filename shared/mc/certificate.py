@@ -143,18 +143,26 @@ def _is_certificate(path: Path) -> bool:
 def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) -> Path:
     """Write ``cert`` atomically to ``directory``, the manifest last; return the final path.
 
+    The values are checked first, as a reader will check them
+    (:func:`~bpicert.shared.mc.consistency.check_certificate`): a certificate that could
+    not be read back is never written.
+
     Raises
     ------
     SpecError
         On field ``out`` when the target exists and is not a certificate.
+    IntegrityError
+        When a value of ``cert`` cannot be right (nothing is written).
     """
     import pyarrow.parquet as pq
 
     from bpicert.shared import __version__
+    from bpicert.shared.mc.consistency import check_certificate
 
     final = Path(directory).absolute()
     if final.exists() and not _is_certificate(final):
         raise SpecError("out", str(final), "a new path or an existing certificate to replace")
+    check_certificate(cert)
     final.parent.mkdir(parents=True, exist_ok=True)
     meta = {(_PREFIX + k).encode(): v.encode() for k, v in _metadata(cert.spec, job_id).items()}
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
