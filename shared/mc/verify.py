@@ -130,7 +130,7 @@ def _shown(doc: dict[str, Any], section: str, key: str, parsed: Any) -> str:
     if isinstance(table, dict) and key in table:
         return _toml(table[key])
     if parsed is None:
-        return "(none)"
+        return "(not given)"
     p = PARAMETERS.get(key)
     unit = p.field_unit if p is not None and p.dimension is not None else _UNITS.get(key)
     if unit and isinstance(parsed, float) and math.isfinite(parsed):
