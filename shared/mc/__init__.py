@@ -6,11 +6,14 @@ The pipeline is a set of pure functions (:mod:`bpicert.shared.mc.pipeline`)::
     plan_units(spec)        →  [Unit]           (cell × fidelity × controller × chunk, LMI batches)
     compute_unit(spec, id)  →  pyarrow.Table    (pure; any process, same table)
     merge_units(spec, {id: table}) → Certificate (order-independent)
-    write_certificate / read_certificate        (Parquet + job.toml, atomic, schema-checked)
+    write_certificate / read_certificate        (Parquet + job.toml + manifest.json, atomic;
+                                                 read back only after every check,
+                                                 docs/certificate.md §7)
 
 Modules: :mod:`.spec`, :mod:`.envelope`, :mod:`.sampling`, :mod:`.criteria`,
-:mod:`.verdict`, :mod:`.lmicells`, :mod:`.units`, :mod:`.merge`, :mod:`.certificate`,
-:mod:`.report` (figures, matplotlib imported lazily), :mod:`.verify`.
+:mod:`.verdict`, :mod:`.lmicells`, :mod:`.work`, :mod:`.merge`, :mod:`.certificate`,
+:mod:`.schema`, :mod:`.manifest`, :mod:`.consistency`, :mod:`.verify`, :mod:`.pipeline`
+(the facade); the report lives in :mod:`bpicert.shared.report`.
 """
 
 from bpicert.shared.mc.pipeline import (
