@@ -104,7 +104,7 @@ def test_verify_exit_codes(
     # unusable input: exit 2 with one line, no traceback
     assert main(["verify", str(tmp_path / "nope"), "--baseline", str(good)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Traceback" not in err and "DIRECTORY" in err
+    assert err.count("\n") == 1 and "Traceback" not in err and "certificate" in err
 
 
 def _rewritten(src: Path, dest: Path, **tables: object) -> Path:

@@ -43,11 +43,10 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
     from rich.console import Console
     from rich.table import Table
 
-    from bpicert.shared.files import check_input_dir, check_output_dir
+    from bpicert.shared.files import check_output_dir
     from bpicert.shared.mc.certificate import read_certificate
     from bpicert.shared.report.summary import _fmt_extent, make_report, summarize
 
-    check_input_dir("DIRECTORY", directory)
     data = read_certificate(directory)
     _legacy_note(data)
     console = Console()
@@ -143,7 +142,6 @@ def verify(directory: Path, baseline: Path | None, lmi_tol: float, delay_rtol: f
     from bpicert.shared.mc.certificate import read_certificate
     from bpicert.shared.mc.verify import compare, spec_differences
 
-    check_input_dir("DIRECTORY", directory)
     if baseline is not None:
         check_input_dir("--baseline", baseline)
     if not lmi_tol >= 0:
