@@ -51,19 +51,41 @@ alignment of the delay is kept. ``extras["switches"]`` counts the located switch
 Measured against the event-located solve_ivp reference (``tests/test_lfm_saturation.py``,
 large steps 0.1–0.3 rad of both signs, gains ×5–×170, delays 0–15 min, ~5–95 % of the time
 on or above D = 1, up to ~60 switches per trajectory): max 3e-8 rad at the default step, the
-same accuracy class as without saturation. Without saturation a separate plain kernel runs
-(one RK4 step per grid step, no switching checks); the general kernel would give the same
-to 3e-15 rad but measured ~2× slower (the cause is not yet understood).
+same accuracy class as without saturation.
 
-The control law is compiled into the kernel (:func:`_controls` for the recorded outputs and
-the plain kernel, :func:`_unclipped`/:func:`_eval` per regime, :func:`_slide_rates` for σ);
-it must stay the law of :mod:`bpicert.shared.sim.controllers`, which ``tests/test_lfm.py`` checks
-on the outputs and ``tests/test_lfm_saturation.py`` through the independent reference (which
-uses the controllers module's functions, ``sliding_integrator_scale`` included).
+Kernel structure (speed)
+------------------------
+One kernel, :func:`~bpicert.shared.sim.lfm_kernels.kernel`, integrates both cases; without
+saturation the regime is fixed (−1: the unclipped law) and no switch is ever checked. A grid
+step whose delayed history (grid step j = n − m) holds no switch node and that shows no
+switch is *the rule*: one RK4 step in the kernel's body, the delayed measurement being the
+grid values of step j and their Hermite midpoint (with their rates when sliding). Every
+other step — a switch inside it, a node in its history, the sliding start at t = τ — is
+integrated in pieces by ``_general_step``, a separate function. So a saturated run costs
+what an unsaturated one does until something switches (``python -m benchmarks lfm`` prints
+both on the same draws).
+
+The two used to be separate kernels, the switching one ~1.7× slower even when nothing
+switched. The cause was numba's reference counting: every array (the parameter row, the
+compensator's coefficients, the history buffers) passed to a helper inlined with
+``inline="always"`` is bound to a new variable and gets an NRT_incref/NRT_decref call
+pair — an atomic read-modify-write each — that the refcount pruning pass cannot remove
+across the helper's loops and branches; the switching kernel's hot loop did dozens per
+step (perf: 23 % of its time in NRT_incref/NRT_decref, none in the plain kernel). The
+helpers now take only scalars and tuples: the parameters are a tuple, the secant
+coefficients a global constant array, and the history is read in the kernel's body. The
+result is bitwise the former switching kernel's and within 3e-14 rad of the former plain
+kernel (different rounding of K_b, one reciprocal instead of divisions).
+
+The control law is compiled into the kernel (:func:`_meas` for the measurement's part of it,
+:func:`_eval` per regime, :func:`_controls` for the recorded outputs, :func:`_slide_rates` for
+σ); it must stay the law of :mod:`bpicert.shared.sim.controllers`, which ``tests/test_lfm.py``
+checks on the outputs and ``tests/test_lfm_saturation.py`` through the independent reference
+(which uses the controllers module's functions, ``sliding_integrator_scale`` included).
 
 The kernel is compiled by numba (``cache=True``: the first call of a fresh install compiles
-for a few seconds, later processes load it from the cache). It loops over samples serially;
-run several processes for more cores.
+for some tens of seconds, later processes load it from the cache in about a second). It loops
+over samples serially; run several processes for more cores.
 """
 
 from __future__ import annotations
@@ -74,10 +96,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bpicert.shared.errors import SpecError
-from bpicert.shared.model.series import sec_coefficients
 from bpicert.shared.sim.contract import Batch, SimOptions, SimResult
 from bpicert.shared.sim.controllers import equilibrium_integrators
-from bpicert.shared.sim.lfm_kernels import kernel_plain, kernel_switching
+from bpicert.shared.sim.lfm_kernels import MAX_COMPENSATOR_TERMS, kernel
 
 __all__ = ["simulate_lfm", "step_size", "TINY_DELAY_MIN"]
 
@@ -180,19 +201,19 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
             i_azi0,
         ]
     )
-    if options.controller == "bpi":
-        coef = np.array([float(c) for c in sec_coefficients(options.compensator_terms)])
-    else:
-        coef = np.ones(1)
+    # the PI law is the BPI's series cut after its first term, s_0 = 1
+    n_terms = options.compensator_terms if options.controller == "bpi" else 1
+    if not 1 <= n_terms <= MAX_COMPENSATOR_TERMS:
+        raise SpecError("compensator_terms", n_terms, f"an integer in 1..{MAX_COMPENSATOR_TERMS}")
     h, m = _grid(batch, options)
-    out = np.full((10, n, n_t), np.nan)
+    out = np.empty((10, n, n_t))  # the kernel writes every entry (NaN after a stop)
     status = np.zeros(n, dtype=np.int8)
     switches = np.zeros(n)
-    args = (
+    kernel(
         prm,
         h,
         m,
-        coef,
+        n_terms,
         bool(options.saturate),
         t_out,
         float(options.divergence_bound),
@@ -200,11 +221,8 @@ def simulate_lfm(batch: Batch, options: SimOptions) -> SimResult:
         float(math.pi - options.min_inclination),
         out,
         status,
+        switches,
     )
-    if options.saturate:
-        kernel_switching(*args, switches)
-    else:
-        kernel_plain(*args)
     return SimResult(
         t=t_out,
         inc=out[0],
