@@ -173,7 +173,13 @@ def test_saturation_clips_duty_and_freezes_integrators() -> None:
 
 
 @pytest.mark.parametrize(
-    "options", [SimOptions(saturate=False), SimOptions(controller="pi", saturate=True)]
+    "options",
+    [
+        SimOptions(saturate=False),
+        SimOptions(controller="pi", saturate=True),
+        # the kernel's table of secant coefficients, to its last term
+        SimOptions(saturate=True, compensator_terms=30),
+    ],
 )
 def test_kernel_controls_are_the_shared_control_law(options: SimOptions) -> None:
     from bpicert.shared.sim.controllers import control_law, toolface_duty
@@ -238,3 +244,89 @@ def test_saturated_proportional_loop_matches_reference() -> None:
     assert np.all((lfm.duty >= 1 - 1e-12).mean(axis=1) > 0.05)  # really saturated
     # the kinks where D reaches 1 are located switches in both: the contract holds
     assert _max_err(lfm, ref) < CONTRACT_RAD
+
+
+def _rk4_on_the_delay_grid(batch: Batch, options: SimOptions, h: float, m: int) -> np.ndarray:
+    """The method of docs/simulation.md §1 for one unsaturated sample, written out again with
+    the shared control law: classical RK4 on the grid t_n = n h (τ = m h), the delayed
+    measurement at t_n and t_n + h a grid value, at t_n + h/2 the cubic Hermite midpoint of
+    the grid step one delay back, θ(0) before t = 0. Returns (θ_inc, θ_azi) at the grid
+    points, shape (2, n_steps + 1)."""
+    from bpicert.shared.sim.controllers import control_law, equilibrium_integrators
+
+    r = np.array([batch.inc0[0] + batch.step_inc[0], batch.azi0[0] + batch.step_azi[0]])
+    i0 = equilibrium_integrators(batch, options)
+    y = np.array([batch.inc0[0], batch.azi0[0], i0[0][0], i0[1][0]])
+
+    def f(y: np.ndarray, meas: np.ndarray) -> np.ndarray:
+        e = r - meas
+        u_i, u_a, _ = control_law(e[:1], e[1:], y[2:3], y[3:], meas[:1], batch, options)
+        s = math.sin(y[0])
+        return np.array(
+            [
+                batch.rop[0] * (batch.kdls[0] * u_i[0] - batch.drop[0] * s),
+                batch.rop[0] * (batch.kdls[0] * u_a[0] - batch.turn[0]) / s,
+                e[0],
+                e[1],
+            ]
+        )
+
+    n_steps = round(options.horizon / h)
+    grid = [y[:2].copy()]  # θ at t_0, t_1, …
+    rates = []  # θ̇ at t_0, t_1, …
+
+    def delayed(n: int, frac: float, y_stage: np.ndarray) -> np.ndarray:
+        if m == 0:
+            return y_stage[:2]
+        j = n - m
+        if j < 0:
+            return np.array([batch.inc0[0], batch.azi0[0]])
+        if frac == 0.0:
+            return grid[j]
+        if frac == 1.0:
+            return grid[j + 1]
+        return 0.5 * (grid[j] + grid[j + 1]) + h / 8 * (rates[j] - rates[j + 1])
+
+    k1 = f(y, delayed(0, 0.0, y))
+    rates.append(k1[:2])
+    for n in range(n_steps):
+        a = y + 0.5 * h * k1
+        k2 = f(a, delayed(n, 0.5, a))
+        a = y + 0.5 * h * k2
+        k3 = f(a, delayed(n, 0.5, a))
+        a = y + h * k3
+        k4 = f(a, delayed(n, 1.0, a))
+        y = y + h / 6 * (k1 + 2 * (k2 + k3) + k4)
+        grid.append(y[:2].copy())
+        k1 = f(y, delayed(n + 1, 0.0, y))
+        rates.append(k1[:2])
+    return np.array(grid).T
+
+
+@pytest.mark.parametrize("delay", [4.5, 0.0])
+def test_unsaturated_kernel_is_rk4_on_the_delay_grid(delay: float) -> None:
+    # the kernel's plain arithmetic, to rounding: the accuracy tests above allow 1e-6 rad, this
+    # one pins the method itself (one RK4 step per grid step, no switching checks)
+    g = DEG_GAINS
+    batch = Batch.from_scalars(
+        1, delay=delay, step_azi=0.05, kpi=0.15 * g, kii=0.01 * g, kpa=0.13 * g, kia=0.01 * g
+    )
+    options = SimOptions(saturate=False, horizon=60.0)
+    h = float(simulate_lfm(batch, options).extras["step_min"][0])
+    m = round(delay / h)
+    assert (m >= 2) == (delay > 0) and h < 1.0  # a real grid, the delay some steps long
+    # outputs on every other grid point, so that they are grid values
+    on_grid = SimOptions(saturate=False, horizon=2 * h * round(60.0 / (2 * h)), dt_out=2 * h)
+    res = simulate_lfm(batch, on_grid)
+    grid = _rk4_on_the_delay_grid(batch, on_grid, h, m)
+    assert res.status[0] == SampleStatus.OK
+    assert abs(grid[1, -1] - grid[1, 0]) > 0.01  # the step is being followed
+    err = max(np.max(np.abs(res.inc[0] - grid[0, ::2])), np.max(np.abs(res.azi[0] - grid[1, ::2])))
+    assert err < 1e-12, err
+    # with saturation that never engages (D < 1 throughout) the kernel does the same
+    # arithmetic, bit for bit, and locates nothing
+    sat = simulate_lfm(batch, SimOptions(saturate=True, horizon=on_grid.horizon, dt_out=2 * h))
+    assert np.nanmax(sat.duty) < 0.9 and sat.extras["switches"][0] == 0
+    np.testing.assert_array_equal(sat.inc, res.inc)
+    np.testing.assert_array_equal(sat.azi, res.azi)
+    np.testing.assert_array_equal(sat.extras["int_azi"], res.extras["int_azi"])

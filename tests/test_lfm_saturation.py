@@ -4,6 +4,7 @@ chattering limit of the raw discontinuous law."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -211,3 +212,24 @@ def test_sliding_through_the_first_delay_breakpoint() -> None:
     assert np.all(regime[(t > tau) & (t < tau + 20)] == SLIDING)
     assert lfm.extras["step_min"][0] > 0.5
     assert _err(lfm, ref)[0] < CONTRACT_RAD
+
+
+def test_saturated_batch_equals_samples_run_one_by_one() -> None:
+    # the kernel reuses its history buffers from sample to sample (sized by the longest
+    # delay of the batch): a sample's result must not depend on its neighbours, switches,
+    # switch nodes and the no-delay path included
+    rng = np.random.default_rng(31)
+    batch = _saturating_draws(rng, 7, DEG_GAINS)
+    delay = batch.delay.copy()
+    delay[[1, 4]] = [0.0, 5e-5]  # no delay, and one integrated as none
+    delay[5] = 14.5  # the longest: the largest ring
+    batch = dataclasses.replace(batch, delay=delay)
+    options = SimOptions(saturate=True, horizon=150.0)
+    whole = simulate_lfm(batch, options)
+    assert (whole.extras["switches"] != 0).sum() >= 4  # not vacuous: they switch
+    for s in range(batch.n):  # alone: fresh buffers
+        one = simulate_lfm(batch.take([s]), options)
+        for name in ("inc", "azi", "u_inc", "u_azi", "duty"):
+            np.testing.assert_array_equal(getattr(one, name)[0], getattr(whole, name)[s])
+        np.testing.assert_array_equal(one.extras["switches"][0], whole.extras["switches"][s])
+        assert one.status[0] == whole.status[s]
