@@ -34,6 +34,8 @@ __all__ = ["CRITERIA", "evaluate"]
 NEVER = 1e6
 
 CRITERIA = ("diverged", "max_abs_err", "settle_within", "max_overshoot", "max_saturated")
+#: CRITERIA and None (passed), indexed by the first failed criterion
+_FIRST = np.array([*CRITERIA, None], dtype=object)
 
 
 def evaluate(
@@ -69,10 +71,8 @@ def evaluate(
                 ratios.append(np.where(value > 0, np.inf, 0.0))
         r = np.stack([np.where(np.isfinite(x), x, NEVER) for x in ratios])
         severity = np.where(status != 0, np.inf, r.max(axis=0))
-    first: list[str | None] = [None] * status.shape[0]
-    for name, mask in zip(CRITERIA, fails, strict=True):
-        for i in np.flatnonzero(mask):
-            if first[i] is None:
-                first[i] = name
-    passed = np.array([f is None for f in first], dtype=bool)
+    # the first failed criterion per sample, without a Python loop over the samples
+    failed = np.stack(fails)  # (criteria, n)
+    passed = ~failed.any(axis=0)
+    first = _FIRST[np.where(passed, len(CRITERIA), failed.argmax(axis=0))].tolist()
     return passed, first, severity.astype(float)

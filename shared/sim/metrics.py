@@ -119,6 +119,10 @@ def compute_metrics(result: SimResult, *, settle_band: float = 0.1) -> Metrics:
     biggest = np.maximum(np.abs(step_inc), np.abs(step_azi))
     fallback = np.where(biggest > 0, biggest, ZERO_STEP_SCALE_RAD)
     chans = {}
+    # Rows of samples that stopped hold NaN after the stop; every per-trajectory metric of
+    # those rows is replaced by +inf below (``finished``), so the passes over the (n, n_t)
+    # arrays need not mask NaN first (each pass costs per sample; NaN rows come out NaN
+    # and are overwritten). Only the saturation time counts a stopped row's finite part.
     for name, theta, ref, step in (
         ("inc", result.inc, result.ref_inc, step_inc),
         ("azi", result.azi, result.ref_azi, step_azi),
@@ -131,10 +135,9 @@ def compute_metrics(result: SimResult, *, settle_band: float = 0.1) -> Metrics:
         settle = _settle_time(t, inside)
         # past the reference in the step's direction; a zero step counts either sign
         direction = np.where(step != 0, np.sign(step), 0.0)
-        past = np.where(direction[:, None] != 0, -err * direction[:, None], abs_err)
-        peak = np.max(np.where(np.isfinite(past), past, -np.inf), axis=1)
-        overshoot = np.maximum(peak, 0.0) / scale
-        iae = _trapz(np.where(np.isfinite(abs_err), abs_err, 0.0), t)
+        past = np.where(direction[:, None] != 0, err * -direction[:, None], abs_err)
+        overshoot = np.maximum(np.max(past, axis=1), 0.0) / scale
+        iae = _trapz(abs_err, t)
         chans[name] = (settle, overshoot, iae, abs_err)
     inf = np.full(result.n, np.inf)
 
@@ -143,7 +146,7 @@ def compute_metrics(result: SimResult, *, settle_band: float = 0.1) -> Metrics:
 
     e_i, e_a = chans["inc"][3], chans["azi"][3]
     with np.errstate(invalid="ignore"):
-        sat = np.where(np.isfinite(result.duty), result.duty >= SATURATION_LEVEL, False)
+        sat = result.duty >= SATURATION_LEVEL  # NaN compares False
     settle_inc, settle_azi = finished(chans["inc"][0]), finished(chans["azi"][0])
     over_inc, over_azi = finished(chans["inc"][1]), finished(chans["azi"][1])
     iae_inc, iae_azi = finished(chans["inc"][2]), finished(chans["azi"][2])
@@ -157,9 +160,7 @@ def compute_metrics(result: SimResult, *, settle_band: float = 0.1) -> Metrics:
         iae_inc=iae_inc,
         iae_azi=iae_azi,
         iae=iae_inc + iae_azi,
-        max_abs_err_rad=finished(
-            np.max(np.maximum(np.nan_to_num(e_i), np.nan_to_num(e_a)), axis=1)
-        ),
+        max_abs_err_rad=finished(np.max(np.maximum(e_i, e_a), axis=1)),
         final_err_rad=finished(np.maximum(e_i[:, -1], e_a[:, -1])),
         saturated_min=_trapz(sat.astype(float), t),
         diverged=~ok,
