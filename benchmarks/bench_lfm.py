@@ -47,7 +47,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 N_LFM = 2000
 N_REF = 3  # reference samples; the LFM batch tiles them to N_LFM
 REPEATS = 3
-REPEATS_AB = 9  # interleaved saturated/plain pairs
+REPEATS_AB = 21  # interleaved pairs (saturated/plain; per-unit runs)
 N_REF_UNIT = 2  # reference samples of the per-unit line
 UNIT_JOB = Path(__file__).resolve().parent.parent / "jobs" / "quickstart.toml"
 
@@ -224,7 +224,8 @@ def _per_unit() -> None:
         f"unit {unit.unit_id} of {UNIT_JOB.name} (saturate = true, {unit.n_samples} samples, "
         f"delay {lo:g}-{hi:g} min, {spec.horizon:g} min): compute_unit "
         f"{rate:,.0f} trajectories/s/core (median {rate_med:,.0f}/s, best of {REPEATS_AB}); "
-        f"the simulation alone {min(times['sim']) / min(times['unit']):.0%} of it"
+        f"the simulation alone {min(times['sim']) / min(times['unit']):.0%} of it "
+        f"(medians {statistics.median(times['sim']) / statistics.median(times['unit']):.0%})"
     )
     print(
         f"    reference on {N_REF_UNIT} of its samples: {ref_s['job'] * 1e3:,.0f} ms/trajectory "
