@@ -35,12 +35,16 @@ __all__ = [
     "register",
     "simulate",
     "MIN_INCLINATION_RAD",
+    "NEUTRAL_SCHEMES",
 ]
 
 MIN_INCLINATION_RAD = 5.0 * DEG  # the kinematic model is singular at θ_inc → 0
 
 Controller = Literal["bpi", "pi"]
 Init = Literal["equilibrium", "zero"]
+Neutral = Literal["release", "rotate"]
+#: the HFM's neutral-phase schemes (docs/simulation.md §2.2), the default first
+NEUTRAL_SCHEMES: tuple[str, ...] = ("release", "rotate")
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +61,9 @@ class Batch:
     inc0, azi0 : rad       initial attitude
     step_inc, step_azi : rad   reference steps applied at t = 0
     kpi, kii, kpa, kia : 1     controller gains (acting on errors in rad)
+    t_cycle : min, k_p : 1/min  optional (``None``): per-sample drilling-cycle length and
+        toolface position-loop gain, overriding :class:`Actuator`'s in the HFM (the LFM has
+        no drilling cycle and ignores them)
     """
 
     rop: NDArray[np.float64]
@@ -72,10 +79,14 @@ class Batch:
     kii: NDArray[np.float64]
     kpa: NDArray[np.float64]
     kia: NDArray[np.float64]
+    t_cycle: NDArray[np.float64] | None = None
+    k_p: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         arrays = {
-            f.name: np.atleast_1d(np.asarray(getattr(self, f.name), float)) for f in fields(self)
+            f.name: np.atleast_1d(np.asarray(getattr(self, f.name), float))
+            for f in fields(self)
+            if getattr(self, f.name) is not None
         }
         n = max(a.shape[0] for a in arrays.values())
         for name, a in arrays.items():
@@ -105,17 +116,29 @@ class Batch:
             step_azi=paper.STEP_AZI,
             **paper.GAINS,
         )
-        unknown = set(overrides) - set(values)
+        unknown = set(overrides) - set(values) - {"t_cycle", "k_p"}
         if unknown:
             raise SpecError(
                 sorted(unknown)[0], overrides[sorted(unknown)[0]], f"allowed: {sorted(values)}"
             )
         values.update(overrides)
-        return cls(**{k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
+        return cls(
+            **{
+                k: None if v is None else np.broadcast_to(np.asarray(v, float), (n,))
+                for k, v in values.items()
+            }
+        )
 
     def take(self, index: ArrayLike) -> Batch:
         """The sub-batch at ``index`` (an integer array or a boolean mask)."""
-        return replace(self, **{f.name: getattr(self, f.name)[index] for f in fields(self)})
+        return replace(
+            self,
+            **{
+                f.name: getattr(self, f.name)[index]
+                for f in fields(self)
+                if getattr(self, f.name) is not None
+            },
+        )
 
     def check_domain(self, min_inclination: float = MIN_INCLINATION_RAD) -> None:
         """Refuse inclinations that reach below ``min_inclination`` (model singular at 0)."""
@@ -141,6 +164,11 @@ class Actuator:
 
     t_a : min (0.05 s)  actuator lag;  k_vi : 1/min (6 s⁻¹);  w_tf : rad/min (2π rad/s)
     t_cycle : min (10 s);  k_p : 1/min (1 s⁻¹);  k_vp : 1 (0.5)
+    neutral : the neutral-phase scheme (docs/simulation.md §2.2): ``"release"`` (steering force
+    released, the position loop keeps tracking φ_ref; the default) or ``"rotate"`` (the tool
+    rotates at ω̂_tf, the force keeps acting).
+
+    A :class:`Batch` may give ``t_cycle`` and ``k_p`` per sample; these are then the defaults.
     """
 
     t_a: float = paper.T_A
@@ -149,6 +177,21 @@ class Actuator:
     t_cycle: float = paper.T_CYCLE
     k_p: float = paper.K_P
     k_vp: float = paper.K_VP
+    neutral: Neutral = "release"
+
+    def __post_init__(self) -> None:
+        for name in ("t_a", "k_vi", "w_tf", "t_cycle", "k_p"):
+            v = getattr(self, name)
+            ok = isinstance(v, int | float) and not isinstance(v, bool)
+            if not (ok and math.isfinite(v) and v > 0):
+                raise SpecError(f"actuator.{name}", v, "a positive, finite number (internal units)")
+        if isinstance(self.k_vp, bool) or not (
+            isinstance(self.k_vp, int | float) and math.isfinite(self.k_vp) and self.k_vp >= 0
+        ):
+            raise SpecError("actuator.k_vp", self.k_vp, "a finite number >= 0")
+        if self.neutral not in NEUTRAL_SCHEMES:
+            allowed = ", ".join(map(repr, NEUTRAL_SCHEMES))
+            raise SpecError("actuator.neutral", self.neutral, f"allowed: {allowed}")
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,57 +2,73 @@
 
 Model
 -----
-Per sample, every drilling cycle of length ``t_cycle`` (``options.actuator``):
+Per sample, every drilling cycle of length ``t_cycle`` (``options.actuator``, or per sample
+``batch.t_cycle``):
 
 1. At the cycle start the attitude controller (:mod:`bpicert.shared.sim.controllers`'s law)
    runs once on the measurement θ(t − τ_d) (the *continuous* attitude at that instant;
    θ(t) = θ(0) for t < 0): U_inc, U_azi, duty cycle D = min(1, √(U_inc² + U_azi²)) and
    toolface reference φ_ref = atan2(U_azi, U_inc), held for the cycle. The integrators are
    updated after use, I ← I + e·t_cycle.
-2. Steer phase, the first D·t_cycle: ω_ref = clip(k_p·wrap(φ_ref − φ), ±ω̂_tf).
-   Neutral phase, the rest: ω_ref = ω̂_tf.
+2. Steer phase, the first D·t_cycle: the position loop ω_ref = clip(k_p·wrap(φ_ref − φ), ±ω̂_tf)
+   and the steering force acts (curvature K_dls along the actual toolface φ).
+   Neutral phase, the rest, in one of two schemes (``actuator.neutral``):
+
+   - ``"release"`` (default): the steering force is released — no steering curvature —
+     while the position loop keeps tracking φ_ref; the tool starts at rest, φ = ω = ∫ = 0.
+   - ``"rotate"``: ω_ref = ω̂_tf, the tool rotates and the curvature acts along the rotating
+     toolface; the tool starts rotating, ω = ω̂_tf, ∫ = ω̂_tf/k_vi, φ = 0.
 3. Velocity PI and first-order actuator: u = k_vp(ω_ref − ω) + k_vi∫(ω_ref − ω),
-   T_a ω̇ = u − ω, φ̇ = ω; at t = 0 the tool rotates: ω = ω̂_tf, ∫ = ω̂_tf/k_vi, φ = 0.
-4. Borehole: θ̇_inc = V_rop(K_dls cos φ − α sin θ_inc),
-   θ̇_azi = V_rop/sin θ_inc · (K_dls sin φ − V_tr), with the actual toolface φ(t).
+   T_a ω̇ = u − ω, φ̇ = ω.
+4. Borehole: θ̇_inc = V_rop(s K_dls cos φ − α sin θ_inc),
+   θ̇_azi = V_rop/sin θ_inc · (s K_dls sin φ − V_tr); s = 1 while the force acts.
 
 ``options.saturate``: the HFM always clips D to 1 (a duty cycle cannot exceed one; φ_ref
 does not depend on the scaling). With ``saturate=True`` the virtual control itself is scaled
 to |U| ≤ 1 (that is what ``u_inc``/``u_azi`` report) and the integrators use the
 conditional-integration anti-windup of :func:`~bpicert.shared.sim.controllers.integrator_rates`;
 with ``saturate=False`` U is reported unscaled and the integrators always integrate. This
-is the "LFM with saturation on" that the HFM approaches — provided the actuator becomes ideal
-on the cycle's time scale: besides T_a → 0, k_p → ∞, t_cycle → 0 (docs/simulation.md §2) that needs
-ω̂_tf·t_cycle → ∞ and k_vi·t_cycle → ∞, otherwise turning to φ_ref (up to π/ω̂_tf plus the
-velocity loop's slow mode (1 + k_vp)/k_vi) eats the shrinking steer phase and a neutral phase
-shorter than a turn stops averaging out (``tests/test_hfm.py`` shows both).
+is the "LFM with saturation on" that the HFM approaches, in both schemes — provided the
+actuator becomes ideal on the cycle's time scale: besides T_a → 0, k_p → ∞, t_cycle → 0
+that needs ω̂_tf·t_cycle → ∞ and k_vi·t_cycle → ∞, otherwise turning to φ_ref (up to π/ω̂_tf
+plus the velocity loop's slow mode (1 + k_vp)/k_vi) eats the shrinking steer phase, and under
+``rotate`` a neutral phase shorter than a turn stops averaging out (docs/simulation.md §2.5,
+``tests/test_hfm.py``).
 
 Method (why it is fast, and exact where it matters)
 ---------------------------------------------------
-The actuator does not depend on the attitude. Between switches of ω_ref (phase change,
-entering or leaving the rate limit, the wrap of φ_ref − φ through ±π) it is a linear system
-with constant input, solved exactly: precomputed transition matrices for the standard
+The actuator does not depend on the attitude. Between switches of ω_ref (phase change under
+``rotate``, entering or leaving the rate limit, the wrap of φ_ref − φ through ±π) it is a
+linear system with constant input, solved exactly: transition matrices for the standard
 steps, the eigen-decomposition for any other duration, safeguarded Newton on the exact
 solution for the switching times (also inside a dip of φ_ref − φ between two evaluation
-points, where a crossing could hide). The borehole is driven by cos φ(t), sin φ(t) and
-moves < 1e-3 rad per cycle; it is integrated by 4-stage Gauss–Legendre collocation (order 8,
-one fixed-point sweep for the weak θ_inc dependence) on the exact toolface values, in steps
-of ``step`` (default 0.25 s, a quarter turn of the free rotation) graded ⅛, ¼, ½, 1 after
-every switch (the actuator's fast mode, ≈25 s⁻¹ with Table 4), with step ends on every
-switch, on the measurement instant t − τ_d and on the output times. The only discretisation
-error is that quadrature's.
+points, where a crossing could hide). While the force acts, the borehole is driven by cos φ(t),
+sin φ(t) and moves < 1e-3 rad per cycle; it is integrated by 4-stage Gauss–Legendre
+collocation (order 8, one fixed-point sweep for the weak θ_inc dependence) on the exact
+toolface values, in steps of ``step`` (default 0.25 s, a quarter turn of the free rotation)
+graded ⅛, ¼, ½, 1 after every switch (the actuator's fast mode, ≈25 s⁻¹ with Table 4), with
+step ends on every switch, on the measurement instant t − τ_d and on the output times.
 
-Measured (``tests/test_hfm_accuracy.py``): against the same model at a 10× smaller step,
-≤ 1e-8 rad over 400 min on the paper scenario and ≤ 4e-6 rad on random envelope draws with
-gains up to the degree reading; against the plain RK4 of all states
-(:mod:`bpicert.shared.sim.reference.hfm`) ~1e-12 rad per cycle. Beyond that the closed loop
-itself amplifies differences: D moves φ at the next steer start by ω̂_tf·t_cycle·ΔD (63 rad
-per unit of D), so with gains far above the degree reading (≳ 10×) two runs that differ by
-1e-12 part after tens of minutes; no integrator can do better there.
+Under ``release`` two more facts are used. (a) While the force is released the borehole's
+right-hand side does not contain φ: θ_inc and θ_azi have a closed form over the whole neutral
+phase, and the actuator needs no stepping once the position loop's linear regime is entered
+with the bound Σ|V_0k m_k| on |φ_ref − φ| below the regime's limit (its modes only decay, so no
+switch can follow): one exact evaluation carries it to the cycle end. (b) In the steer phase,
+once no switch can follow and the actuator's modes have decayed so far that a longer
+Gauss–Legendre step is as accurate as the standard one (Σ|V_0k m_k|(|λ_k|·2h)⁸ ≤ ``_Q_MAX``),
+the steps double, up to 16·``step``.
+
+Measured (``tests/test_hfm_accuracy.py``, ``tests/test_hfm_schemes.py``): against the same
+model at a 10× smaller step, both schemes, ≤ 1e-8 rad over 400 min on the paper scenario and
+a few 1e-6 rad at most on random envelope draws with gains up to the degree reading; against
+fixed-step RK4 of all five states (:mod:`bpicert.shared.sim.reference.hfm` and the compiled
+one of ``tests/test_hfm_schemes.py``) ~1e-12 rad per cycle. Beyond that the closed loop
+itself amplifies differences: under ``rotate`` D moves φ at the next steer start by
+ω̂_tf·t_cycle·ΔD (63 rad per unit of D), so with gains far above the degree reading (≳ 10×)
+two runs that differ by 1e-12 part after tens of minutes; no integrator can do better there.
 
 The kernel (:mod:`bpicert.shared.sim.hfm_kernels`) is compiled by numba (``cache=True``), one
-sample after another on one core: 25–40 ms per 400-min trajectory on the shared machine
-(``benchmarks/bench_hfm.py``).
+sample after another on one core (``benchmarks/bench_hfm.py`` measures it per scheme).
 """
 
 from __future__ import annotations
@@ -76,9 +92,13 @@ F = NDArray[np.float64]
 #: |wrap(φ_ref − φ)| below which the toolface counts as having reached its reference (5°)
 REACH_TOLERANCE_RAD = math.radians(5.0)
 _STEP_MAX_MIN = 0.25 / 60.0  # 0.25 s
-#: step sizes after a switch of ω_ref, as fractions of ``step``: the fast actuator mode
-#: (≈ 25 s⁻¹ with Table 4) decays over the short steps before the full ones take over
-_GRADING = np.array([0.125, 0.25, 0.5, 1.0])
+#: step sizes as fractions of ``step``: after a switch of ω_ref the fast actuator mode (≈ 25 s⁻¹
+#: with Table 4) decays over the first four; the longer ones only under ``release`` (module doc)
+_GRADING = np.array([0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0])
+_N_STD = 4  # the levels every scheme uses (up to ``step`` itself)
+#: a longer step is taken when Σ|V_0k m_k|(|λ_k| h)⁸ ≤ this: the Gauss–Legendre error of such a
+#: step is then ≲ 6e-12·h·V_rop·K_dls rad, far below the standard step's (docs/simulation.md §2.4)
+_Q_MAX = 1e-2
 _COND_MAX = 1e6  # eigenvector condition number beyond which the modal solution is refused
 
 #: per-cycle extras, each (n, n_cycles), in the order the kernel fills them
@@ -92,28 +112,18 @@ CYCLE_EXTRAS = (
 )
 
 
-def default_step(actuator: Actuator) -> float:
-    """The quadrature step, min: 0.25 s, at most a quarter of the cycle and a quarter turn
-    of the free rotation (π/2)/ω̂_tf (0.25 s with Table 4)."""
-    return min(_STEP_MAX_MIN, actuator.t_cycle / 4.0, 0.5 * math.pi / actuator.w_tf)
+def default_step(actuator: Actuator, t_cycle: float | None = None) -> float:
+    """The quadrature step, min: 0.25 s, at most a quarter of the cycle (``t_cycle``, default
+    the actuator's) and a quarter turn of the free rotation (π/2)/ω̂_tf (0.25 s with Table 4)."""
+    tc = actuator.t_cycle if t_cycle is None else t_cycle
+    return min(_STEP_MAX_MIN, tc / 4.0, 0.5 * math.pi / actuator.w_tf)
 
 
-def _check_actuator(act: Actuator) -> None:
-    for name in ("t_a", "k_vi", "w_tf", "t_cycle", "k_p"):
-        v = getattr(act, name)
-        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise SpecError(
-                f"actuator.{name}", v, "a positive, finite number (internal units, min)"
-            )
-    if not (math.isfinite(act.k_vp) and act.k_vp >= 0):
-        raise SpecError("actuator.k_vp", act.k_vp, "a finite number >= 0")
-
-
-def _regimes(act: Actuator) -> list[tuple[F, F]]:
+def _regimes(act: Actuator, k_p: float) -> list[tuple[F, F]]:
     """(A, b) of ẋ = A x + b, x = [e, ω, ζ = k_vi ∫(ω_ref − ω)], for the three regimes."""
-    ta, kvp, kvi, kp, w = act.t_a, act.k_vp, act.k_vi, act.k_p, act.w_tf
+    ta, kvp, kvi, w = act.t_a, act.k_vp, act.k_vi, act.w_tf
     a_lin = np.array(
-        [[0.0, -1.0, 0.0], [kvp * kp / ta, -(1.0 + kvp) / ta, 1.0 / ta], [kvi * kp, -kvi, 0.0]]
+        [[0.0, -1.0, 0.0], [kvp * k_p / ta, -(1.0 + kvp) / ta, 1.0 / ta], [kvi * k_p, -kvi, 0.0]]
     )
     a_const = np.array([[0.0, -1.0, 0.0], [0.0, -(1.0 + kvp) / ta, 1.0 / ta], [0.0, -kvi, 0.0]])
 
@@ -123,53 +133,59 @@ def _regimes(act: Actuator) -> list[tuple[F, F]]:
     return [(a_lin, np.zeros(3)), (a_const, b(w)), (a_const, b(-w))]
 
 
-@lru_cache(maxsize=16)
-def _actuator_tables(act: Actuator, step: float) -> tuple[NDArray, ...]:
-    """Eigen-decompositions and step transition matrices of the three regimes.
+@lru_cache(maxsize=256)
+def _regime_table(a_key: tuple[float, ...], b_key: tuple[float, ...], step: float) -> tuple:
+    """One regime's exact solution: ``(lam (3,), vec (3, 3), vinv (3, 3), vb (3,), pre)`` with
+    ``pre`` (n_levels, 5, 3, 4) the [Φ | γ] of x(τ) = Φ x₀ + γ at the four Gauss nodes and the
+    end of each graded step size, built from the eigen-decomposition and checked against
+    ``expm`` at the standard step. Raises SpecError when the modes are (nearly) repeated."""
+    a = np.array(a_key).reshape(3, 3)
+    b = np.array(b_key)
+    bal, scale = matrix_balance(a, permute=False, separate=True)
+    sc = scale[0]
+    lr, vr = np.linalg.eig(bal)
+    cond = np.linalg.cond(vr)
+    if not cond < _COND_MAX:
+        raise SpecError(
+            "actuator",
+            f"A = {a.tolist()}",
+            f"constants whose actuator modes are not (nearly) repeated (eigenvector condition "
+            f"{cond:.3g})",
+        )
+    vec = sc[:, None] * vr
+    vinv = np.linalg.inv(vr) / sc[None, :]
+    vb = vinv @ b
+    taus = (step * _GRADING)[:, None] * np.append(_gauss4()[0], 1.0)[None, :]  # (levels, 5)
+    z = lr[None, None, :] * taus[..., None]
+    safe = np.where(z == 0, 1.0, z)
+    phi1 = np.where(z == 0, 1.0, np.expm1(z) / safe)
+    pre = np.empty((*taus.shape, 3, 4))
+    pre[..., :3] = np.einsum("ik,...k,kj->...ij", vec, np.exp(z), vinv).real
+    pre[..., 3] = np.einsum("ik,...k,k->...i", vec, taus[..., None] * phi1, vb).real
+    # the modal solution must agree with the matrix exponential (it is used for every step)
+    aug = np.zeros((4, 4))
+    aug[:3, :3] = a
+    aug[:3, 3] = b
+    ref = expm(aug * step)[:3]
+    got = pre[_N_STD - 1, -1]
+    if not np.allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()):
+        raise SpecError(
+            "actuator", f"A = {a.tolist()}", "constants whose modal solution is accurate"
+        )
+    return lr, vec, vinv, vb, pre
 
-    Returns ``lam`` (3, 3) complex, ``vec``/``vinv`` (3, 3, 3) complex, ``vb`` (3, 3) complex
-    (V⁻¹b), ``pre`` (3, n_levels, 5, 3, 4): [Φ | γ] for the four Gauss nodes and the end of
-    each graded step size.
-    """
-    c, _, _ = _gauss4()
-    lam = np.empty((3, 3), complex)
-    vec = np.empty((3, 3, 3), complex)
-    vinv = np.empty((3, 3, 3), complex)
-    vb = np.empty((3, 3), complex)
-    hs = step * _GRADING
-    pre = np.empty((3, hs.size, c.size + 1, 3, 4))
-    for r, (a, b) in enumerate(_regimes(act)):
-        bal, scale = matrix_balance(a, permute=False, separate=True)
-        sc = scale[0]
-        lr, vr = np.linalg.eig(bal)
-        cond = np.linalg.cond(vr)
-        if not cond < _COND_MAX:
-            raise SpecError(
-                "actuator",
-                act,
-                f"constants whose actuator modes are not (nearly) repeated (regime {r}: "
-                f"eigenvector condition {cond:.3g})",
-            )
-        lam[r] = lr
-        vec[r] = sc[:, None] * vr
-        vinv[r] = np.linalg.inv(vr) / sc[None, :]
-        vb[r] = vinv[r] @ b
-        aug = np.zeros((4, 4))
-        aug[:3, :3] = a
-        aug[:3, 3] = b
-        for lev, hl in enumerate(hs):
-            for k, tau in enumerate([*(c * hl), hl]):
-                pre[r, lev, k] = expm(aug * tau)[:3]
-        # the two exact solutions must agree (guards the modal one used for partial steps)
-        x0 = np.array([0.3, act.w_tf, act.w_tf])
-        z = lr * step
-        safe = np.where(z == 0, 1.0, z)
-        phi1 = np.where(z == 0, 1.0, np.expm1(z) / safe)
-        modal = (vec[r] @ (np.exp(z) * (vinv[r] @ x0) + step * phi1 * vb[r])).real
-        ref = pre[r, -1, -1] @ np.append(x0, 1.0)
-        if not np.allclose(modal, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()):
-            raise SpecError("actuator", act, "constants for which the modal solution is accurate")
-    return lam, vec, vinv, vb, pre
+
+def _tables(act: Actuator, k_p: float, step: float) -> tuple:
+    """The three regimes' tables for one (k_p, step), stacked on a leading regime axis."""
+    parts = [
+        _regime_table(tuple(a.ravel().tolist()), tuple(b.tolist()), step)
+        for a, b in _regimes(act, k_p)
+    ]
+    lam, vec, vinv, vb, pre = (np.array([p[i] for p in parts]) for i in range(5))
+    amat = np.array([a for a, _ in _regimes(act, k_p)])
+    bvec = np.array([b for _, b in _regimes(act, k_p)])
+    stable0 = bool(np.all(lam[0].real < 0.0))
+    return lam, vec, vinv, vb, amat, bvec, pre, stable0
 
 
 @lru_cache(maxsize=1)
@@ -190,6 +206,16 @@ def _gauss4() -> tuple[F, F, F]:
     return c, b, a
 
 
+def _per_sample(batch: Batch, act: Actuator, name: str, unit: str) -> F:
+    """``batch.<name>`` when given, else the actuator's value; (n,), each > 0 and finite."""
+    given = getattr(batch, name)
+    v = np.full(batch.n, getattr(act, name)) if given is None else np.asarray(given, float)
+    bad = ~(np.isfinite(v) & (v > 0))
+    if bad.any():
+        raise SpecError(name, float(v[bad][0]), f"a positive, finite value ({unit})")
+    return v
+
+
 def simulate_hfm(
     batch: Batch,
     options: SimOptions,
@@ -203,11 +229,14 @@ def simulate_hfm(
     ----------
     batch : Batch
         Per-sample parameters, each (n,), internal units (m, rad, min). ``delay`` ≥ 0.
+        ``t_cycle`` and ``k_p`` (min, 1/min), when given, override the actuator's per sample.
     options : SimOptions
         Controller, saturation (see the module docstring), init, horizon, output step and the
-        actuator constants ``options.actuator`` (Table 4 defaults, minutes).
+        actuator constants ``options.actuator`` (Table 4 defaults, minutes; the neutral-phase
+        scheme ``neutral``).
     step : float, optional
-        Quadrature step of the borehole integration, min (default :func:`default_step`).
+        Quadrature step of the borehole integration, min, the same for every sample (default
+        :func:`default_step` per sample).
     reach_tolerance : float
         rad; |wrap(φ_ref − φ)| at which the toolface counts as having reached φ_ref.
 
@@ -223,7 +252,9 @@ def simulate_hfm(
 
         - ``toolface_actual`` (n, n_t) rad: the achieved toolface φ at the output times,
           wrapped into (−π, π];
-        - ``cycle_t`` (n_cycles,) min: cycle start times;
+        - ``cycle_t`` min: cycle start times, (n_cycles,) when every sample has the same
+          cycle length, else (n, n_cycles) with NaN after a sample's last cycle (as every
+          ``cycle_*`` array);
         - ``cycle_duty``, ``cycle_toolface_ref`` (n, n_cycles): D and φ_ref of each cycle;
         - ``cycle_toolface_actual`` (n, n_cycles) rad: the direction of the curvature
           delivered during the steer phase, atan2(∫sin φ dt, ∫cos φ dt) over it (NaN when
@@ -231,26 +262,35 @@ def simulate_hfm(
         - ``cycle_reach_fraction`` (n, n_cycles): the fraction of the steer phase spent before
           |wrap(φ_ref − φ)| first falls to ``reach_tolerance`` (1 when it never does, NaN
           when D = 0) — the time a low duty cycle loses;
-        - ``cycle_effective_duty``, ``cycle_lateral_duty`` (n, n_cycles): (1/t_cycle)∫cos(φ −
-          φ_ref) dt and (1/t_cycle)∫sin(φ − φ_ref) dt over the whole cycle: the curvature
-          actually delivered along and across φ_ref, as a fraction of K_dls (the LFM's is D
-          and 0).
+        - ``cycle_effective_duty``, ``cycle_lateral_duty`` (n, n_cycles): (1/t_cycle)∫s·cos(φ −
+          φ_ref) dt and (1/t_cycle)∫s·sin(φ − φ_ref) dt over the cycle (s = 1 while the
+          steering force acts): the curvature actually delivered along and across φ_ref, as
+          a fraction of K_dls (the LFM's is D and 0).
     """
     from bpicert.shared.sim.hfm_kernels import P_COLUMNS, run_batch
 
     batch.check_domain(options.min_inclination)
     act = options.actuator
-    _check_actuator(act)
     if np.any(batch.delay < 0):
         raise SpecError("delay", float(batch.delay[batch.delay < 0][0]), "a delay >= 0 min")
-    h = default_step(act) if step is None else float(step)
-    if not (0 < h <= act.t_cycle and math.isfinite(h)):
-        raise SpecError("step", step, f"a positive step no longer than t_cycle = {act.t_cycle} min")
+    t_cyc = _per_sample(batch, act, "t_cycle", "min")
+    k_p = _per_sample(batch, act, "k_p", "1/min")
+    if step is None:
+        h = np.minimum(np.minimum(_STEP_MAX_MIN, t_cyc / 4.0), 0.5 * math.pi / act.w_tf)
+    else:
+        h = np.full(batch.n, float(step))
+        if not (math.isfinite(step) and 0 < step <= t_cyc.min()):
+            raise SpecError(
+                "step", step, f"a positive step no longer than t_cycle = {t_cyc.min():g} min"
+            )
     if not (0 < reach_tolerance < math.pi):
         raise SpecError("reach_tolerance", reach_tolerance, "an angle in (0, π) rad")
-    lam, vec, vinv, vb, pre = _actuator_tables(act, h)
-    amat = np.array([a for a, _ in _regimes(act)])
-    bvec = np.array([b for _, b in _regimes(act)])
+    # one set of actuator tables per distinct (k_p, step) of the batch
+    pairs, tidx = np.unique(np.column_stack([k_p, h]), axis=0, return_inverse=True)
+    tabs = [_tables(act, float(kp), float(hh)) for kp, hh in pairs]
+    lam, vec, vinv, vb, amat, bvec, pre = (np.array([t[i] for t in tabs]) for i in range(7))
+    stable0 = np.array([t[7] for t in tabs])
+    b_sw = act.w_tf / pairs[:, 0]  # |e| beyond which the position loop hits the rate limit
     gl_c, gl_b, gl_a = _gauss4()
 
     n = batch.n
@@ -263,22 +303,26 @@ def simulate_hfm(
     )  # fmt: skip
     prm = np.ascontiguousarray(np.column_stack([cols[k] for k in P_COLUMNS]), dtype=float)
     t_out = options.t_out
-    t_cycle = act.t_cycle
-    n_cyc = int(math.ceil(options.horizon / t_cycle - 1e-9))
+    n_cyc = np.ceil(options.horizon / t_cyc - 1e-9).astype(np.int64)
     out = np.full((7, n, t_out.size), np.nan)
-    cyc = np.full((len(CYCLE_EXTRAS), n, n_cyc), np.nan)
+    cyc = np.full((len(CYCLE_EXTRAS), n, int(n_cyc.max())), np.nan)
     status = np.zeros(n, dtype=np.int8)
     coef = np.array([float(s) for s in sec_coefficients(options.compensator_terms)])
-    b_sw = act.w_tf / act.k_p  # |e| beyond which the position loop hits the rate limit
     run_batch(
-        prm, coef, options.controller == "bpi", bool(options.saturate), t_cycle, n_cyc,
-        h * _GRADING, (lam, vec, vinv, vb, amat, bvec), pre, act.w_tf, b_sw, b_sw < math.pi,
-        gl_c, gl_b, gl_a, t_out,
+        prm, coef, options.controller == "bpi", bool(options.saturate), act.neutral == "release",
+        t_cyc, n_cyc, np.ascontiguousarray(h[:, None] * _GRADING), _N_STD,
+        np.ascontiguousarray(tidx.ravel().astype(np.int64)), lam, vec, vinv, vb, amat, bvec,
+        pre, stable0, act.w_tf, b_sw, _Q_MAX, gl_c, gl_b, gl_a, t_out,
         float(options.min_inclination), float(options.divergence_bound), float(reach_tolerance),
         out, cyc, status,
     )  # fmt: skip
-    extras = {"toolface_actual": out[6], "cycle_t": np.arange(n_cyc) * t_cycle}
-    extras.update({name: cyc[k] for k, name in enumerate(CYCLE_EXTRAS)})
+    k = np.arange(cyc.shape[2])
+    if np.all(t_cyc == t_cyc[0]):
+        cycle_t = k * t_cyc[0]
+    else:
+        cycle_t = np.where(k[None, :] < n_cyc[:, None], k[None, :] * t_cyc[:, None], np.nan)
+    extras = {"toolface_actual": out[6], "cycle_t": cycle_t}
+    extras.update({name: cyc[i] for i, name in enumerate(CYCLE_EXTRAS)})
     return SimResult(
         t=t_out,
         inc=out[0],

@@ -2,19 +2,22 @@
 
 Everything here works on one sample at a time in internal units (rad, min). The actuator
 state is ``x = [e, ω, ζ]``: ``e = φ_ref − φ`` on the current branch (wrapped into (−π, π]
-during the steer phase, unwrapped while the tool rotates), ω the toolface rate and
-``ζ = k_vi·∫(ω_ref − ω)`` the velocity integrator scaled to rad/min. In each actuator
+while the position loop acts, unwrapped while the tool rotates freely), ω the toolface rate
+and ``ζ = k_vi·∫(ω_ref − ω)`` the velocity integrator scaled to rad/min. In each actuator
 *regime* the dynamics are linear with constant input, ``ẋ = A_r x + b_r``:
 
-    regime 0  "linear"   ω_ref = k_p e        (steer, |k_p e| < ω̂_tf)
-    regime 1  "plus"     ω_ref = +ω̂_tf        (neutral rotation; steer, clipped at +ω̂_tf)
-    regime 2  "minus"    ω_ref = −ω̂_tf        (steer, clipped at −ω̂_tf)
+    regime 0  "linear"   ω_ref = k_p e        (position loop, |k_p e| < ω̂_tf)
+    regime 1  "plus"     ω_ref = +ω̂_tf        (rotating neutral phase; position loop clipped)
+    regime 2  "minus"    ω_ref = −ω̂_tf        (position loop clipped at −ω̂_tf)
 
 so ``x(τ)`` is known exactly: through precomputed transition matrices for the standard step
-``h`` and its Gauss nodes, or through the eigen-decomposition ``A_r = V Λ V⁻¹`` for any
+sizes and their Gauss nodes, or through the eigen-decomposition ``A_r = V Λ V⁻¹`` for any
 other τ (``x(τ) = V (e^{Λτ} V⁻¹x₀ + τ φ₁(Λτ) V⁻¹b)``, φ₁(z) = (e^z − 1)/z), used for the
-partial steps that end at switching times and for locating events. The borehole is then
-integrated by 4-stage Gauss–Legendre collocation on the exact toolface values.
+partial steps that end at switching times and for locating events. Regime 0 is homogeneous
+(b₀ = 0), so when its modes decay, |e(t)| ≤ Σ_k |V_0k (V⁻¹x)_k| for all later t: below the
+regime's bound no switch can happen any more (:func:`_modal_e`). The borehole is integrated
+by 4-stage Gauss–Legendre collocation on the exact toolface values while the steering force
+acts, and in closed form while it is released (:func:`_released_borehole`).
 """
 
 from __future__ import annotations
@@ -242,9 +245,94 @@ def _reach_time(reg, x, r, pts, tol, gl_c, tab, tmp):
 
 
 @numba.njit(cache=True)
+def _g1(u):
+    """(e^u − 1)/u, 1 at u = 0."""
+    return 1.0 if u == 0.0 else math.expm1(u) / u
+
+
+@numba.njit(cache=True)
+def _released_borehole(inc, azi, r, rop, drop, turn):
+    """θ after r min without steering force, exactly (the toolface does not enter).
+
+    θ̇_inc = −V_rop α sin θ_inc gives tan(θ_inc/2) = T₀ e^{−u} with u = V_rop α r, and then
+    dθ_azi/dθ_inc = (V_tr/α)/sin² θ_inc gives θ_azi − θ_azi,0 = −V_rop V_tr r ·
+    ½[g₁(u)/T₀ + T₀ g₁(−u)] (g₁(u) = (e^u − 1)/u; 1/sin θ_inc at α = 0). The increment of
+    θ_inc is formed as one atan of a difference, so it keeps full relative precision.
+    """
+    u = rop * drop * r
+    t0 = math.tan(0.5 * inc)
+    em = math.expm1(-u)
+    d_inc = 2.0 * math.atan(t0 * em / (1.0 + t0 * t0 * (1.0 + em)))
+    d_azi = -rop * turn * r * 0.5 * (_g1(u) / t0 + t0 * _g1(-u))
+    return inc + d_inc, azi + d_azi
+
+
+@numba.njit(cache=True)
+def _modal_e(x, h, tab):
+    """(B, Q) of x in regime 0: B = Σ_k |V_0k m_k| ≥ |e(t)| for every t ≥ 0 (stable modes,
+    m = V⁻¹x) and Q = Σ_k |V_0k m_k| (|λ_k| h)⁸, the size of e's 8th derivative times h⁸ —
+    what the error of a Gauss–Legendre step of length h is proportional to."""
+    lam, vec, vinv = tab[0], tab[1], tab[2]
+    b = 0.0
+    q = 0.0
+    for k in range(3):
+        m = vinv[0, k, 0] * x[0] + vinv[0, k, 1] * x[1] + vinv[0, k, 2] * x[2]
+        a = abs(vec[0, 0, k] * m)
+        z = abs(lam[0, k]) * h
+        z2 = z * z
+        z4 = z2 * z2
+        b += a
+        q += a * z4 * z4
+    return b, q
+
+
+@numba.njit(cache=True)
+def _advance(reg, x, r, h, clip, b_sw, w_tf, stable0, gl_c, tab, pts, tmp, tmp2):
+    """Move the actuator on by r (min) exactly, through every switch; returns the regime.
+
+    Used while the steering force is released (the borehole does not need the toolface):
+    once regime 0 is entered with its bound B below the regime's limit nothing switches any
+    more and one evaluation reaches the end; until then steps of at most h locate the switches.
+    """
+    ns = gl_c.shape[0]
+    lim = b_sw if clip else math.pi
+    t = 0.0
+    while t < r:
+        rem = r - t
+        if reg == 0 and stable0:
+            bnd, _q = _modal_e(x, 0.0, tab)
+            if bnd < lim - _EV_TOL:
+                _eval(0, x, rem, tab, tmp, 0)
+                for i in range(3):
+                    x[i] = tmp[0, i]
+                return reg
+        last = rem <= h
+        s = rem if last else h
+        for k in range(ns):
+            _eval(reg, x, gl_c[k] * s, tab, pts, k)
+        _eval(reg, x, s, tab, pts, ns)
+        tau, up = _first_exit(reg, x, s, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2)
+        if tau >= 0.0:
+            _eval(reg, x, tau, tab, tmp, 0)
+            new_reg, shift = _next_regime(reg, up, clip)
+            x[0] = tmp[0, 0] + shift
+            x[1] = tmp[0, 1]
+            x[2] = tmp[0, 2]
+            reg = new_reg
+            t += tau
+        else:
+            for i in range(3):
+                x[i] = pts[ns, i]
+            if last:
+                break
+            t += s
+    return reg
+
+
+@numba.njit(cache=True)
 def _run_sample(
-    p, coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre, w_tf,
-    b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
+    p, coef, bpi, saturate, release, t_cycle, n_cyc, hs, n_std, tab, pre, w_tf,
+    b_sw, clip, stable0, q_max, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
     o_inc, o_azi, o_uinc, o_uazi, o_duty, o_tf, o_tfa,
     c_duty, c_tfref, c_tfact, c_reach, c_eff, c_lat,
 ):  # fmt: skip
@@ -254,6 +342,7 @@ def _run_sample(
     inc0, azi0 = inc, azi
     n_t = t_out.shape[0]
     ns = gl_c.shape[0]
+    lim0 = b_sw if clip else math.pi
     # measurement timing: θ(cT − τ_d) is the record taken in cycle c − lag at offset s_rec
     q = delay / t_cycle
     qr = round(q)
@@ -266,11 +355,11 @@ def _run_sample(
     rec_inc = np.full(n_cyc + 1, np.nan)  # NaN: a read before its record would show
     rec_azi = np.full(n_cyc + 1, np.nan)
 
-    x = np.empty(3)
-    x[0] = 0.0
-    x[1] = w_tf  # start rotating: ω = ω̂_tf, ∫(ω_ref − ω) = ω̂_tf / k_vi
-    x[2] = w_tf
-    phi = 0.0
+    x = np.zeros(3)
+    if not release:
+        x[1] = w_tf  # start rotating: ω = ω̂_tf, ∫(ω_ref − ω) = ω̂_tf / k_vi
+        x[2] = w_tf
+    phi = 0.0  # release: the tool starts at rest, φ = ω = ∫ = 0
     pts = np.empty((ns + 1, 3))
     tmp = np.empty((1, 3))
     tmp2 = np.empty((1, 3))
@@ -279,7 +368,8 @@ def _run_sample(
     fi = np.empty(ns)
     fa = np.empty(ns)
     stg = np.empty(ns)
-    n_lev = hs.shape[0]
+    # levels above n_std − 1 (steps longer than h) only in the release scheme's position loop
+    n_lev = hs.shape[0] if release else n_std
 
     j_out = 0
     tol_t = 1e-9 * t_cycle
@@ -343,7 +433,7 @@ def _run_sample(
                 reg = 1
             elif x[0] < -b_sw:
                 reg = 2
-        if steer_end <= 0.0:
+        if steer_end <= 0.0 and not release:
             reg = 1
         lev = 0
         recorded = s_rec == 0.0
@@ -366,8 +456,17 @@ def _run_sample(
                 o_off = t_out[j_out] - t_c
                 if o_off < nb:
                     nb = o_off
-            # ---- integrate [t_loc, nb] in steps of at most h ----------------------------------
-            t = t_loc
+            if release and not steer:
+                # ---- steering force released: borehole in closed form, actuator exact ------
+                inc, azi = _released_borehole(inc, azi, nb - t_loc, rop, drop, turn)
+                reg = _advance(
+                    reg, x, nb - t_loc, hs[n_std - 1], clip, b_sw, w_tf, stable0, gl_c, tab,
+                    pts, tmp, tmp2,
+                )  # fmt: skip
+                t = nb
+            else:
+                t = t_loc
+            # ---- integrate [t_loc, nb] in steps of at most hs[lev] ----------------------------
             while t < nb:
                 rem = nb - t
                 hl = hs[lev]
@@ -382,7 +481,13 @@ def _run_sample(
                     _eval(reg, x, r, tab, pts, ns)
                 new_reg = reg
                 shift = 0.0
-                if steer:
+                # the position loop acts: in the steer phase, and throughout under release;
+                # no switch is possible once regime 0's bound is below its limit
+                free = False
+                if release and reg == 0 and stable0:
+                    bnd, _q = _modal_e(x, 0.0, tab)
+                    free = bnd < lim0 - _EV_TOL
+                if steer and not free:
                     tau, up = _first_exit(reg, x, r, pts, clip, b_sw, w_tf, gl_c, tab, tmp, tmp2)
                     if tau >= 0.0:  # the step ends at the switch instead
                         r = tau
@@ -441,12 +546,18 @@ def _run_sample(
                 x[2] = pts[ns, 2]
                 if new_reg != reg or shift != 0.0:
                     lev = 0  # ω_ref switched: resolve the fast actuator transient again
-                elif lev < n_lev - 1:
+                elif lev < n_std - 1:
                     lev += 1
+                elif lev < n_lev - 1 and free:
+                    # release, settling in regime 0: a longer step once the modes that would
+                    # spoil its quadrature have decayed
+                    _b, qn = _modal_e(x, hs[lev + 1], tab)
+                    if qn <= q_max:
+                        lev += 1
                 reg = new_reg
                 t = nb if last else t + r
             t_loc = nb
-            if steer and t_loc >= steer_end:
+            if steer and t_loc >= steer_end and not release:
                 reg = 1  # neutral rotation: ω_ref = +ω̂_tf
                 lev = 0
             if not recorded and t_loc == s_rec:
@@ -475,14 +586,21 @@ def _run_sample(
 
 @numba.njit(cache=True)
 def run_batch(
-    prm, coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre, w_tf,
-    b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol, out, cyc, status,
+    prm, coef, bpi, saturate, release, t_cycle, n_cyc, hs, n_std, tidx, lam, vec, vinv, vb,
+    amat, bvec, pre, stable0, w_tf, b_sw, q_max, gl_c, gl_b, gl_a, t_out, min_inc, bound,
+    reach_tol, out, cyc, status,
 ):  # fmt: skip
-    """Simulate every sample; ``out`` (7, n, n_t) and ``cyc`` (6, n, n_cyc) pre-filled with NaN."""
+    """Simulate every sample; ``out`` (7, n, n_t) and ``cyc`` (6, n, n_cyc_max) pre-filled
+    with NaN. Per sample s: ``t_cycle[s]``, ``n_cyc[s]``, the step sizes ``hs[s]`` and the
+    actuator tables number ``tidx[s]`` (``lam`` … ``pre``, ``stable0``, ``b_sw``, leading axis:
+    the distinct (k_p, step) pairs of the batch)."""
     for s in range(prm.shape[0]):
+        j = tidx[s]
+        tab = (lam[j], vec[j], vinv[j], vb[j], amat[j], bvec[j])
         status[s] = _run_sample(
-            prm[s], coef, bpi, saturate, t_cycle, n_cyc, hs, tab, pre,
-            w_tf, b_sw, clip, gl_c, gl_b, gl_a, t_out, min_inc, bound, reach_tol,
+            prm[s], coef, bpi, saturate, release, t_cycle[s], n_cyc[s], hs[s], n_std, tab,
+            pre[j], w_tf, b_sw[j], b_sw[j] < math.pi, stable0[j], q_max, gl_c, gl_b, gl_a,
+            t_out, min_inc, bound, reach_tol,
             out[0, s], out[1, s], out[2, s], out[3, s], out[4, s], out[5, s], out[6, s],
             cyc[0, s], cyc[1, s], cyc[2, s], cyc[3, s], cyc[4, s], cyc[5, s],
         )  # fmt: skip
