@@ -32,6 +32,16 @@ _SI_UNITS = {
 }
 
 
+# HFM flag -> (Actuator field, dimension, field unit of the default, meaning); Table 4 defaults
+_HFM_QUANTITIES: dict[str, tuple[str, str, str, str]] = {
+    "--t-cycle": ("t_cycle", "time", "s", "HFM drilling-cycle period"),
+    "--kp-tf": ("k_p", "frequency", "s^-1", "HFM toolface position-loop gain k_p"),
+    "--kvi-tf": ("k_vi", "frequency", "s^-1", "HFM velocity-loop integral gain k_vi"),
+    "--ta-tf": ("t_a", "time", "s", "HFM toolface actuator lag T_a"),
+    "--w-tf": ("w_tf", "angular_rate", "deg/s", "HFM toolface rate limit"),
+}
+
+
 def _default(name: str, unit: str) -> str:
     from bpicert.shared import paper
     from bpicert.shared.units import format_quantity
@@ -40,7 +50,8 @@ def _default(name: str, unit: str) -> str:
 
 
 def _quantity_options(func: Any) -> Any:
-    for flag, (name, dim, unit, meaning) in reversed(_QUANTITIES.items()):
+    flags = [*_QUANTITIES.items(), *_HFM_QUANTITIES.items()]
+    for flag, (name, dim, unit, meaning) in reversed(flags):
         func = click.option(
             flag,
             default=_default(name, unit),
@@ -149,6 +160,16 @@ def _summary(result: Any, settle_band: float) -> list[str]:
 @click.option(
     "--init", type=click.Choice(["equilibrium", "zero"]), default="equilibrium", show_default=True
 )
+@click.option(
+    "--neutral",
+    type=click.Choice(["release", "rotate"]),
+    default="release",
+    show_default=True,
+    help="HFM neutral phase: release the steering force while the toolface keeps tracking "
+    "its reference, or rotate the tool (docs/simulation.md §2)",
+)
+@click.option("--kvp-tf", type=float, default=0.5, show_default=True,
+              help="HFM velocity-loop proportional gain k_vp")  # fmt: skip
 @click.option("--settle-band", type=float, default=0.1, show_default=True,
               help="settling band for the summary, fraction of the step")  # fmt: skip
 @click.option("--out", "out", default="trajectory.parquet", show_default=True,
@@ -168,7 +189,7 @@ def simulate(**kw: Any) -> None:
     from bpicert.shared import __version__, paper
     from bpicert.shared.errors import SpecError
     from bpicert.shared.files import atomic_files, check_output_file
-    from bpicert.shared.sim.contract import Batch, SimOptions
+    from bpicert.shared.sim.contract import Actuator, Batch, SimOptions
     from bpicert.shared.sim.contract import simulate as run
     from bpicert.shared.units import parse_quantity
 
@@ -213,6 +234,15 @@ def simulate(**kw: Any) -> None:
             flag = f"--{kp}" if kw[kp] is not None else f"--{ki}"
             raise SpecError(flag, 0.0, f"a gain > 0 in the {channel} channel (--{kp} or "
                             f"--{ki}); with both 0 it is not controlled at all")  # fmt: skip
+    act: dict[str, Any] = {"neutral": kw["neutral"], "k_vp": kw["kvp_tf"]}
+    for flag, (name, dim, _, _) in _HFM_QUANTITIES.items():
+        text = kw[flag[2:].replace("-", "_")]
+        act[name] = parse_quantity(text, dim, field=flag)
+        if not act[name] > 0:
+            raise SpecError(flag, text, f"a positive {dim.replace('_', ' ')}")
+    if not (math.isfinite(act["k_vp"]) and act["k_vp"] >= 0):
+        raise SpecError("--kvp-tf", kw["kvp_tf"], "a finite gain >= 0")
+    actuator = Actuator(**act)
     try:
         options = SimOptions(
             controller=kw["controller"],
@@ -221,6 +251,7 @@ def simulate(**kw: Any) -> None:
             init=kw["init"],
             horizon=horizon,
             dt_out=dt_out,
+            actuator=actuator,
         )
     except SpecError as exc:  # name the flag, not the dataclass field
         raise SpecError(f"--{exc.field.replace('_', '-')}", exc.value, exc.allowed) from None
@@ -230,6 +261,10 @@ def simulate(**kw: Any) -> None:
     params = {f"{k}_{_SI_UNITS[k]}": v for k, v in values.items()}
     params.update(gains)
     params.update(horizon_min=horizon, dt_out_min=dt_out)
+    if kw["fidelity"] == "hfm":
+        params.update(t_cycle_min=actuator.t_cycle, k_p_per_min=actuator.k_p, k_vp=actuator.k_vp,
+                      k_vi_per_min=actuator.k_vi, t_a_min=actuator.t_a,
+                      w_tf_rad_per_min=actuator.w_tf)  # fmt: skip
     metadata = {
         "bpicert.version": __version__,
         "bpicert.fidelity": kw["fidelity"],
@@ -241,6 +276,8 @@ def simulate(**kw: Any) -> None:
         "bpicert.status": str(int(result.status[0])),
         "bpicert.parameters": json.dumps(params, sort_keys=True),
     }
+    if kw["fidelity"] == "hfm":
+        metadata["bpicert.neutral"] = actuator.neutral
     label = f"{kw['fidelity'].upper()} {kw['controller'].upper()}"
     with atomic_files([out] + ([plot] if plot is not None else [])) as temps:
         _write_parquet(result, temps[0], metadata)
@@ -251,6 +288,11 @@ def simulate(**kw: Any) -> None:
                 f"{label}, ROP {kw['rop']}, delay {values['delay']:.4g} min, gains "
                 f"{kw['gain_set']}, inc0 {kw['inc0']}, step ({kw['step_inc']}, {kw['step_azi']})"
             )
+            if kw["fidelity"] == "hfm":
+                title += (
+                    f"\nneutral phase: {actuator.neutral}, t_cycle {kw['t_cycle']}, "
+                    f"k_p {kw['kp_tf']}"
+                )
             plot_trajectory(result, temps[1], title=title)
     overridden = [k for k in gains if kw[k] is not None]
     gain_text = kw["gain_set"] + (f" with {', '.join(overridden)} overridden" if overridden else "")
@@ -260,6 +302,12 @@ def simulate(**kw: Any) -> None:
         f"kpa {gains['kpa']:.6g}, kia {gains['kia']:.6g}); saturation "
         f"{'on' if kw['saturate'] else 'off'}; delay {values['delay']:.4g} min"
     )
+    if kw["fidelity"] == "hfm":
+        click.echo(
+            f"drilling cycle: neutral phase {actuator.neutral}, t_cycle {kw['t_cycle']}, "
+            f"k_p {kw['kp_tf']}, k_vp {actuator.k_vp:g}, k_vi {kw['kvi_tf']}, T_a {kw['ta_tf']}, "
+            f"rate limit {kw['w_tf']}"
+        )
     for line in _summary(result, kw["settle_band"]):
         click.echo(line)
     if plot is not None:

@@ -73,6 +73,10 @@ PARAMETERS: Final[dict[str, Parameter]] = {
         Parameter("kpa", "gains", None, "kpa", "", nonneg=True),
         Parameter("kia", "gains", None, "kia_per_min", "1/min", nonneg=True),
         Parameter("gain_scale", "gains", None, "gain_scale", "", positive=True),
+        # the HFM's drilling cycle and toolface position-loop gain (nominal values in [hfm];
+        # appended last so that adding them left every other parameter's stream unchanged)
+        Parameter("t_cycle", "hfm", "time", "t_cycle_min", "s", positive=True),
+        Parameter("k_p", "hfm", "frequency", "k_p_per_min", "1/s", positive=True),
     )
 }
 

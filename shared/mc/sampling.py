@@ -55,7 +55,8 @@ def cell_samples(
 
 
 def to_batch(params: dict[str, F]) -> Batch:
-    """The simulator batch: gains multiplied by ``gain_scale``; sensor_offset not used."""
+    """The simulator batch: gains multiplied by ``gain_scale``; sensor_offset not used;
+    ``t_cycle`` and ``k_p`` per sample when present (the HFM's, ignored by the LFM)."""
     g = params["gain_scale"]
     return Batch(
         rop=params["rop"],
@@ -71,6 +72,8 @@ def to_batch(params: dict[str, F]) -> Batch:
         kii=params["kii"] * g,
         kpa=params["kpa"] * g,
         kia=params["kia"] * g,
+        t_cycle=params.get("t_cycle"),
+        k_p=params.get("k_p"),
     )
 
 

@@ -12,6 +12,7 @@ Layout (docs/jobs.md describes each section)::
     [criteria]  settle_band, settle_within, max_overshoot, max_abs_err, max_saturated
     [certify]   epsilon, delta, samples_per_cell, chunk
     [lmi]       notions, tol, batch
+    [hfm]       neutral, t_cycle, k_p, k_vp, k_vi, t_a, w_tf   (the HFM's drilling cycle)
 
 Nominal values not given default to the paper's Table 3 (LFM scenario). The delay is
 ``sensor_offset / rop`` per sample unless ``delay`` is given in [tool] or [envelope].
@@ -36,7 +37,7 @@ from bpicert.shared import paper
 from bpicert.shared.errors import SpecError, SpecErrors
 from bpicert.shared.mc.envelope import PARAMETERS, Distribution
 from bpicert.shared.mc.verdict import required_samples
-from bpicert.shared.sim.contract import MIN_INCLINATION_RAD
+from bpicert.shared.sim.contract import MIN_INCLINATION_RAD, NEUTRAL_SCHEMES, Actuator
 from bpicert.shared.units import parse_quantity
 
 __all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "parse_spec", "load_spec"]
@@ -60,6 +61,8 @@ NOMINAL: Mapping[str, float] = MappingProxyType(
         "step_azi": paper.STEP_AZI,
         **paper.GAINS,
         "gain_scale": 1.0,
+        "t_cycle": paper.T_CYCLE,
+        "k_p": paper.K_P,
     }
 )
 
@@ -76,6 +79,7 @@ _TOP = {
     "criteria",
     "certify",
     "lmi",
+    "hfm",
 }
 _PARAMETER_SECTIONS = ("tool", "gains", "scenario")
 _TOOL_EXTRA: set[str] = set()
@@ -84,6 +88,15 @@ _SCENARIO_EXTRA = {"horizon", "dt_out", "min_inclination"}
 _CRITERIA = {"settle_band", "settle_within", "max_overshoot", "max_abs_err", "max_saturated"}
 _CERTIFY = {"epsilon", "delta", "samples_per_cell", "chunk"}
 _LMI = {"notions", "tol", "batch"}
+#: the [hfm] keys that take a quantity string -> their dimension (k_vp is a plain number)
+_HFM_QUANTITIES = {
+    "t_cycle": "time",
+    "k_p": "frequency",
+    "k_vi": "frequency",
+    "t_a": "time",
+    "w_tf": "angular_rate",
+}
+_HFM = {"neutral", "k_vp", *_HFM_QUANTITIES}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -151,6 +164,8 @@ class JobSpec:
     text: str
     sha256: str
     source: str = "<spec>"
+    #: the HFM's drilling cycle and actuator ([hfm]); t_cycle and k_p may be sampled too
+    hfm: Actuator = Actuator()
 
     @property
     def n_cells(self) -> int:
@@ -558,6 +573,30 @@ def _lmi(c: _Collector, raw: Mapping[str, Any]) -> LmiConfig:
     return LmiConfig(notions, float(tol or 1e-4), int(batch or 1))
 
 
+def _hfm(c: _Collector, raw: Mapping[str, Any]) -> Actuator:
+    """[hfm]: neutral-phase scheme and actuator constants (Table 4 defaults). Accepted, and
+    without effect, in an LFM-only job; its values are checked either way."""
+    values: dict[str, Any] = {}
+    neutral = raw.get("neutral", NEUTRAL_SCHEMES[0])
+    if neutral not in NEUTRAL_SCHEMES:
+        c.add("hfm.neutral", neutral, f"allowed: {', '.join(map(repr, NEUTRAL_SCHEMES))}")
+    else:
+        values["neutral"] = neutral
+    for key, dim in _HFM_QUANTITIES.items():
+        if key in raw:
+            field = f"hfm.{key}"
+            v = c.run(parse_quantity, raw[key], dim, field=field)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                c.add(field, raw[key], f"expected a positive {dim.replace('_', ' ')}")
+            elif v is not None:
+                values[key] = v
+    if "k_vp" in raw:
+        v = _number(c, "hfm.k_vp", raw["k_vp"], lo=0)
+        if v is not None:
+            values["k_vp"] = v
+    return Actuator(**values)
+
+
 def _check_work(spec: JobSpec, max_work: float) -> None:
     """Refuse a job whose :meth:`JobSpec.work` exceeds ``max_work``, naming what drives it."""
     if spec.work() <= max_work:
@@ -621,6 +660,9 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
     criteria = _criteria(c, c.table(doc, "criteria", _CRITERIA), horizon)
     certify = _certify(c, c.table(doc, "certify", _CERTIFY))
     lmi = _lmi(c, c.table(doc, "lmi", _LMI))
+    hfm = _hfm(c, c.table(doc, "hfm", _HFM))
+    # the cycle length and position-loop gain are parameters too ([envelope] may sample them)
+    nominal.update(t_cycle=hfm.t_cycle, k_p=hfm.k_p)
     if c.errors:
         raise SpecErrors(c.errors)
     spec = JobSpec(
@@ -643,6 +685,7 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
         text=text,
         sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
         source=source,
+        hfm=hfm,
     )
     if max_work is not None:
         _check_work(spec, max_work)

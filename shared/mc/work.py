@@ -226,6 +226,7 @@ def sim_options(spec: JobSpec, controller: str):
         dt_out=spec.dt_out,
         min_inclination=spec.min_inclination,
         divergence_bound=spec.criteria.max_abs_err,
+        actuator=spec.hfm,
     )
 
 
