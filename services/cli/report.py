@@ -77,6 +77,22 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
             _fmt_extent(e, axes),
         )
     console.print(t)
+    agree = summary["fidelity"]
+    if agree["controllers"]:
+        from bpicert.shared.report.summary import describe_bounds
+
+        for c in agree["controllers"]:
+            console.print(f"HFM vs LFM, {c['controller']}: {c['differ']} of {c['compared']} "
+                          "cells have different verdicts")  # fmt: skip
+        if agree["cells"]:
+            ft = Table(title="cells where the HFM and LFM verdicts differ")
+            for col in ("ctrl", "cell", "box", "LFM (k/N)", "HFM (k/N)"):
+                ft.add_column(col)
+            for d in agree["cells"]:
+                ft.add_row(d["controller"], f"c{d['cell']:03d}", describe_bounds(d["bounds"]),
+                           f"{d['lfm']} ({d['lfm_k']}/{d['n_lfm']})",
+                           f"{d['hfm']} ({d['hfm_k']}/{d['n_hfm']})")  # fmt: skip
+            console.print(ft)
     if summary["lmi"]:
         from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
 

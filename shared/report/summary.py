@@ -5,8 +5,10 @@ units (ft/h, min, deg, deg/100ft), every cell coloured by its verdict (certified
 violated red, inconclusive grey) and labelled k/N, with the boundary of the cells that
 an LMI notion certifies drawn on top. Further region axes are collapsed onto the first
 two by the worst verdict (violated > inconclusive > certified); a cell counts as
-LMI-certified only when all of its collapsed cells are. The worst counterexample is
-re-simulated from its stored parameters (trajectories are never stored) and plotted.
+LMI-certified only when all of its collapsed cells are. A job that runs both fidelities also
+gets, per controller, the cells whose HFM and LFM verdicts differ (:func:`fidelity_disagreements`):
+a table, and a marker on those cells in both maps. The worst counterexample is re-simulated
+from its stored parameters (trajectories are never stored) and plotted.
 
 matplotlib is imported lazily with the Agg backend.
 """
@@ -25,12 +27,22 @@ from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
 from bpicert.shared.units import parse_quantity
 
-__all__ = ["Report", "summarize", "field_factor", "plot_map", "plot_worst", "make_report"]
+__all__ = [
+    "Report",
+    "summarize",
+    "field_factor",
+    "fidelity_disagreements",
+    "describe_bounds",
+    "plot_map",
+    "plot_worst",
+    "make_report",
+]
 
 COLOURS = {"certified": "#2ca02c", "violated": "#d62728", "inconclusive": "#9e9e9e"}
 _RANK = {"certified": 0, "inconclusive": 1, "violated": 2}
 _STYLES = ["-", "--", ":", "-."]
 _LMI_COLOUR = "#1f3fbf"
+_DIFF_COLOUR = "#111111"
 
 
 def field_factor(name: str) -> tuple[float, str]:
@@ -60,8 +72,73 @@ def _pairs(data: Certificate) -> list[tuple[str, str]]:
     return [(f, c) for f in data.spec.fidelity for c in data.spec.controller]
 
 
+def _bound_columns(reg: Any) -> list[str]:
+    """The regions table's ``<axis column>_lo/_hi`` columns."""
+    cols = {p.column for p in PARAMETERS.values()}
+    return [c for c in reg.columns if c.endswith(("_lo", "_hi")) and c[:-3] in cols]
+
+
+def _cell_key(r: Any, bounds: list[str]) -> tuple[float, ...]:
+    """What identifies a cell across fidelities: its number and its bounds."""
+    return (int(r["cell"]), *(float(r[c]) for c in bounds))
+
+
+def fidelity_disagreements(data: Certificate) -> dict[str, Any]:
+    """Per controller, the cells whose HFM and LFM verdicts differ.
+
+    A cell is identified by its ``cell`` number and its ``<axis>_lo``/``_hi`` bounds; when the
+    regions table has a ``leaf`` column (a refined certificate) only leaves are compared, and
+    only those with identical bounds in both fidelities. Returns ``{"controllers": [{
+    "controller", "compared", "differ"}], "cells": [{"controller", "cell", "key", "bounds":
+    {axis: (lo, hi)} in internal units, "lfm", "hfm": verdicts, "lfm_k", "hfm_k", "n_lfm",
+    "n_hfm"}]}``; both lists are empty unless the job runs both fidelities.
+    """
+    out: dict[str, Any] = {"controllers": [], "cells": []}
+    spec = data.spec
+    if not {"lfm", "hfm"} <= set(spec.fidelity):
+        return out
+    reg = data.regions_df
+    if "leaf" in reg.columns:
+        reg = reg[reg["leaf"].fillna(False).astype(bool)]
+    bounds = _bound_columns(reg)
+    key = ["cell", *bounds]
+    axes = [(a, PARAMETERS[a].column) for a, _ in spec.regions]
+    cols = [*key, "verdict", "failures", "n"]
+    for ctrl in spec.controller:
+        pair = [reg[(reg.fidelity == f) & (reg.controller == ctrl)][cols] for f in ("lfm", "hfm")]
+        m = pair[0].merge(pair[1], on=key, suffixes=("_lfm", "_hfm"))
+        diff = m[m.verdict_lfm != m.verdict_hfm].sort_values(key)
+        out["controllers"].append({"controller": ctrl, "compared": len(m), "differ": len(diff)})
+        for r in diff.to_dict("records"):
+            out["cells"].append(
+                {
+                    "controller": ctrl,
+                    "cell": int(r["cell"]),
+                    "key": _cell_key(r, bounds),
+                    "bounds": {
+                        a: (float(r[f"{c}_lo"]), float(r[f"{c}_hi"]))
+                        for a, c in axes
+                        if f"{c}_lo" in r
+                    },
+                    "lfm": r["verdict_lfm"],
+                    "hfm": r["verdict_hfm"],
+                    "lfm_k": int(r["failures_lfm"]),
+                    "hfm_k": int(r["failures_hfm"]),
+                    "n_lfm": int(r["n_lfm"]),
+                    "n_hfm": int(r["n_hfm"]),
+                }
+            )
+    return out
+
+
+def describe_bounds(bounds: dict[str, tuple[float, float]]) -> str:
+    """A cell's box in field units, e.g. ``rop 100–200 ft/h, delay 0–3 min``."""
+    return ", ".join(_span(a, [iv]) for a, iv in bounds.items()) or "the whole envelope"
+
+
 def summarize(data: Certificate) -> dict[str, Any]:
-    """Verdict counts per fidelity × controller, the certified cells' extent, LMI bounds."""
+    """Verdict counts per fidelity × controller, the certified cells' extent, LMI bounds, and
+    the cells where the fidelities disagree (:func:`fidelity_disagreements`)."""
     reg = data.regions_df
     spec = data.spec
     counts = []
@@ -105,11 +182,18 @@ def summarize(data: Certificate) -> dict[str, Any]:
                 d = g["delay_max_min"].astype(float)
                 row["delay_max_min_min"] = float(d.min()) if d.notna().any() else math.nan
             lmi_rows.append(row)
-    return {"job": spec.name, "counts": counts, "extents": extents, "lmi": lmi_rows}
+    return {
+        "job": spec.name,
+        "counts": counts,
+        "extents": extents,
+        "lmi": lmi_rows,
+        "fidelity": fidelity_disagreements(data),
+    }
 
 
 def _grid(data: Certificate, fid: str, ctrl: str) -> dict[str, Any]:
-    """Cells of the map: x/y edges (field units) and per cell the collapsed verdict etc."""
+    """Cells of the map: x/y edges (field units) and per cell the collapsed verdict etc.;
+    ``differ`` marks the map cells holding a cell whose other-fidelity verdict differs."""
     spec = data.spec
     reg = data.regions_df
     reg = reg[(reg.fidelity == fid) & (reg.controller == ctrl)]
@@ -128,6 +212,10 @@ def _grid(data: Certificate, fid: str, ctrl: str) -> dict[str, Any]:
     n = np.zeros((nx, ny), int)
     notions = [x for x in spec.lmi.notions if x not in NOT_CERTIFICATES]
     lmi_ok = {x: np.ones((nx, ny), bool) for x in notions}
+    differ = np.zeros((nx, ny), bool)
+    other = {
+        c["key"] for c in fidelity_disagreements(data)["cells"] if c["controller"] == ctrl
+    }
     for _, r in reg.iterrows():
         ij = []
         for d, axis in enumerate(axes):
@@ -144,7 +232,12 @@ def _grid(data: Certificate, fid: str, ctrl: str) -> dict[str, Any]:
         n[i, j] += int(r.n)
         for x in notions:
             lmi_ok[x][i, j] &= bool(r[f"lmi_{x.replace('-', '_')}_certified"])
-    return {"axes": axes, "edges": edges, "verdict": verdict, "k": k, "n": n, "lmi": lmi_ok}
+        if other and _cell_key(r, _bound_columns(reg)) in other:
+            differ[i, j] = True
+    return {
+        "axes": axes, "edges": edges, "verdict": verdict, "k": k, "n": n, "lmi": lmi_ok,
+        "differ": differ,
+    }  # fmt: skip
 
 
 def _inset(
@@ -156,6 +249,13 @@ def _inset(
         return lo * f, hi / f
     d = frac * (hi_all - lo_all)
     return lo + d, hi - d
+
+
+def _towards(a: float, b: float, frac: float, log: bool) -> float:
+    """The point ``frac`` of the way from a to b (geometrically on a log axis)."""
+    if log:
+        return a * (b / a) ** frac
+    return a + frac * (b - a)
 
 
 def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
@@ -220,6 +320,16 @@ def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
                         drew = True
         label = f"LMI-certified ({notion})" + ("" if drew else ": no cell")
         handles.append(Line2D([], [], color=_LMI_COLOUR, lw=2.2, ls=style, label=label))
+    if g["differ"].any():
+        other = "LFM" if fid == "hfm" else "HFM"
+        for i, j in zip(*np.nonzero(g["differ"]), strict=True):
+            x = _towards(ex[i + 1], ex[i], 0.12, logs[0])
+            y = _towards(ey[j + 1], ey[j], 0.14, logs[1])
+            ax.plot(x, y, marker="X", ms=10, color=_DIFF_COLOUR, mec="white", mew=1.0, zorder=6)
+        handles.append(
+            Line2D([], [], marker="X", ms=9, color=_DIFF_COLOUR, mec="white", ls="none",
+                   label=f"{other} verdict differs")  # fmt: skip
+        )
     ax.set_xlim(ex[0], ex[-1])
     ax.set_ylim(ey[0], ey[-1])
     for d, setter in enumerate((ax.set_xscale, ax.set_yscale)):
@@ -274,7 +384,12 @@ def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | Non
     if row is None:
         return None
     spec = data.spec
-    params = {n: np.array([float(row[f"worst_{p.column}"])]) for n, p in PARAMETERS.items()}
+    # a parameter added after the certificate was written (e.g. t_cycle) takes its nominal value
+    params = {
+        n: np.array([float(row[f"worst_{p.column}"] if f"worst_{p.column}" in row else
+                           spec.nominal[n])])
+        for n, p in PARAMETERS.items()
+    }  # fmt: skip
     res = simulate(fid, to_batch(params), sim_options(spec, ctrl))
     t = res.t
     status = SampleStatus(int(res.status[0]))
@@ -397,6 +512,26 @@ def _dash(x: float, fmt: str = ".3g") -> str:
     return "—" if x is None or math.isnan(x) else format(x, fmt)
 
 
+def _agreement_markdown(agree: dict[str, Any]) -> list[str]:
+    """The fidelity-agreement section of summary.md (nothing for a one-fidelity job)."""
+    if not agree["controllers"]:
+        return []
+    lines = ["", "## Fidelity agreement: cells where the HFM and LFM verdicts differ", ""]
+    for c in agree["controllers"]:
+        lines.append(
+            f"- {c['controller']}: {c['differ']} of {c['compared']} cells differ"
+            + ("" if c["differ"] else " (the fidelities agree everywhere)")
+        )
+    if agree["cells"]:
+        lines += ["", "| controller | cell | box | LFM | HFM |", "|---|---|---|---|---|"]
+        for d in agree["cells"]:
+            lines.append(
+                f"| {d['controller']} | c{d['cell']:03d} | {describe_bounds(d['bounds'])} | "
+                f"{d['lfm']} ({d['lfm_k']}/{d['n_lfm']}) | {d['hfm']} ({d['hfm_k']}/{d['n_hfm']}) |"
+            )
+    return lines
+
+
 def write_markdown(
     data: Certificate,
     summary: dict[str, Any],
@@ -445,6 +580,7 @@ def write_markdown(
                 f"{_dash(r['inclination_min_deg_max'], '.2f')} | "
                 f"{_dash(r.get('delay_max_min_min', math.nan))} |"
             )
+    lines += _agreement_markdown(summary["fidelity"])
     lines += ["", "## Figures", ""]
     for p in figures:
         lines += [f"![{p.stem}]({p.name})", ""]
