@@ -59,12 +59,12 @@ Gauss–Legendre step is as accurate as the standard one (Σ|V_0k m_k|(|λ_k|·2
 the steps double, up to 16·``step``.
 
 Measured (``tests/test_hfm_accuracy.py``, ``tests/test_hfm_schemes.py``): against the same
-model at a 10× smaller step, both schemes, ≤ 1e-8 rad over 400 min on the paper scenario and
-a few 1e-6 rad at most on random envelope draws with gains up to the degree reading; against
-fixed-step RK4 of all five states (:mod:`bpicert.shared.sim.reference.hfm` and the compiled
-one of ``tests/test_hfm_schemes.py``) ~1e-12 rad per cycle. Beyond that the closed loop
-itself amplifies differences: under ``rotate`` D moves φ at the next steer start by
-ω̂_tf·t_cycle·ΔD (63 rad per unit of D), so with gains far above the degree reading (≳ 10×)
+model at a 10× smaller step over 400 min, ``release`` ≈ 1e-13 rad, ``rotate`` ≤ 1.4e-7 rad on
+the paper scenario and up to a few 1e-6 rad on random draws with gains up to the degree
+reading; against fixed-step RK4 of all five states (:mod:`bpicert.shared.sim.reference.hfm`
+and the compiled one of ``tests/test_hfm_schemes.py``) ~1e-12 rad per cycle. Beyond that the
+closed loop itself amplifies differences: under ``rotate`` D moves φ at the next steer start
+by ω̂_tf·t_cycle·ΔD (63 rad per unit of D), so with gains far above the degree reading (≳ 10×)
 two runs that differ by 1e-12 part after tens of minutes; no integrator can do better there.
 
 The kernel (:mod:`bpicert.shared.sim.hfm_kernels`) is compiled by numba (``cache=True``), one
@@ -78,7 +78,6 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import expm, matrix_balance
 
 from bpicert.shared.errors import SpecError
 from bpicert.shared.model.series import sec_coefficients
@@ -119,73 +118,118 @@ def default_step(actuator: Actuator, t_cycle: float | None = None) -> float:
     return min(_STEP_MAX_MIN, tc / 4.0, 0.5 * math.pi / actuator.w_tf)
 
 
-def _regimes(act: Actuator, k_p: float) -> list[tuple[F, F]]:
-    """(A, b) of ẋ = A x + b, x = [e, ω, ζ = k_vi ∫(ω_ref − ω)], for the three regimes."""
+def _regimes(act: Actuator, k_p: F) -> tuple[F, F]:
+    """(A, b) of ẋ = A x + b, x = [e, ω, ζ = k_vi ∫(ω_ref − ω)], for the three regimes and
+    each position-loop gain: A (m, 3, 3, 3), b (m, 3, 3) for k_p (m,)."""
     ta, kvp, kvi, w = act.t_a, act.k_vp, act.k_vi, act.w_tf
-    a_lin = np.array(
-        [[0.0, -1.0, 0.0], [kvp * k_p / ta, -(1.0 + kvp) / ta, 1.0 / ta], [kvi * k_p, -kvi, 0.0]]
-    )
-    a_const = np.array([[0.0, -1.0, 0.0], [0.0, -(1.0 + kvp) / ta, 1.0 / ta], [0.0, -kvi, 0.0]])
+    m = k_p.shape[0]
+    a = np.zeros((m, 3, 3, 3))
+    a[:, :, 0, 1] = -1.0
+    a[:, :, 1, 1] = -(1.0 + kvp) / ta
+    a[:, :, 1, 2] = 1.0 / ta
+    a[:, :, 2, 1] = -kvi
+    a[:, 0, 1, 0] = kvp * k_p / ta  # regime 0: ω_ref = k_p e
+    a[:, 0, 2, 0] = kvi * k_p
+    b = np.zeros((m, 3, 3))
+    for r, c in ((1, w), (2, -w)):  # regimes 1, 2: ω_ref = ±ω̂_tf
+        b[:, r, 1] = kvp * c / ta
+        b[:, r, 2] = kvi * c
+    return a, b
 
-    def b(c: float) -> F:
-        return np.array([0.0, kvp * c / ta, kvi * c])
 
-    return [(a_lin, np.zeros(3)), (a_const, b(w)), (a_const, b(-w))]
+def _balance(a: F) -> F:
+    """Diagonal similarity scales d (..., 3) with d⁻¹ A d balanced (row and column norms of
+    the off-diagonal part within a factor of 2: Parlett–Reinsch, powers of two, vectorised)."""
+    a = a.copy()
+    d = np.ones(a.shape[:-1])
+    off = 1.0 - np.eye(3)
+    for _ in range(20):
+        done = True
+        for i in range(3):
+            c = np.abs(a[..., :, i] * off[:, i]).sum(axis=-1)
+            r = np.abs(a[..., i, :] * off[i, :]).sum(axis=-1)
+            ok = (c > 0) & (r > 0)
+            # f = the power of two nearest √(r/c), exactly (frexp, not a rounded log)
+            mant, ex = np.frexp(np.sqrt(np.where(ok, r / np.where(ok, c, 1.0), 1.0)))
+            f = np.ldexp(1.0, ex - (mant < math.sqrt(0.5)))
+            if np.any(f != 1.0):
+                done = False
+            a[..., :, i] *= f[..., None]
+            a[..., i, :] /= f[..., None]
+            d[..., i] *= f
+        if done:
+            break
+    return d
 
 
-@lru_cache(maxsize=256)
-def _regime_table(a_key: tuple[float, ...], b_key: tuple[float, ...], step: float) -> tuple:
-    """One regime's exact solution: ``(lam (3,), vec (3, 3), vinv (3, 3), vb (3,), pre)`` with
-    ``pre`` (n_levels, 5, 3, 4) the [Φ | γ] of x(τ) = Φ x₀ + γ at the four Gauss nodes and the
-    end of each graded step size, built from the eigen-decomposition and checked against
-    ``expm`` at the standard step. Raises SpecError when the modes are (nearly) repeated."""
-    a = np.array(a_key).reshape(3, 3)
-    b = np.array(b_key)
-    bal, scale = matrix_balance(a, permute=False, separate=True)
-    sc = scale[0]
-    lr, vr = np.linalg.eig(bal)
+def _expm(m: F) -> F:
+    """e^M for a stack of small matrices (..., k, k): scaling and squaring of a degree-16
+    Taylor polynomial (‖M/2^s‖₁ ≤ ½, remainder < 1e-20). Independent of the modal solution it
+    checks."""
+    norm = np.abs(m).sum(axis=-2).max(axis=-1)
+    s = np.maximum(0, np.ceil(np.log2(np.maximum(norm, 1e-300) / 0.5))).astype(int)
+    a = m / (2.0 ** s)[..., None, None]
+    eye = np.broadcast_to(np.eye(m.shape[-1]), m.shape)
+    term, out = eye, eye.copy()
+    for k in range(1, 17):
+        term = term @ a / k
+        out = out + term
+    for i in range(int(s.max(initial=0))):
+        out = np.where((i < s)[..., None, None], out @ out, out)
+    return out
+
+
+def _tables(act: Actuator, k_p: F, step: F) -> tuple[NDArray, ...]:
+    """The exact actuator solution for each (k_p, step) pair, all three regimes.
+
+    Returns ``lam`` (m, 3, 3) complex, ``vec``/``vinv`` (m, 3, 3, 3) complex, ``vb`` (m, 3, 3)
+    complex (V⁻¹b), ``amat`` (m, 3, 3, 3), ``bvec`` (m, 3, 3), ``pre`` (m, 3, n_levels, 5, 3, 4):
+    [Φ | γ] of x(τ) = Φ x₀ + γ at the four Gauss nodes and the end of each graded step size,
+    and ``stable0`` (m,): regime 0's modes all decay. Built from the eigen-decomposition of the
+    balanced matrices (LAPACK, matrix by matrix) and :func:`~.hfm_kernels.modal_tables` (plain
+    loops): each table comes out the same, to the last bit, whatever else is in the batch.
+    Checked against the matrix exponential at the standard step; a SpecError when the modes
+    are (nearly) repeated or the two disagree.
+    """
+    a, b = _regimes(act, k_p)
+    d = _balance(a)
+    bal = a / d[..., :, None] * d[..., None, :]
+    lam, vr = np.linalg.eig(bal)
     cond = np.linalg.cond(vr)
-    if not cond < _COND_MAX:
+    bad = ~(cond < _COND_MAX)
+    if bad.any():
+        m, r = np.argwhere(bad)[0]
         raise SpecError(
             "actuator",
-            f"A = {a.tolist()}",
+            f"k_p = {k_p[m]:g} 1/min (regime {r})",
             f"constants whose actuator modes are not (nearly) repeated (eigenvector condition "
-            f"{cond:.3g})",
+            f"{cond[m, r]:.3g})",
         )
-    vec = sc[:, None] * vr
-    vinv = np.linalg.inv(vr) / sc[None, :]
-    vb = vinv @ b
-    taus = (step * _GRADING)[:, None] * np.append(_gauss4()[0], 1.0)[None, :]  # (levels, 5)
-    z = lr[None, None, :] * taus[..., None]
-    safe = np.where(z == 0, 1.0, z)
-    phi1 = np.where(z == 0, 1.0, np.expm1(z) / safe)
-    pre = np.empty((*taus.shape, 3, 4))
-    pre[..., :3] = np.einsum("ik,...k,kj->...ij", vec, np.exp(z), vinv).real
-    pre[..., 3] = np.einsum("ik,...k,k->...i", vec, taus[..., None] * phi1, vb).real
+    vec = d[..., :, None] * vr
+    vinv = np.linalg.inv(vr) / d[..., None, :]
+    vb = np.einsum("...ij,...j->...i", vinv, b)
+    from bpicert.shared.sim.hfm_kernels import modal_tables
+
+    gl_c = _gauss4()[0]
+    taus = step[:, None, None] * (_GRADING[:, None] * np.append(gl_c, 1.0)[None, :])  # (m, L, 5)
+    pre = np.empty((*lam.shape[:2], *taus.shape[1:], 3, 4))
+    modal_tables(lam, vec, vinv, vb, taus, pre)
     # the modal solution must agree with the matrix exponential (it is used for every step)
-    aug = np.zeros((4, 4))
-    aug[:3, :3] = a
-    aug[:3, 3] = b
-    ref = expm(aug * step)[:3]
-    got = pre[_N_STD - 1, -1]
-    if not np.allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()):
+    aug = np.zeros((*a.shape[:2], 4, 4))
+    aug[..., :3, :3] = a
+    aug[..., :3, 3] = b
+    ref = _expm(aug * step[:, None, None, None])[..., :3, :]
+    got = pre[:, :, _N_STD - 1, -1]
+    scale = np.abs(ref).max(axis=(-2, -1), keepdims=True)
+    off = np.abs(got - ref) > 1e-9 * (np.abs(ref) + scale)
+    if off.any():
+        m, r = np.argwhere(off.any(axis=(-2, -1)))[0]
         raise SpecError(
-            "actuator", f"A = {a.tolist()}", "constants whose modal solution is accurate"
-        )
-    return lr, vec, vinv, vb, pre
-
-
-def _tables(act: Actuator, k_p: float, step: float) -> tuple:
-    """The three regimes' tables for one (k_p, step), stacked on a leading regime axis."""
-    parts = [
-        _regime_table(tuple(a.ravel().tolist()), tuple(b.tolist()), step)
-        for a, b in _regimes(act, k_p)
-    ]
-    lam, vec, vinv, vb, pre = (np.array([p[i] for p in parts]) for i in range(5))
-    amat = np.array([a for a, _ in _regimes(act, k_p)])
-    bvec = np.array([b for _, b in _regimes(act, k_p)])
-    stable0 = bool(np.all(lam[0].real < 0.0))
-    return lam, vec, vinv, vb, amat, bvec, pre, stable0
+            "actuator", f"k_p = {k_p[m]:g} 1/min (regime {r})",
+            "constants for which the modal solution is accurate",
+        )  # fmt: skip
+    stable0 = np.all(lam[:, 0].real < 0.0, axis=-1)
+    return lam, vec, vinv, vb, a, b, pre, stable0
 
 
 @lru_cache(maxsize=1)
@@ -287,9 +331,7 @@ def simulate_hfm(
         raise SpecError("reach_tolerance", reach_tolerance, "an angle in (0, π) rad")
     # one set of actuator tables per distinct (k_p, step) of the batch
     pairs, tidx = np.unique(np.column_stack([k_p, h]), axis=0, return_inverse=True)
-    tabs = [_tables(act, float(kp), float(hh)) for kp, hh in pairs]
-    lam, vec, vinv, vb, amat, bvec, pre = (np.array([t[i] for t in tabs]) for i in range(7))
-    stable0 = np.array([t[7] for t in tabs])
+    lam, vec, vinv, vb, amat, bvec, pre, stable0 = _tables(act, pairs[:, 0], pairs[:, 1])
     b_sw = act.w_tf / pairs[:, 0]  # |e| beyond which the position loop hits the rate limit
     gl_c, gl_b, gl_a = _gauss4()
 

@@ -28,7 +28,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["control_step", "run_batch", "P_COLUMNS"]
+__all__ = ["control_step", "run_batch", "modal_tables", "P_COLUMNS"]
 
 #: column order of the per-sample parameter matrix handed to :func:`run_batch`
 P_COLUMNS = (
@@ -94,6 +94,31 @@ def _mode(reg, k, x0, tau, lam, vinv, vb):
     else:
         phi1 = (ez - 1.0) / z
     return ez * m + tau * phi1 * vb[reg, k]
+
+
+@numba.njit(cache=True)
+def modal_tables(lam, vec, vinv, vb, taus, pre):
+    """pre[m, r, l, k] = [Φ | γ] of x(τ) = Φ x₀ + γ, τ = taus[m, l, k], for table m, regime r:
+    Φ = V e^{Λτ} V⁻¹, γ = V (τ φ₁(Λτ) V⁻¹b). Plain loops, so every table is computed the same
+    way whatever else is in the batch (a sample's trajectory must not depend on its batch)."""
+    for m in range(lam.shape[0]):
+        for r in range(lam.shape[1]):
+            for lv in range(taus.shape[1]):
+                for k in range(taus.shape[2]):
+                    tau = taus[m, lv, k]
+                    for i in range(3):
+                        g = 0.0
+                        for j in range(3):
+                            acc = 0.0
+                            for q in range(3):
+                                acc += (vec[m, r, i, q] * cmath.exp(lam[m, r, q] * tau)
+                                        * vinv[m, r, q, j]).real  # fmt: skip
+                            pre[m, r, lv, k, i, j] = acc
+                        for q in range(3):
+                            z = lam[m, r, q] * tau
+                            phi1 = 1.0 + 0.0j if z == 0 else (cmath.exp(z) - 1.0) / z
+                            g += (vec[m, r, i, q] * (tau * phi1) * vb[m, r, q]).real
+                        pre[m, r, lv, k, i, 3] = g
 
 
 @numba.njit(cache=True, inline="always")
