@@ -6,10 +6,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pyarrow as pa
 import pytest
 
 from bpicert.services.cli import main
-from bpicert.shared.mc.certificate import CertificateData
+from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.pipeline import parse_spec, read_certificate, run_local, write_certificate
 from bpicert.shared.report.summary import _grid, fidelity_disagreements
 
@@ -64,9 +65,9 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-def _expected(data: CertificateData) -> set[int]:
+def _expected(data: Certificate) -> set[int]:
     """The differing cells, straight from the regions table."""
-    reg = data.regions
+    reg = data.regions_df
     v = {(r.cell, r.fidelity): r.verdict for r in reg.itertuples()}
     return {c for c in set(reg.cell) if v[(c, "lfm")] != v[(c, "hfm")]}
 
@@ -95,12 +96,13 @@ def test_refined_certificates_compare_leaves_with_identical_bounds(
     certs: dict[str, Path],
 ) -> None:
     data = read_certificate(certs["rotate"])
-    reg = data.regions.copy()
+    reg = data.regions_df.copy()
     # cell 0 was split (not a leaf) in both fidelities; cell 1's HFM leaf has other bounds
     reg["leaf"] = reg.cell != 0
     hfm1 = (reg.cell == 1) & (reg.fidelity == "hfm")
     reg.loc[hfm1, "delay_min_hi"] = reg.loc[hfm1, "delay_min_hi"] - 1.0
-    refined = CertificateData(data.samples, reg, data.lmi, data.spec, data.metadata, data.path)
+    table = pa.Table.from_pandas(reg, preserve_index=False)
+    refined = Certificate(data.spec, data.samples, table, data.lmi, data.metadata, data.path)
     got = fidelity_disagreements(refined)
     assert got["controllers"] == [{"controller": "bpi", "compared": 2, "differ": 2}]
     assert {c["cell"] for c in got["cells"]} == {2, 3}
@@ -110,7 +112,7 @@ def test_refined_certificates_compare_leaves_with_identical_bounds(
 def test_a_one_fidelity_job_has_no_agreement_section(certs: dict[str, Path]) -> None:
     data = read_certificate(certs["rotate"])
     spec = parse_spec(SPEC.format(neutral="rotate").replace('["lfm", "hfm"]', '"lfm"'))
-    lfm_only = CertificateData(data.samples, data.regions, data.lmi, spec, {}, data.path)
+    lfm_only = Certificate(spec, data.samples, data.regions, data.lmi, {}, data.path)
     assert fidelity_disagreements(lfm_only) == {"controllers": [], "cells": []}
 
 

@@ -212,9 +212,9 @@ def _oracle_run(b: Batch, opts: SimOptions, h_max: float) -> tuple[np.ndarray, n
 
 def _draws(seed: int, n: int) -> Batch:
     """Random envelope draws: ROP, curvature capability, disturbances, inclination, steps of
-    up to 0.25 rad, gains from the printed to the degree reading, cycles of 5–20 s (whole divisors of a minute, so the
-    outputs fall on cycle starts), position-loop gains 0.5–20 s⁻¹ (rate-limited above
-    2 s⁻¹) and delays between cycle starts."""
+    up to 0.25 rad, gains from the printed to the degree reading, cycles of 5–20 s (whole
+    divisors of a minute, so the outputs fall on cycle starts), position-loop gains 0.5–20 s⁻¹
+    (rate-limited above 2 s⁻¹) and delays between cycle starts."""
     rng = np.random.default_rng(np.random.SeedSequence(seed))
     scale = np.exp(rng.uniform(0.0, math.log(180 / math.pi), n))
     t_cycle = rng.choice([5.0, 7.5, 10.0, 12.0, 15.0, 20.0], n) / 60.0
