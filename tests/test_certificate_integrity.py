@@ -25,6 +25,7 @@ import bpicert.shared.mc.work as units_mod
 from bpicert.services.cli import main
 from bpicert.shared.errors import IntegrityError, SchemaError
 from bpicert.shared.mc.pipeline import parse_spec, read_certificate, run_local, write_certificate
+from bpicert.shared.mc.schema import SCHEMA_VERSION
 
 SPEC = """
 name = "integrity"
@@ -164,7 +165,7 @@ def test_an_intact_certificate_reads_and_verifies(made: tuple[Path, Path], capsy
     manifest = json.loads((a / "manifest.json").read_text())
     assert manifest["job_id"] == "integrity-aaaaaaaa-000001"
     assert manifest["spec_sha256"] == hashlib.sha256(SPEC.encode()).hexdigest()
-    assert manifest["schema_version"] == 2 and manifest["bpicert_version"]
+    assert manifest["schema_version"] == SCHEMA_VERSION and manifest["bpicert_version"]
     for name, entry in manifest["files"].items():
         data = (a / name).read_bytes()
         assert entry["sha256"] == hashlib.sha256(data).hexdigest() and entry["bytes"] == len(data)

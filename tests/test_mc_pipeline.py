@@ -30,6 +30,7 @@ from bpicert.shared.mc.pipeline import (
     write_certificate,
 )
 from bpicert.shared.mc.sampling import cell_samples
+from bpicert.shared.mc.schema import SCHEMA_VERSION
 from bpicert.shared.mc.work import cells_of
 
 SPEC = """
@@ -273,7 +274,7 @@ def test_write_read_roundtrip_and_metadata(reference, tmp_path) -> None:
     assert tables_equal(data, reference)
     assert data.spec.sha256 == reference.spec.sha256
     meta = pq.read_schema(out / "regions.parquet").metadata
-    assert meta[b"bpicert.schema_version"] == b"2"
+    assert meta[b"bpicert.schema_version"] == str(SCHEMA_VERSION).encode()
     assert meta[b"bpicert.job_id"] == b"job-1"
     assert meta[b"bpicert.seed"] == b"20261213"
     assert meta[b"bpicert.spec"].decode() == reference.spec.text
@@ -303,7 +304,7 @@ def test_future_schema_version_is_refused(reference, tmp_path) -> None:
     out = write_certificate(reference, tmp_path / "cert", job_id="j")
     path = out / "manifest.json"
     manifest = Manifest.from_bytes(path.read_bytes(), path)
-    path.write_bytes(replace(manifest, schema_version=3).to_bytes())
+    path.write_bytes(replace(manifest, schema_version=SCHEMA_VERSION + 1).to_bytes())
     with pytest.raises(SchemaError, match="newer"):
         read_certificate(out)
 

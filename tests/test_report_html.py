@@ -44,6 +44,10 @@ step_inc = "0.015 rad"
 step_azi = "0.015 rad"
 horizon = "400 min"
 
+# the rotating neutral phase, under which the HFM disagrees with the LFM in several cells
+[hfm]
+neutral = "rotate"
+
 [envelope]
 rop = { uniform = ["100 ft/h", "300 ft/h"] }
 delay = { uniform = ["0 min", "12 min"] }

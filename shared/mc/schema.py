@@ -16,6 +16,13 @@ schema 1 → 2
       ``ci_level`` on reading;
     - ``manifest.json`` appeared (checked when present; a schema-1 certificate has none, so
       its bytes cannot be checked, only its values).
+
+schema 2 → 3
+    - the HFM's drilling-cycle length and toolface position-loop gain became parameters
+      (``[hfm]``, and samplable): samples.parquet gained ``t_cycle_min`` and ``k_p_per_min``,
+      regions.parquet ``worst_t_cycle_min`` and ``worst_k_p_per_min``. Every earlier run used
+      Table 4's 10 s and 1 s⁻¹ (the LFM uses neither), which the upgrade fills in (null worst
+      values where a cell has no counterexample).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from types import MappingProxyType
 import numpy as np
 import pyarrow as pa
 
+from bpicert.shared import paper
 from bpicert.shared.sim.contract import SampleStatus
 
 __all__ = [
@@ -33,6 +41,7 @@ __all__ = [
     "METRIC_COLUMNS",
     "LMI_COLUMNS",
     "RENAMED",
+    "ADDED",
     "SIM_STATUS",
     "sim_status_array",
     "fail_rate_bounds",
@@ -40,7 +49,7 @@ __all__ = [
 ]
 
 #: the schema this bpicert writes
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: metric (:mod:`bpicert.shared.sim.metrics`) → samples.parquet column, where the metric's
 #: name alone carries neither its unit nor its meaning
@@ -54,6 +63,11 @@ LMI_COLUMNS: Mapping[str, str] = MappingProxyType(
         "loop_kia": "loop_kia_per_min",
         "loop_build_rate": "loop_build_rate_rad_per_min",
     }
+)
+
+#: schema 2 → 3: the columns that appeared, with the value every earlier run had
+ADDED: Mapping[str, float] = MappingProxyType(
+    {"t_cycle_min": paper.T_CYCLE, "k_p_per_min": paper.K_P}
 )
 
 #: schema 1 → 2: file → {old column: new column}
@@ -116,6 +130,25 @@ def upgrade(version: int, name: str, table: pa.Table) -> pa.Table:
     current schema."""
     if version >= SCHEMA_VERSION:
         return table
+    out = _upgrade_1(name, table) if version < 2 else table
+    # 2 → 3, each new column where the writer puts it: after the previous parameter's
+    after = {"samples": "gain_scale", "regions": "worst_gain_scale"}.get(name)
+    for col, value in ADDED.items():
+        key = col if name == "samples" else f"worst_{col}"
+        if after is None or key in out.column_names or after not in out.column_names:
+            continue
+        if name == "samples":
+            arr = pa.array(np.full(out.num_rows, value))
+        else:
+            has = out.column("worst_sample").to_pylist()
+            arr = pa.array([None if w is None else value for w in has], pa.float64())
+        out = out.add_column(out.schema.get_field_index(after) + 1, key, arr)
+        after = key
+    return out
+
+
+def _upgrade_1(name: str, table: pa.Table) -> pa.Table:
+    """Schema 1 → 2 (module docstring)."""
     renames = RENAMED[name]
     cols = [renames.get(c, c) for c in table.column_names]
     out = table.rename_columns(cols)

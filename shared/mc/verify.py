@@ -99,6 +99,7 @@ def _parsed(spec: JobSpec) -> dict[str, dict[str, Any]]:
         "criteria": asdict(spec.criteria),
         "certify": asdict(spec.certify),
         "lmi": asdict(spec.lmi),
+        "hfm": asdict(spec.hfm),
     }
     for name, value in spec.nominal.items():
         out[PARAMETERS[name].section][name] = value
@@ -119,7 +120,8 @@ def _toml(x: Any) -> str:
 
 #: field units of the spec keys that are not sampled parameters (for showing defaults)
 _UNITS = {"horizon": "min", "dt_out": "min", "min_inclination": "deg", "settle_within": "min",
-          "max_saturated": "min", "max_abs_err": "rad"}  # fmt: skip
+          "max_saturated": "min", "max_abs_err": "rad", "t_a": "s", "k_vi": "s^-1",
+          "w_tf": "rev/s"}  # fmt: skip
 
 
 def _shown(doc: dict[str, Any], section: str, key: str, parsed: Any) -> str:

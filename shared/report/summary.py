@@ -384,12 +384,7 @@ def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | Non
     if row is None:
         return None
     spec = data.spec
-    # a parameter added after the certificate was written (e.g. t_cycle) takes its nominal value
-    params = {
-        n: np.array([float(row[f"worst_{p.column}"] if f"worst_{p.column}" in row else
-                           spec.nominal[n])])
-        for n, p in PARAMETERS.items()
-    }  # fmt: skip
+    params = {n: np.array([float(row[f"worst_{p.column}"])]) for n, p in PARAMETERS.items()}
     res = simulate(fid, to_batch(params), sim_options(spec, ctrl))
     t = res.t
     status = SampleStatus(int(res.status[0]))
