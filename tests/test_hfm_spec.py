@@ -209,3 +209,24 @@ def test_a_sampled_range_must_be_positive() -> None:
         parse_spec(bad)
     assert [e.field for e in info.value.errors] == ["envelope.t_cycle"]
     assert isinstance(info.value.errors[0], SpecError)
+
+
+def test_an_older_certificate_reads_as_the_rotating_cycle_with_table_4() -> None:
+    """Before schema 3 every HFM run rotated the tool in the neutral phase at Table 4's
+    cycle and gain: a certificate of then reads with exactly that (tests/data holds one)."""
+    from pathlib import Path
+
+    from bpicert.shared.mc.pipeline import read_certificate
+
+    cert = read_certificate(Path(__file__).parent / "data" / "legacy-schema1")
+    assert cert.metadata["schema_version"] == "1"
+    assert cert.spec.hfm == Actuator(neutral="rotate")
+    smp = cert.samples_df
+    assert np.all(smp["t_cycle_min"] == 10 / 60) and np.all(smp["k_p_per_min"] == 60.0)
+    reg = cert.regions_df
+    worst = reg["worst_sample"].notna()
+    assert worst.any() and (~worst).any()
+    assert np.all(reg.loc[worst, "worst_t_cycle_min"] == 10 / 60)
+    assert reg.loc[~worst, "worst_k_p_per_min"].isna().all()
+    cols = list(smp.columns)
+    assert cols.index("t_cycle_min") == cols.index("gain_scale") + 1

@@ -50,7 +50,7 @@ import pyarrow as pa
 from bpicert.shared.errors import IntegrityError, SchemaError, SpecError
 from bpicert.shared.files import fsync_path
 from bpicert.shared.mc.manifest import MANIFEST, FileEntry, Manifest, sha256_file
-from bpicert.shared.mc.schema import SCHEMA_VERSION, upgrade
+from bpicert.shared.mc.schema import SCHEMA_VERSION, upgrade, upgrade_spec
 from bpicert.shared.mc.spec import JobSpec, parse_spec
 
 __all__ = [
@@ -368,6 +368,7 @@ def _read_checked(root: Path) -> Certificate:
     spec = parse_spec(text, source=str(root / "job.toml"))
     if spec.sha256 != manifest.spec_sha256:
         raise IntegrityError(f"{root / 'job.toml'}: not the spec the tables were made from")
+    spec = upgrade_spec(manifest.schema_version, spec)
     meta["manifest"] = "checked"
     return Certificate(spec=spec, metadata=meta, path=root, **tables)
 
@@ -410,6 +411,7 @@ def _read_legacy(root: Path) -> Certificate:
     spec = parse_spec(text, source=str(root / "job.toml"))
     if spec.sha256 != first.get("spec_sha256"):
         raise IntegrityError(f"{root / 'job.toml'}: not the spec the tables were made from")
+    spec = upgrade_spec(1, spec)
     meta = dict(first)
     meta["manifest"] = "absent (schema 1): bytes not checked"
     return Certificate(spec=spec, metadata=meta, path=root, **tables)

@@ -22,18 +22,24 @@ schema 2 → 3
       (``[hfm]``, and samplable): samples.parquet gained ``t_cycle_min`` and ``k_p_per_min``,
       regions.parquet ``worst_t_cycle_min`` and ``worst_k_p_per_min``. Every earlier run used
       Table 4's 10 s and 1 s⁻¹ (the LFM uses neither), which the upgrade fills in (null worst
-      values where a cell has no counterexample).
+      values where a cell has no counterexample);
+    - the HFM gained the ``release`` neutral phase, now the default; every earlier HFM run
+      rotated the tool in the neutral phase, so a spec read from an older certificate gets
+      ``neutral = "rotate"`` (:func:`upgrade_spec`) — its results, re-simulated worst cases
+      and comparisons then mean what they meant when it was written.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 from types import MappingProxyType
 
 import numpy as np
 import pyarrow as pa
 
 from bpicert.shared import paper
+from bpicert.shared.mc.spec import JobSpec
 from bpicert.shared.sim.contract import SampleStatus
 
 __all__ = [
@@ -46,6 +52,7 @@ __all__ = [
     "sim_status_array",
     "fail_rate_bounds",
     "upgrade",
+    "upgrade_spec",
 ]
 
 #: the schema this bpicert writes
@@ -145,6 +152,14 @@ def upgrade(version: int, name: str, table: pa.Table) -> pa.Table:
         out = out.add_column(out.schema.get_field_index(after) + 1, key, arr)
         after = key
     return out
+
+
+def upgrade_spec(version: int, spec: JobSpec) -> JobSpec:
+    """The job of a certificate written with schema ``version`` as it ran then: before
+    schema 3 the HFM's neutral phase rotated the tool (an [hfm] section did not exist)."""
+    if version >= 3:
+        return spec
+    return replace(spec, hfm=replace(spec.hfm, neutral="rotate"))
 
 
 def _upgrade_1(name: str, table: pa.Table) -> pa.Table:
