@@ -220,9 +220,10 @@ def test_verdicts_and_worst_counterexample(reference) -> None:
             assert r.worst_sample == worst["sample"]
             assert r.worst_delay_min == worst.delay_min
         else:
-            # 12 samples are far below N = ⌈ln(1/δ_cell)/ln(1/(1 − ε))⌉ at ε 0.05, δ_cell 1e-2/6
+            # 12 samples are far below N = ⌈ln(1/δ_cell)/ln(1/(1 − ε))⌉ at ε 0.05 and
+            # δ_cell = 1e-2 / (4 maps × 6 cells): ln(2400) / ln(1/0.95) = 151.7
             assert r.verdict == "inconclusive"
-            assert r.n_required == math.ceil(math.log(6 / 1e-2) / math.log(1 / 0.95))
+            assert r.n_required == math.ceil(math.log(24 / 1e-2) / math.log(1 / 0.95)) == 152
     assert (reg.verdict == "violated").any() and (reg.verdict == "inconclusive").any()
     # failed_criterion is set exactly on the failed rows
     assert (smp.failed_criterion.isna() == smp.passed).all()

@@ -73,16 +73,22 @@ def test_valid_spec_in_internal_units() -> None:
     assert spec.nominal["kdls"] == pytest.approx(8 * math.pi / 180 / 30.48)
     assert spec.nominal["inc0"] == pytest.approx(math.pi / 6)
     assert spec.regions == (("rop", 2), ("delay", 3))
-    # δ_cell = 1e-2 / 6; N ≥ ln(600)/ln(1/0.95) = 124.7
-    assert spec.samples_per_cell == 125
+    # δ_cell = 1e-2 / (2 maps × 6 cells); N ≥ ln(1200)/ln(1/0.95) = 138.2
+    assert spec.samples_per_cell == 139
+    assert spec.delta_cell == pytest.approx(1e-2 / 12)
     import hashlib
 
     assert spec.sha256 == hashlib.sha256(BASE.encode()).hexdigest()
 
 
 def test_samples_per_cell_override_and_derivation() -> None:
-    one_cell = BASE.replace("rop = 2\ndelay = 3\n", "")
-    assert parse_spec(one_cell).samples_per_cell == 90  # ε = 0.05, δ = 1e-2
+    # one map, one cell: ε = 0.05, δ = 1e-2 needs ln(100)/ln(1/0.95) = 89.8 → 90
+    one_cell = BASE.replace("rop = 2\ndelay = 3\n", "").replace(
+        'controller = ["bpi", "pi"]', 'controller = "bpi"'
+    )
+    assert parse_spec(one_cell).samples_per_cell == 90
+    # δ is spread over both controllers' maps too: ln(200)/ln(1/0.95) = 103.3
+    assert parse_spec(BASE.replace("rop = 2\ndelay = 3\n", "")).samples_per_cell == 104
     strict = one_cell.replace("epsilon = 0.05\ndelta = 1e-2", "epsilon = 0.01\ndelta = 1e-6")
     assert parse_spec(strict).samples_per_cell == 1375
     assert parse_spec(_with("certify", "samples_per_cell = 7")).samples_per_cell == 7

@@ -19,9 +19,9 @@ from typing import Any
 import pyarrow as pa
 
 from bpicert.shared.mc.certificate import Certificate, read_certificate, write_certificate
-from bpicert.shared.mc.merge import merge_units
+from bpicert.shared.mc.merge import merge_units, sample_table
 from bpicert.shared.mc.spec import JobSpec, load_spec, parse_spec
-from bpicert.shared.mc.work import Unit, compute_unit, plan_units
+from bpicert.shared.mc.work import Unit, compute_unit, job_trees, lmi_units, plan_units, sim_unit
 
 __all__ = [
     "JobSpec",
@@ -45,17 +45,54 @@ TIMING_COLUMNS = ("stat_solve_time_s", "stat_setup_time_s")
 
 
 def run_local(
-    spec: JobSpec, *, progress: Callable[[Unit, int, int], Any] | None = None
+    spec: JobSpec,
+    *,
+    progress: Callable[[Unit, int, int], Any] | None = None,
+    stream: bool = False,
 ) -> Certificate:
-    """Compute every unit in this process and merge; ``progress(unit, done, total)``
-    is called after each unit."""
-    units = plan_units(spec)
+    """Compute the job in this process and merge.
+
+    Without refinement: every planned unit. With refinement the rule is applied as the
+    results come (:class:`~bpicert.shared.mc.refine.MapTree`): each cell's next range is
+    simulated only once the previous one is in, so nothing is simulated past a decision,
+    then every leaf's LMI problems. ``progress(unit, done, total)`` is called after each
+    unit (``total``: the units known so far). ``stream`` as in :func:`merge_units`.
+    """
     results: dict[str, pa.Table] = {}
-    for i, unit in enumerate(units, 1):
-        results[unit.unit_id] = compute_unit(spec, unit.unit_id)
+    known = 0
+
+    def run(unit: Unit) -> pa.Table:
+        table = compute_unit(spec, unit.unit_id)
+        results[unit.unit_id] = table
         if progress is not None:
-            progress(unit, i, len(units))
-    return merge_units(spec, results)
+            progress(unit, len(results), known)
+        return table
+
+    if not spec.refine.levels:
+        units = plan_units(spec)
+        known = len(units)
+        for unit in units:
+            run(unit)
+        return merge_units(spec, results, stream=stream)
+    trees = job_trees(spec)
+    while True:
+        batch = [
+            (tree, sim_unit(spec, c, fid, ctrl, a, b))
+            for (_, fid, ctrl), tree in trees.items()
+            for c, a, b in tree.take()
+        ]
+        if not batch:
+            break
+        known += len(batch)
+        for tree, unit in batch:
+            table = run(unit)
+            passed = table.column("passed").to_numpy(zero_copy_only=False)
+            tree.feed(unit.cell_id, unit.start, unit.stop, passed)
+    lmi = [u for _, u in lmi_units(spec, trees)]
+    known += len(lmi)
+    for unit in lmi:
+        run(unit)
+    return merge_units(spec, results, stream=stream)
 
 
 def _frames(cert: Certificate) -> dict[str, Any]:
@@ -68,7 +105,8 @@ def _frames(cert: Certificate) -> dict[str, Any]:
         out = {}
         for name in ("samples", "regions", "lmi"):
             buf = io.BytesIO()
-            pq.write_table(getattr(cert, name), buf)
+            table = sample_table(cert) if name == "samples" else getattr(cert, name)
+            pq.write_table(table, buf)
             buf.seek(0)
             out[name] = pq.read_table(buf).to_pandas()
         return out

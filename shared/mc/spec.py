@@ -13,6 +13,7 @@ Layout (docs/jobs.md describes each section)::
     [certify]   epsilon, delta, samples_per_cell, chunk
     [lmi]       notions, tol, batch
     [hfm]       neutral, t_cycle, k_p, k_vp, k_vi, t_a, w_tf   (the HFM's drilling cycle)
+    [refine]    levels, axes, probe   (adaptive refinement, docs/statistics.md §5)
 
 Nominal values not given default to the paper's Table 3 (LFM scenario). The delay is
 ``sensor_offset / rop`` per sample unless ``delay`` is given in [tool] or [envelope].
@@ -40,7 +41,7 @@ from bpicert.shared.mc.verdict import required_samples
 from bpicert.shared.sim.contract import MIN_INCLINATION_RAD, NEUTRAL_SCHEMES, Actuator
 from bpicert.shared.units import parse_quantity
 
-__all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "parse_spec", "load_spec"]
+__all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "Refine", "parse_spec", "load_spec"]
 
 FIDELITIES = ("lfm", "hfm")
 CONTROLLERS = ("bpi", "pi")
@@ -80,6 +81,7 @@ _TOP = {
     "certify",
     "lmi",
     "hfm",
+    "refine",
 }
 _PARAMETER_SECTIONS = ("tool", "gains", "scenario")
 _TOOL_EXTRA: set[str] = set()
@@ -97,6 +99,12 @@ _HFM_QUANTITIES = {
     "w_tf": "angular_rate",
 }
 _HFM = {"neutral", "k_vp", *_HFM_QUANTITIES}
+_REFINE = {"levels", "axes", "probe"}
+#: deepest refinement a job may ask for, and the most cells a grid cell may split into
+MAX_LEVELS = 8
+MAX_SPLIT_BITS = 24
+#: samples of a cell's first stage when refining (docs/statistics.md §5)
+DEFAULT_PROBE = 16
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -135,6 +143,19 @@ class LmiConfig:
     batch: int
 
 
+@dataclass(frozen=True, slots=True)
+class Refine:
+    """Adaptive refinement: ``levels`` below the grid (0 = none), the refined ``axes``
+    (region axes, in region order) and the ``probe`` size (first-stage samples)."""
+
+    levels: int
+    axes: tuple[str, ...]
+    probe: int
+
+
+NO_REFINE = Refine(0, (), DEFAULT_PROBE)
+
+
 @dataclass(frozen=True)
 class JobSpec:
     """A validated job, internal units. ``text`` is the exact TOML, ``sha256`` its hash.
@@ -161,6 +182,7 @@ class JobSpec:
     criteria: Criteria
     certify: Certify
     lmi: LmiConfig
+    refine: Refine
     text: str
     sha256: str
     source: str = "<spec>"
@@ -172,20 +194,51 @@ class JobSpec:
         return math.prod(n for _, n in self.regions)
 
     @property
+    def n_maps(self) -> int:
+        """Fidelity × controller maps: each is a separate family of tests."""
+        return len(self.fidelity) * len(self.controller)
+
+    def delta_at(self, level: int) -> float:
+        """δ_cell of a level-``level`` cell: the job's δ spread by a union bound over every
+        cell that could be evaluated (docs/statistics.md §4)::
+
+            δ / (maps · (levels + 1) · n_cells · 2^(d · level))
+
+        d = refined axes. With ``levels = 0`` this is δ / (maps · n_cells).
+        """
+        r = self.refine
+        bits = len(r.axes) * level
+        return self.certify.delta / (self.n_maps * (r.levels + 1) * self.n_cells * 2.0**bits)
+
+    def n_required_at(self, level: int) -> int:
+        """Samples that certify ε at :meth:`delta_at` (``level``) with zero failures."""
+        return required_samples(self.certify.epsilon, self.delta_at(level))
+
+    def n_cert_at(self, level: int) -> int:
+        """Samples a level-``level`` cell is taken to when nothing fails: the certification
+        count, or ``certify.samples_per_cell`` when given (below it: inconclusive)."""
+        if self.certify.samples_per_cell is not None:
+            return self.certify.samples_per_cell
+        return self.n_required_at(level)
+
+    def probe_at(self, level: int) -> int:
+        """First-stage samples of a refined cell (at most its :meth:`n_cert_at`)."""
+        return min(self.refine.probe, self.n_cert_at(level))
+
+    @property
     def delta_cell(self) -> float:
-        """δ spread over the cells by a union bound."""
-        return self.certify.delta / self.n_cells
+        """δ_cell of a grid (level-0) cell."""
+        return self.delta_at(0)
 
     @property
     def n_required(self) -> int:
-        """Samples per cell that certify ε at δ_cell with zero failures."""
-        return required_samples(self.certify.epsilon, self.delta_cell)
+        """Samples that certify a grid cell: ε at δ_cell with zero failures."""
+        return self.n_required_at(0)
 
     @property
     def samples_per_cell(self) -> int:
-        if self.certify.samples_per_cell is not None:
-            return self.certify.samples_per_cell
-        return self.n_required
+        """Samples of a grid cell when nothing fails (all of them without refinement)."""
+        return self.n_cert_at(0)
 
     @property
     def delay_sampled(self) -> bool:
@@ -199,10 +252,18 @@ class JobSpec:
         return Distribution.fixed(self.nominal[name])
 
     def work(self) -> float:
-        """Total relative work: samples × output steps × fidelity cost, summed."""
+        """Total relative work: samples × output steps × fidelity cost, summed. With
+        refinement the most it can be: every cell that could exist sampled in full."""
         steps = self.horizon / self.dt_out
         per = sum(FIDELITY_COST[f] for f in self.fidelity) * len(self.controller)
-        return self.n_cells * self.samples_per_cell * steps * per
+        return self.max_samples_per_map() * steps * per
+
+    def max_samples_per_map(self) -> float:
+        """Samples of one map, at most: every cell that could exist sampled in full."""
+        d = len(self.refine.axes)
+        return self.n_cells * sum(
+            self.n_cert_at(lv) * 2.0 ** (d * lv) for lv in range(self.refine.levels + 1)
+        )
 
 
 # -- parsing helpers: each returns a value or records a SpecError and returns None ---------
@@ -595,6 +656,27 @@ def _hfm(c: _Collector, raw: Mapping[str, Any]) -> Actuator:
         if v is not None:
             values["k_vp"] = v
     return Actuator(**values)
+def _refine(c: _Collector, raw: Mapping[str, Any], regions: tuple[tuple[str, int], ...]) -> Refine:
+    """[refine]: levels (0 = the grid alone), axes (default: every region axis), probe."""
+    levels = _integer(c, "refine.levels", raw.get("levels", 0), 0, MAX_LEVELS)
+    probe = _integer(c, "refine.probe", raw.get("probe", DEFAULT_PROBE), 1, 10_000)
+    region_axes = tuple(a for a, _ in regions)
+    axes = region_axes
+    if "axes" in raw:
+        named = _names(c, "refine.axes", raw["axes"], region_axes)
+        axes = tuple(a for a in region_axes if a in named)  # canonical: region order
+    if levels and not region_axes:
+        c.add("refine.levels", levels, "refinement splits region axes: give [regions] first")
+    elif levels and len(axes) * levels > MAX_SPLIT_BITS:
+        c.add(
+            "refine.levels",
+            levels,
+            f"at most {MAX_SPLIT_BITS} halvings per grid cell (levels × refined axes); "
+            f"{len(axes)} axes × {levels} levels is {len(axes) * levels}",
+        )
+    if levels is None or probe is None:
+        return NO_REFINE
+    return Refine(levels, axes if levels else (), probe)
 
 
 def _check_work(spec: JobSpec, max_work: float) -> None:
@@ -606,15 +688,23 @@ def _check_work(spec: JobSpec, max_work: float) -> None:
         if spec.certify.samples_per_cell is not None
         else "certify.epsilon"
     )
+    cells = f"{spec.n_cells} cells × {spec.samples_per_cell} samples"
+    if spec.refine.levels:
+        driver = "refine.levels"
+        samples = spec.max_samples_per_map()
+        cells = (
+            f"{spec.n_cells} grid cells refined {spec.refine.levels} levels: at most "
+            f"{samples:.3g} samples per map"
+        )
     raise SpecErrors(
         [
             SpecError(
                 driver,
-                f"{spec.work():.3g} units of work ({spec.n_cells} cells × "
-                f"{spec.samples_per_cell} samples × {spec.horizon / spec.dt_out:g} steps × "
+                f"{spec.work():.3g} units of work ({cells} × "
+                f"{spec.horizon / spec.dt_out:g} steps × "
                 f"{len(spec.fidelity)} fidelities × {len(spec.controller)} controllers)",
-                f"at most {max_work:.3g}: fewer samples or cells, a shorter horizon "
-                "or a larger dt_out",
+                f"at most {max_work:.3g}: fewer samples or cells, fewer levels, a shorter "
+                "horizon or a larger dt_out",
             )
         ]
     )
@@ -663,6 +753,7 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
     hfm = _hfm(c, c.table(doc, "hfm", _HFM))
     # the cycle length and position-loop gain are parameters too ([envelope] may sample them)
     nominal.update(t_cycle=hfm.t_cycle, k_p=hfm.k_p)
+    refine = _refine(c, c.table(doc, "refine", _REFINE), regions)
     if c.errors:
         raise SpecErrors(c.errors)
     spec = JobSpec(
@@ -682,6 +773,7 @@ def parse_spec(text: str, *, source: str = "<spec>", max_work: float | None = No
         criteria=criteria,
         certify=certify,
         lmi=lmi,
+        refine=refine,
         text=text,
         sha256=hashlib.sha256(text.encode("utf-8")).hexdigest(),
         source=source,

@@ -2,7 +2,11 @@
 
 Sample complexity (Tempo, Bai & Dabbene 1997): with zero failures in
 N ≥ ln(1/δ) / ln(1/(1−ε)) independent samples, P(failure rate > ε) ≤ δ. The job's δ is
-spread over its cells by a union bound, δ_cell = δ / cells.
+spread by a union bound over every cell of every map that could be evaluated
+(:meth:`~bpicert.shared.mc.spec.JobSpec.delta_at`). A cell's bounds on its failure
+rate are one-sided Clopper–Pearson bounds at confidence 1 − δ_cell
+(:func:`bpicert.shared.mc.schema.fail_rate_bounds`): for a certified cell the upper one
+is 1 − δ_cell^(1/N) ≤ ε by construction.
 
 >>> required_samples(0.05, 1e-2), required_samples(0.01, 1e-6)
 (90, 1375)
@@ -13,13 +17,21 @@ from __future__ import annotations
 import math
 from enum import StrEnum
 
-__all__ = ["Verdict", "required_samples", "clopper_pearson", "cell_verdict"]
+__all__ = [
+    "Verdict",
+    "required_samples",
+    "clopper_pearson",
+    "cell_verdict",
+]
 
 
 class Verdict(StrEnum):
+    """A leaf's verdict; ``split`` marks a cell that was divided (its leaves carry theirs)."""
+
     CERTIFIED = "certified"
     VIOLATED = "violated"
     INCONCLUSIVE = "inconclusive"
+    SPLIT = "split"
 
     def __str__(self) -> str:
         return self.value

@@ -5,6 +5,14 @@ A *sim* unit is (cell, fidelity, controller, chunk of the cell's samples), id
 id ``lmi/b000``. :func:`compute_unit` depends only on the spec and the unit id, so any
 process computes the same table for it (LMI solve times aside).
 
+A refined job (``[refine] levels > 0``, docs/statistics.md §5) grows while it runs: its
+first units are the grid cells' probes, later ones follow from the refinement rule
+(:mod:`bpicert.shared.mc.refine`). Their ids name everything the unit computes, so they
+stay pure: ``sim/c003.2/lfm/bpi/s1:144-176`` is positions [144, 176) of the sequence of
+cell ``c003.2`` (stage 1, the body; ``s0`` is the probe) for LFM × BPI, and
+``lmi/c003.2/bpi/delay-margin`` the LMI problem at that cell's worst corner (one problem
+per unit, named by the first leaf that needs it; planned once every map is refined).
+
 A job is planned compactly as :class:`UnitGroup` runs (:func:`plan_groups`): one per
 cell × fidelity × controller (its sample chunks) plus one for the LMI batches, so a
 million-unit job is a few hundred groups, and :func:`plan_units` is their expansion.
@@ -14,6 +22,7 @@ A unit id parses back to its group and index in O(1) (:func:`unit_of`).
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -23,8 +32,9 @@ import pyarrow as pa
 from bpicert.shared.errors import SolverFailure, SpecError
 from bpicert.shared.mc.criteria import evaluate
 from bpicert.shared.mc.envelope import Cell, region_cells
-from bpicert.shared.mc.lmicells import LmiProblem, is_delay_notion, lmi_problems
-from bpicert.shared.mc.sampling import cell_samples, parameter_columns, to_batch
+from bpicert.shared.mc.lmicells import LmiProblem, cell_problem, is_delay_notion, lmi_problems
+from bpicert.shared.mc.refine import MapTree
+from bpicert.shared.mc.sampling import cell_draws, memo, parameter_columns, to_batch, tree_of
 from bpicert.shared.mc.schema import LMI_COLUMNS, METRIC_COLUMNS, sim_status_array
 from bpicert.shared.mc.spec import FIDELITY_COST, JobSpec
 
@@ -34,6 +44,10 @@ __all__ = [
     "plan_groups",
     "plan_units",
     "unit_of",
+    "sim_unit",
+    "lmi_unit",
+    "lmi_units",
+    "job_trees",
     "compute_unit",
     "cells_of",
     "problems_of",
@@ -56,17 +70,19 @@ class Unit:
     start: int = 0
     stop: int = 0
     problems: tuple[int, ...] = ()
+    path: tuple[int, ...] = ()
+    notion: str = ""
+
+    @property
+    def cell_id(self) -> str:
+        """The cell's path id (``c003.2``); empty for an LMI batch."""
+        if self.cell < 0:
+            return ""
+        return f"c{self.cell:03d}" + "".join(f".{i}" for i in self.path)
 
 
 _LMI_COST = 2000.0
-
-
-def _memo(spec: JobSpec, key: str, make):
-    # JobSpec is frozen and holds mappings (not hashable): memoise in its instance dict
-    cache = spec.__dict__.setdefault("_memo", {})
-    if key not in cache:
-        cache[key] = make()
-    return cache[key]
+_memo = memo
 
 
 def _cells(spec: JobSpec) -> tuple[Cell, ...]:
@@ -162,7 +178,16 @@ def _lmi_group(spec: JobSpec) -> UnitGroup:
 def plan_groups(spec: JobSpec) -> list[UnitGroup]:
     """The job's units as groups, in plan order (cells, fidelities, controllers; then the
     LMI batches). Groups with no unit are left out, so there are at most cells ×
-    fidelities × controllers + 1 groups, whatever the number of units."""
+    fidelities × controllers + 1 groups, whatever the number of units.
+
+    Only for jobs without refinement (a refined job's plan grows while it runs)."""
+    if spec.refine.levels:
+        raise SpecError(
+            "refine.levels",
+            spec.refine.levels,
+            "0 for a plan fixed at submit; a refined job starts from plan_units(spec) and "
+            "grows by its refinement rule",
+        )
     groups = [
         _sim_group(spec, cell, fid, ctrl)
         for cell in cells_of(spec)
@@ -175,8 +200,118 @@ def plan_groups(spec: JobSpec) -> list[UnitGroup]:
 
 def plan_units(spec: JobSpec) -> list[Unit]:
     """Every unit of the job in a deterministic order (cells, fidelities, controllers,
-    chunks; then the LMI batches): the expansion of :func:`plan_groups`."""
-    return [u for g in plan_groups(spec) for u in g.units()]
+    chunks; then the LMI batches): the expansion of :func:`plan_groups`.
+
+    For a refined job: the units known at submit, the probe of every grid cell × map
+    (what follows is decided by the results, :class:`bpicert.shared.mc.refine.MapTree`).
+    """
+    if not spec.refine.levels:
+        return [u for g in plan_groups(spec) for u in g.units()]
+    out = []
+    for (_, fid, ctrl), tree in job_trees(spec).items():
+        out += [sim_unit(spec, c, fid, ctrl, a, b) for c, a, b in tree.take(eager=True)]
+    return out
+
+
+def job_trees(spec: JobSpec) -> dict[tuple[int, str, str], MapTree]:
+    """A fresh refinement tree per grid cell × fidelity × controller, in plan order."""
+    return {
+        (cell.index, fid, ctrl): MapTree(spec, cell)
+        for cell in cells_of(spec)
+        for fid in spec.fidelity
+        for ctrl in spec.controller
+    }
+
+
+def _problem_key(p: LmiProblem) -> tuple:
+    return (p.notion, p.controller, p.build_rate, p.kpa, p.kia, p.compensator_terms,
+            -1.0 if math.isnan(p.beta_query) else p.beta_query)  # fmt: skip
+
+
+def lmi_units(
+    spec: JobSpec, trees: dict[tuple[int, str, str], MapTree]
+) -> list[tuple[LmiProblem, Unit]]:
+    """The LMI units of a job whose trees are complete: its distinct problems, sorted
+    (the index is the problem number), each with its unit. Without refinement these are
+    the batches of :func:`plan_groups` (paired with their first problem)."""
+    if not spec.refine.levels:
+        probs = problems_of(spec)
+        return [(probs[u.problems[0]], u) for u in _lmi_group(spec).units() if u.problems]
+    first: dict[LmiProblem, Cell] = {}
+    for (_, _, ctrl), tree in trees.items():
+        for leaf in tree.leaves():
+            for notion in spec.lmi.notions:
+                first.setdefault(cell_problem(spec, leaf.cell, ctrl, notion), leaf.cell)
+    return [
+        (p, lmi_unit(spec, first[p], p.controller, p.notion))
+        for p in sorted(first, key=_problem_key)
+    ]
+
+
+def sim_unit(spec: JobSpec, cell: Cell, fid: str, ctrl: str, start: int, stop: int) -> Unit:
+    """The unit computing positions ``[start, stop)`` of ``cell``'s sequence in one map."""
+    if not spec.refine.levels:
+        k, rem = divmod(start, spec.certify.chunk)
+        uid = f"sim/{cell.cell_id}/{fid}/{ctrl}/k{k:02d}"
+        if rem or cell.path:
+            raise ValueError(uid)
+    else:
+        stage = 0 if stop <= spec.probe_at(cell.level) else 1
+        uid = f"sim/{cell.cell_id}/{fid}/{ctrl}/s{stage}:{start}-{stop}"
+    return Unit(
+        unit_id=uid,
+        kind="sim",
+        n_samples=stop - start,
+        cost=(stop - start) * spec.horizon / spec.dt_out * FIDELITY_COST[fid],
+        cell=cell.index,
+        fidelity=fid,
+        controller=ctrl,
+        start=start,
+        stop=stop,
+        path=cell.path,
+    )
+
+
+def lmi_unit(spec: JobSpec, cell: Cell, ctrl: str, notion: str) -> Unit:
+    """A refined job's LMI unit: ``notion`` for ``ctrl`` at ``cell``'s worst corner."""
+    return Unit(
+        unit_id=f"lmi/{cell.cell_id}/{ctrl}/{notion}",
+        kind="lmi",
+        n_samples=0,
+        cost=_LMI_COST,
+        cell=cell.index,
+        controller=ctrl,
+        path=cell.path,
+        notion=notion,
+    )
+
+
+def _refined_unit(spec: JobSpec, unit_id: str, parts: list[str]) -> Unit:
+    """A refined job's unit from its id (O(1)); ValueError if it cannot exist."""
+    cell = tree_of(spec).cell(parts[1])
+    if parts[0] == "lmi":
+        if len(parts) != 4 or parts[2] not in spec.controller or parts[3] not in spec.lmi.notions:
+            raise ValueError(unit_id)
+        return lmi_unit(spec, cell, parts[2], parts[3])
+    if len(parts) != 5 or parts[2] not in spec.fidelity or parts[3] not in spec.controller:
+        raise ValueError(unit_id)
+    stage, _, span = parts[4].partition(":")
+    a, _, b = span.partition("-")
+    if stage not in ("s0", "s1") or not (a.isdigit() and b.isdigit()):
+        raise ValueError(unit_id)
+    start, stop = int(a), int(b)
+    level = cell.level
+    n, n0, chunk = spec.n_cert_at(level), spec.probe_at(level), spec.certify.chunk
+    # a unit range of the cell for *some* inherited count (range_at): inside one stage,
+    # at most a chunk, and a whole chunk unless it ends its stage
+    end = n0 if stop <= n0 else n
+    if not (
+        0 <= start < stop <= end
+        and (stop <= n0 or start >= n0)
+        and (stop - start == chunk or (stop == end and stop - start < chunk))
+    ):
+        raise ValueError(unit_id)
+    return sim_unit(spec, cell, parts[2], parts[3], start, stop)
 
 
 def _bad_unit(spec: JobSpec, unit_id: str) -> SpecError:
@@ -191,7 +326,11 @@ def unit_of(spec: JobSpec, unit_id: str) -> Unit:
     """
     parts = unit_id.split("/")
     try:
-        if len(parts) == 5 and parts[0] == "sim" and parts[1][:1] == "c":
+        if spec.refine.levels:
+            if len(parts) < 2 or parts[0] not in ("sim", "lmi"):
+                raise _bad_unit(spec, unit_id)
+            unit = _refined_unit(spec, unit_id, parts)
+        elif len(parts) == 5 and parts[0] == "sim" and parts[1][:1] == "c":
             _, cell_id, fid, ctrl, chunk = parts
             cells = _cells(spec)
             cell = int(cell_id[1:])
@@ -206,7 +345,8 @@ def unit_of(spec: JobSpec, unit_id: str) -> Unit:
             group, k = _lmi_group(spec), parts[1][1:]
         else:
             raise _bad_unit(spec, unit_id)
-        unit = group.unit(int(k))
+        if not spec.refine.levels:
+            unit = group.unit(int(k))
     except (ValueError, IndexError):
         raise _bad_unit(spec, unit_id) from None
     if unit.unit_id != unit_id:  # "k0", "k+1", "c7": not the canonical spelling
@@ -255,13 +395,22 @@ def simulate_metrics(spec: JobSpec, fidelity: str, controller: str, params: dict
 
 def _compute_sim(spec: JobSpec, unit: Unit) -> pa.Table:
     cell = _cells(spec)[unit.cell]
-    params = cell_samples(spec, cell, unit.start, unit.stop)
+    if unit.path:
+        cell = tree_of(spec).cell(unit.cell_id)
+    draws = cell_draws(spec, cell, unit.start, unit.stop)
+    params = draws.params
     cols = simulate_metrics(spec, unit.fidelity, unit.controller, params)
     passed, failed, severity = evaluate(cols, spec.criteria)
     n = unit.n_samples
     data: dict[str, pa.Array] = {
         "cell": pa.array(np.full(n, cell.index, np.int32)),
+        # the cell the unit computed; in a certificate, the leaf that holds the sample
+        "cell_id": pa.array([cell.cell_id] * n, pa.string()),
+        # position in that cell's sequence
         "sample": pa.array(np.arange(unit.start, unit.stop, dtype=np.int32)),
+        # where it was drawn: the stream of the ancestor at this level, this index in it
+        "stream_level": pa.array(draws.stream_level),
+        "stream_index": pa.array(draws.stream_index),
         "fidelity": pa.array([unit.fidelity] * n, pa.string()),
         "controller": pa.array([unit.controller] * n, pa.string()),
     }
@@ -301,9 +450,15 @@ def _solve(problem: LmiProblem, tol: float) -> dict:
 
 
 def _compute_lmi(spec: JobSpec, unit: Unit) -> pa.Table:
-    probs = problems_of(spec)
+    if unit.notion:  # a refined job's unit: one problem, at a cell's worst corner
+        cell = tree_of(spec).cell(unit.cell_id)
+        probs = [cell_problem(spec, cell, unit.controller, unit.notion)]
+        index = [-1]  # numbered by the merge, once every problem of the job is known
+    else:
+        probs = problems_of(spec)
+        index = list(unit.problems)
     rows = []
-    for i in unit.problems:
+    for i in index:
         p = probs[i]
         head = {
             "problem": i,
