@@ -169,22 +169,26 @@ def write_certificate(cert: Certificate, directory: str | Path, *, job_id: str) 
     try:
         entries: dict[str, FileEntry] = {}
         for name in FILES:
-            table: pa.Table = getattr(cert, name)
-            table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
+            table = getattr(cert, name)
+            schema = table.schema.with_metadata({**(table.schema.metadata or {}), **meta})
             path = tmp / f"{name}.parquet"
-            pq.write_table(
-                table,
-                path,
-                compression="zstd",
+            options: dict[str, Any] = {
+                "compression": "zstd",
                 # dictionary-encode the label columns only: trying it on every float
                 # column doubled the write time of samples.parquet and made it 11 %
                 # larger (measured on 65,536 rows)
-                use_dictionary=[
+                "use_dictionary": [
                     f.name
-                    for f in table.schema
+                    for f in schema
                     if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)
                 ],
-            )
+            }
+            if isinstance(table, pa.Table):
+                pq.write_table(table.replace_schema_metadata(schema.metadata), path, **options)
+            else:  # streamed samples (merge_units(stream=True)): one row group per batch
+                with pq.ParquetWriter(path, schema, **options) as w:
+                    for batch in table:
+                        w.write_batch(batch)
             fsync_path(path)
             entries[path.name] = FileEntry(*sha256_file(path), rows=table.num_rows)
         (tmp / "job.toml").write_bytes(cert.spec.text.encode("utf-8"))

@@ -208,8 +208,8 @@ def merge_units(
     """
     rep = _Replay(spec, results)
     extra = []
-    lmi_wanted = lmi_units(spec, {(0, f.fid, f.ctrl): f.tree for f in rep.fed}) if not \
-        rep.missing else []  # fmt: skip
+    trees = {(f.tree.root.cell.index, f.fid, f.ctrl): f.tree for f in rep.fed}
+    lmi_wanted = [] if rep.missing else lmi_units(spec, trees)
     lmi_ids = {u.unit_id for _, u in lmi_wanted}
     for uid in results:
         if uid in rep.handed or uid in lmi_ids:

@@ -14,6 +14,7 @@ is 1 − δ_cell^(1/N) ≤ ε by construction.
 
 from __future__ import annotations
 
+import functools
 import math
 from enum import StrEnum
 
@@ -37,6 +38,7 @@ class Verdict(StrEnum):
         return self.value
 
 
+@functools.lru_cache(maxsize=4096)  # asked for per cell and level, over and over
 def required_samples(epsilon: float, delta: float) -> int:
     """Smallest N with N ≥ ln(1/δ)/ln(1/(1−ε)).
 

@@ -8,7 +8,10 @@ is not a difference). :func:`compare` lists the regressions:
 
 - a schema change: a column of the baseline's tables that the new certificate lacks;
 - a cell (cell × fidelity × controller) certified in the baseline and not now, or a
-  baseline cell missing or with other bounds (the grid changed);
+  baseline cell missing or with other bounds (the grid changed). With refinement the
+  cells are compared by path id: a baseline-certified leaf must be covered now by
+  certified leaves — the same leaf, a certified ancestor (the tree is coarser there),
+  or descendants that are all certified;
 - an LMI bound that dropped: a problem certified in the baseline and not now, a
   β̄ smaller by more than ``lmi_tol`` rad, a delay margin smaller by more than
   ``delay_rtol`` relative; and a cell LMI-certified in the baseline and not now.
@@ -100,6 +103,7 @@ def _parsed(spec: JobSpec) -> dict[str, dict[str, Any]]:
         "certify": asdict(spec.certify),
         "lmi": asdict(spec.lmi),
         "hfm": asdict(spec.hfm),
+        "refine": asdict(spec.refine),
     }
     for name, value in spec.nominal.items():
         out[PARAMETERS[name].section][name] = value
@@ -165,6 +169,46 @@ def spec_differences(current: JobSpec, baseline: JobSpec) -> list[str]:
     return lines
 
 
+def _cell_id(row: dict) -> str:
+    """A row's path id (certificates from before refinement have only ``cell``)."""
+    cid = row.get("cell_id")
+    return str(cid) if isinstance(cid, str) else f"c{int(row['cell']):03d}"
+
+
+class _Tree:
+    """A certificate's regions rows by (cell id, fidelity, controller), with children."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        self.rows = {(_cell_id(r), r["fidelity"], r["controller"]): r for r in rows}
+        self.kids: dict[tuple[str, str, str], list[dict]] = {}
+        for r in rows:
+            parent = r.get("parent")
+            if isinstance(parent, str):
+                self.kids.setdefault((parent, r["fidelity"], r["controller"]), []).append(r)
+
+    def cover(self, cid: str, fid: str, ctrl: str) -> list[dict]:
+        """The leaves now over cell ``cid``: itself, an ancestor, or all its descendants."""
+        path = cid.split(".")
+        for k in range(len(path), 0, -1):
+            r = self.rows.get((".".join(path[:k]), fid, ctrl))
+            if r is not None:
+                if k < len(path) and not r.get("leaf", True):
+                    return []  # an ancestor was split but this cell is not there
+                break
+        else:
+            return []
+        if r.get("leaf", True):
+            return [r]
+        out, todo = [], [r]
+        while todo:
+            x = todo.pop()
+            if x.get("leaf", True):
+                out.append(x)
+            else:
+                todo += self.kids.get((_cell_id(x), fid, ctrl), [])
+        return out
+
+
 def compare(
     current: Certificate,
     baseline: Certificate,
@@ -187,31 +231,44 @@ def compare(
         for c in base_regions.columns
         if c.endswith(("_lo", "_hi")) and c[:-3] in {p.column for p in PARAMETERS.values()}
     ]
-    now = {(r["cell"], r["fidelity"], r["controller"]): r for r in now_regions.to_dict("records")}
+    now = _Tree(now_regions.to_dict("records"))
     lmi_cols = [
         c for c in base_regions.columns if c.startswith("lmi_") and c.endswith("_certified")
     ]
     for b in base_regions.to_dict("records"):
-        key = (b["cell"], b["fidelity"], b["controller"])
-        where = f"cell c{int(b['cell']):03d} {b['fidelity']}/{b['controller']}"
-        r = now.get(key)
-        if r is None:
+        cid = _cell_id(b)
+        where = f"cell {cid} {b['fidelity']}/{b['controller']}"
+        r = now.rows.get((cid, b["fidelity"], b["controller"]))
+        if r is not None:
+            moved = [c for c in bounds if not math.isclose(_f(b[c]), _f(r.get(c)), rel_tol=1e-12)]
+            if moved:
+                out.append(f"{where}: bounds changed ({', '.join(moved)}); the region grid changed")
+                continue
+        if not b.get("leaf", True):
+            continue  # a split cell: its leaves carry the verdicts
+        cover = now.cover(cid, b["fidelity"], b["controller"])
+        if not cover:
             out.append(f"{where}: missing now (the region grid changed)")
             continue
-        moved = [c for c in bounds if not math.isclose(_f(b[c]), _f(r.get(c)), rel_tol=1e-12)]
-        if moved:
-            out.append(f"{where}: bounds changed ({', '.join(moved)}); the region grid changed")
-            continue
-        if b["verdict"] == "certified" and r["verdict"] != "certified":
-            extra = ""
-            if r["verdict"] == "violated":
-                extra = (
-                    f" (failed: {r.get('worst_failed_criterion')}, "
-                    f"sample {_int(r.get('worst_sample'))})"
+        if b["verdict"] == "certified":
+            lost = [x for x in cover if x["verdict"] != "certified"]
+            if lost and len(cover) == 1 and _cell_id(cover[0]) == cid:
+                x = cover[0]
+                extra = ""
+                if x["verdict"] == "violated":
+                    extra = (
+                        f" (failed: {x.get('worst_failed_criterion')}, "
+                        f"sample {_int(x.get('worst_sample'))})"
+                    )
+                out.append(f"{where}: certified in the baseline, {x['verdict']} now{extra}")
+            elif lost:
+                out.append(
+                    f"{where}: certified in the baseline, now covered by {len(cover)} "
+                    f"cell(s) of which {len(lost)} not certified ({_cell_id(lost[0])}: "
+                    f"{lost[0]['verdict']})"
                 )
-            out.append(f"{where}: certified in the baseline, {r['verdict']} now{extra}")
         for c in lmi_cols:
-            if b.get(c) is True and r.get(c) is not True:
+            if b.get(c) is True and not all(x.get(c) is True for x in cover):
                 out.append(f"{where}: {c} was true in the baseline, not now")
 
     if "notion" in base_lmi.columns and len(base_lmi):

@@ -1,14 +1,17 @@
 """A certificate's report: summary numbers, PNG maps and worst trajectories, summary.md.
 
 Maps show one fidelity × controller each: the region grid's first two axes in field
-units (ft/h, min, deg, deg/100ft), every cell coloured by its verdict (certified green,
-violated red, inconclusive grey) and labelled k/N, with the boundary of the cells that
-an LMI notion certifies drawn on top. Further region axes are collapsed onto the first
-two by the worst verdict (violated > inconclusive > certified); a cell counts as
-LMI-certified only when all of its collapsed cells are. A job that runs both fidelities also
-gets, per controller, the cells whose HFM and LFM verdicts differ (:func:`fidelity_disagreements`):
-a table, and a marker on those cells in both maps. The worst counterexample is re-simulated
-from its stored parameters (trajectories are never stored) and plotted.
+units (ft/h, min, deg, deg/100ft), every leaf — a grid cell, or with refinement a cell of
+any level, so of different sizes — coloured by its verdict (certified green, violated
+red, inconclusive grey) and labelled k/N where it is large enough, with the boundary of
+the leaves that an LMI notion certifies drawn on top. Further region axes are collapsed
+onto the first two by the worst verdict (violated > inconclusive > certified); a spot
+counts as LMI-certified only when every leaf above it is. Split cells (regions rows with
+``leaf`` false) are not drawn: their leaves tile them. A job that runs both fidelities
+also gets, per controller, the leaves whose HFM and LFM verdicts differ
+(:func:`fidelity_disagreements`): a table, and a marker on those leaves in both maps. The
+worst counterexample is re-simulated from its stored parameters (trajectories are never
+stored) and plotted.
 
 matplotlib is imported lazily with the Agg backend.
 """
@@ -136,6 +139,34 @@ def describe_bounds(bounds: dict[str, tuple[float, float]]) -> str:
     return ", ".join(_span(a, [iv]) for a, iv in bounds.items()) or "the whole envelope"
 
 
+def leaves(regions: Any) -> Any:
+    """The regions rows that tile the envelope (all rows of a certificate without
+    refinement, or one from before ``leaf`` existed)."""
+    if "leaf" not in regions:
+        return regions
+    return regions[regions.leaf.astype(bool)]
+
+
+def ledger_text(spec: Any) -> str:
+    """How the certificate spent δ, in one sentence (docs/statistics.md §4)."""
+    maps = spec.n_maps
+    head = f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g} over {maps} map(s)"
+    if not spec.refine.levels:
+        return (
+            f"{head} × {spec.n_cells} cells (δ_cell = {spec.delta_cell:.3g}, "
+            f"{spec.samples_per_cell} samples per cell, {spec.n_required} needed to certify)"
+        )
+    r = spec.refine
+    per = ", ".join(
+        f"level {lv}: δ_cell = {spec.delta_at(lv):.3g}, N = {spec.n_cert_at(lv)}"
+        for lv in range(r.levels + 1)
+    )
+    return (
+        f"{head}, {spec.n_cells} grid cells refined up to {r.levels} level(s) along "
+        f"{', '.join(r.axes)} (probe {r.probe}; {per})"
+    )
+
+
 def summarize(data: Certificate) -> dict[str, Any]:
     """Verdict counts per fidelity × controller, the certified cells' extent, LMI bounds, and
     the cells where the fidelities disagree (:func:`fidelity_disagreements`)."""
@@ -144,7 +175,7 @@ def summarize(data: Certificate) -> dict[str, Any]:
     counts = []
     extents = []
     for fid, ctrl in _pairs(data):
-        r = reg[(reg.fidelity == fid) & (reg.controller == ctrl)]
+        r = leaves(reg[(reg.fidelity == fid) & (reg.controller == ctrl)])
         row = {"fidelity": fid, "controller": ctrl, "cells": len(r)}
         for v in ("certified", "violated", "inconclusive"):
             row[v] = int((r.verdict == v).sum())
@@ -192,52 +223,73 @@ def summarize(data: Certificate) -> dict[str, Any]:
 
 
 def _grid(data: Certificate, fid: str, ctrl: str) -> dict[str, Any]:
-    """Cells of the map: x/y edges (field units) and per cell the collapsed verdict etc.;
-    ``differ`` marks the map cells holding a cell whose other-fidelity verdict differs."""
+    """The map of one fidelity × controller on the finest grid its leaves need.
+
+    edges : x/y edges in field units (every leaf edge); tiles : the leaves projected onto
+    the first two axes, merged where projections coincide (collapsed axes), each with
+    its index range on the fine grid, worst verdict and summed k/N; fine : when tiles
+    overlap (refinement along a collapsed axis) the fine grid's cells are the tiles;
+    lmi : notion → per fine cell, every leaf above it certified; differ : per fine cell,
+    True at the top right of a tile holding a leaf whose other-fidelity verdict differs.
+    """
     spec = data.spec
     reg = data.regions_df
-    reg = reg[(reg.fidelity == fid) & (reg.controller == ctrl)]
+    reg = leaves(reg[(reg.fidelity == fid) & (reg.controller == ctrl)])
     axes = [a for a, _ in spec.regions][:2]
-    edges = []
+    edges, lo_hi = [], []
     for axis in axes:
         col = PARAMETERS[axis].column
         f, _ = field_factor(axis)
-        e = np.unique(np.concatenate([reg[f"{col}_lo"], reg[f"{col}_hi"]]))
-        edges.append(e / f)
+        lo, hi = reg[f"{col}_lo"].to_numpy(float) / f, reg[f"{col}_hi"].to_numpy(float) / f
+        e = np.unique(np.concatenate([lo, hi]))
+        edges.append(e)
+        lo_hi.append((np.searchsorted(e, lo), np.searchsorted(e, hi)))
     while len(edges) < 2:
         edges.append(np.array([0.0, 1.0]))
+        lo_hi.append((np.zeros(len(reg), int), np.ones(len(reg), int)))
     nx, ny = len(edges[0]) - 1, len(edges[1]) - 1
-    verdict = np.zeros((nx, ny), int)
-    k = np.zeros((nx, ny), int)
-    n = np.zeros((nx, ny), int)
+    rank = reg.verdict.map(_RANK).to_numpy(int)
+    k, n = reg.failures.to_numpy(int), reg.n.to_numpy(int)
     notions = [x for x in spec.lmi.notions if x not in NOT_CERTIFICATES]
+    ok_rows = {x: reg[f"lmi_{x.replace('-', '_')}_certified"].fillna(False).astype(bool)
+               .to_numpy() for x in notions}  # fmt: skip
+    tiles: dict[tuple[int, int, int, int], dict[str, int]] = {}
+    verdict = np.zeros((nx, ny), int)
     lmi_ok = {x: np.ones((nx, ny), bool) for x in notions}
     differ = np.zeros((nx, ny), bool)
-    other = {
-        c["key"] for c in fidelity_disagreements(data)["cells"] if c["controller"] == ctrl
-    }
-    for _, r in reg.iterrows():
-        ij = []
-        for d, axis in enumerate(axes):
-            f, _ = field_factor(axis)
-            lo = r[f"{PARAMETERS[axis].column}_lo"] / f
-            ij.append(
-                int(np.clip(np.searchsorted(edges[d], lo, side="right") - 1, 0, len(edges[d]) - 2))
-            )
-        while len(ij) < 2:
-            ij.append(0)
-        i, j = ij
-        verdict[i, j] = max(verdict[i, j], _RANK[r.verdict])
-        k[i, j] += int(r.failures)
-        n[i, j] += int(r.n)
+    other = {c["key"] for c in fidelity_disagreements(data)["cells"] if c["controller"] == ctrl}
+    bounds = _bound_columns(reg)
+    keys = [_cell_key(r, bounds) for r in reg.to_dict("records")] if other else []
+    (i0, i1), (j0, j1) = lo_hi
+    for r in range(len(reg)):
+        key = (int(i0[r]), int(i1[r]), int(j0[r]), int(j1[r]))
+        t = tiles.setdefault(key, {"rank": 0, "k": 0, "n": 0})
+        t["rank"] = max(t["rank"], int(rank[r]))
+        t["k"] += int(k[r])
+        t["n"] += int(n[r])
+        box = (slice(key[0], key[1]), slice(key[2], key[3]))
+        verdict[box] = np.maximum(verdict[box], rank[r])
         for x in notions:
-            lmi_ok[x][i, j] &= bool(r[f"lmi_{x.replace('-', '_')}_certified"])
-        if other and _cell_key(r, _bound_columns(reg)) in other:
-            differ[i, j] = True
-    return {
-        "axes": axes, "edges": edges, "verdict": verdict, "k": k, "n": n, "lmi": lmi_ok,
-        "differ": differ,
-    }  # fmt: skip
+            lmi_ok[x][box] &= ok_rows[x][r]
+        if other and keys[r] in other:
+            differ[key[1] - 1, key[3] - 1] = True
+    cover = np.zeros((nx, ny), int)
+    for a, b, c, d in tiles:
+        cover[a:b, c:d] += 1
+    fine = bool((cover > 1).any())
+    return {"axes": axes, "edges": edges, "verdict": verdict, "tiles": tiles,
+            "fine": fine, "lmi": lmi_ok, "differ": differ}  # fmt: skip
+
+
+def _frac(lo: float, hi: float, lo_all: float, hi_all: float, log: bool) -> float:
+    """[lo, hi] as a fraction of the axis (in log on a log axis)."""
+    if log:
+        return math.log(hi / lo) / math.log(hi_all / lo_all)
+    return (hi - lo) / (hi_all - lo_all)
+
+
+def _mid(lo: float, hi: float, log: bool) -> float:
+    return math.sqrt(lo * hi) if log else 0.5 * (lo + hi)
 
 
 def _inset(
@@ -271,31 +323,41 @@ def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
     ex, ey = g["edges"]
     inv = {v: name for name, v in _RANK.items()}
     fig, ax = plt.subplots(figsize=(7.5, 5.2), dpi=110)
-    for i in range(len(ex) - 1):
-        for j in range(len(ey) - 1):
-            name = inv[g["verdict"][i, j]]
-            ax.add_patch(
-                Rectangle(
-                    (ex[i], ey[j]),
-                    ex[i + 1] - ex[i],
-                    ey[j + 1] - ey[j],
-                    facecolor=COLOURS[name],
-                    edgecolor="white",
-                    lw=1.5,
-                    alpha=0.85,
-                )
-            )
-            ax.text(
-                0.5 * (ex[i] + ex[i + 1]),
-                0.5 * (ey[j] + ey[j + 1]),
-                f"{g['k'][i, j]}/{g['n'][i, j]}",
-                ha="center",
-                va="center",
-                fontsize=8,
-            )
-    handles: list[Any] = [Patch(facecolor=COLOURS[v], label=v) for v in COLOURS]
     axes = g["axes"]
     logs = [d < len(axes) and data.spec.envelope[axes[d]].kind == "log_uniform" for d in (0, 1)]
+    if g["fine"]:  # projections overlap: the finest grid, worst verdict, no labels
+        nx, ny = g["verdict"].shape
+        tiles = {(i, i + 1, j, j + 1): {"rank": int(g["verdict"][i, j])}
+                 for i in range(nx) for j in range(ny)}  # fmt: skip
+    else:
+        tiles = g["tiles"]
+    many = len(tiles) > 16
+    for (i0, i1, j0, j1), t in tiles.items():
+        name = inv[t["rank"]]
+        ax.add_patch(
+            Rectangle(
+                (ex[i0], ey[j0]),
+                ex[i1] - ex[i0],
+                ey[j1] - ey[j0],
+                facecolor=COLOURS[name],
+                edgecolor="white",
+                lw=0.8 if many else 1.5,
+                alpha=0.85,
+            )
+        )
+        # label a tile only where the text fits (a quarter of a 4 × 4 map's cell)
+        wx = _frac(ex[i0], ex[i1], ex[0], ex[-1], logs[0])
+        wy = _frac(ey[j0], ey[j1], ey[0], ey[-1], logs[1])
+        if "n" in t and wx >= 1 / 12 and wy >= 1 / 14:
+            ax.text(
+                _mid(ex[i0], ex[i1], logs[0]),
+                _mid(ey[j0], ey[j1], logs[1]),
+                f"{t['k']}/{t['n']}",
+                ha="center",
+                va="center",
+                fontsize=8 if wx >= 1 / 6 else 6.5,
+            )
+    handles: list[Any] = [Patch(facecolor=COLOURS[v], label=v) for v in COLOURS]
     for s, (notion, ok) in enumerate(g["lmi"].items()):
         style = _STYLES[s % len(_STYLES)]
         # each notion's boundary is pulled a little into its cells so coinciding ones stay visible
@@ -327,8 +389,16 @@ def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
             y = _towards(ey[j + 1], ey[j], 0.14, logs[1])
             ax.plot(x, y, marker="X", ms=10, color=_DIFF_COLOUR, mec="white", mew=1.0, zorder=6)
         handles.append(
-            Line2D([], [], marker="X", ms=9, color=_DIFF_COLOUR, mec="white", ls="none",
-                   label=f"{other} verdict differs")  # fmt: skip
+            Line2D(
+                [],
+                [],
+                marker="X",
+                ms=9,
+                color=_DIFF_COLOUR,
+                mec="white",
+                ls="none",
+                label=f"{other} verdict differs",
+            )  # fmt: skip
         )
     ax.set_xlim(ex[0], ex[-1])
     ax.set_ylim(ey[0], ey[-1])
@@ -340,10 +410,15 @@ def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
     if len(axes) < 2:
         ax.set_yticks([])
     spec = data.spec
+    if spec.refine.levels:
+        what = f"verdict per leaf, refined up to {spec.refine.levels} levels"
+        per = f"{spec.n_cert_at(0)}–{spec.n_cert_at(spec.refine.levels)} samples to certify a leaf"
+    else:
+        what, per = "verdict per cell", f"{spec.samples_per_cell} samples per cell"
     ax.set_title(
-        f"{spec.name}: {fid.upper()} × {ctrl.upper()} — verdict per cell (failures/samples)\n"
-        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g}, "
-        f"{spec.samples_per_cell} samples per cell, seed {spec.seed}",
+        f"{spec.name}: {fid.upper()} × {ctrl.upper()} — {what} (failures/samples)\n"
+        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g} (whole certificate), "
+        f"{per}, seed {spec.seed}",
         fontsize=10,
     )
     ax.legend(
@@ -439,9 +514,10 @@ def plot_worst(data: Certificate, fid: str, ctrl: str, path: Path) -> Path | Non
     for name in ("rop", "delay", "inc0", "kdls", "gain_scale"):
         f, unit = field_factor(name)
         parts.append(f"{name} {params[name][0] / f:.3g}{(' ' + unit) if unit else ''}")
+    cell_id = row.cell_id if "cell_id" in row else f"c{int(row.cell):03d}"
     fig.suptitle(
         f"{spec.name}: worst counterexample, {fid.upper()} × {ctrl.upper()}, cell "
-        f"c{int(row.cell):03d} sample {int(row.worst_sample)} "
+        f"{cell_id} sample {int(row.worst_sample)} "
         f"(failed: {row.worst_failed_criterion})\n" + ", ".join(parts),
         fontsize=9,
     )
@@ -474,6 +550,7 @@ def _span(name: str, ivs: list[tuple[float, float]]) -> str:
 
 def describe_safe(cert: Any, axes: list[str]) -> str:
     """The certified cells as text, exactly (no bounding box) for up to two region axes."""
+    cert = leaves(cert)
     if not len(cert):
         return "no certified cell"
     if not axes:
@@ -487,13 +564,18 @@ def describe_safe(cert: Any, axes: list[str]) -> str:
             _span(a, [(float(cert[f"{c}_lo"].min()), float(cert[f"{c}_hi"].max()))])
             for a, c in zip(axes, cols, strict=True)
         )
-    rows: dict[tuple[float, float], list[tuple[float, float]]] = {}
-    for r in cert.to_dict("records"):
-        key = (r[f"{cols[0]}_lo"], r[f"{cols[0]}_hi"])
-        rows.setdefault(key, []).append((r[f"{cols[1]}_lo"], r[f"{cols[1]}_hi"]))
+    # cut the first axis at every edge a certified cell has (cells may differ in size),
+    # then per stretch the union of the second axis' ranges of the cells over it
+    x_lo, x_hi = cert[f"{cols[0]}_lo"].to_numpy(float), cert[f"{cols[0]}_hi"].to_numpy(float)
+    y_lo, y_hi = cert[f"{cols[1]}_lo"].to_numpy(float), cert[f"{cols[1]}_hi"].to_numpy(float)
+    cuts = np.unique(np.concatenate([x_lo, x_hi]))
     groups: list[tuple[list[tuple[float, float]], list[tuple[float, float]]]] = []
-    for key in sorted(rows):
-        ivs = _intervals(rows[key])
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        over = (x_lo <= a) & (x_hi >= b)
+        if not over.any():
+            continue
+        ivs = _intervals(list(zip(y_lo[over].tolist(), y_hi[over].tolist(), strict=True)))
+        key = (float(a), float(b))
         if groups and groups[-1][1] == ivs and groups[-1][0][-1][1] == key[0]:
             groups[-1][0].append(key)  # same certified range as the neighbour: merge
         else:
@@ -545,9 +627,7 @@ def write_markdown(
         "",
         f"Job id `{data.metadata.get('job_id', '')}`, seed {spec.seed}, spec sha256 "
         f"`{spec.sha256[:16]}…`, bpicert {data.metadata.get('version', '')}. "
-        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g} over {spec.n_cells} cells "
-        f"(δ_cell = {spec.delta_cell:.3g}, {spec.samples_per_cell} samples per cell, "
-        f"{spec.n_required} needed to certify).",
+        f"{ledger_text(spec)}.",
         "",
         "| fidelity | controller | certified | violated | inconclusive | LMI-certified | "
         "certified cells |",
