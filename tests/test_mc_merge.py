@@ -140,7 +140,7 @@ def test_merge_reads_each_unit_a_fixed_number_of_times_and_holds_few(tmp_path, s
     assert all(store.reads[u] - before.get(u, 0) == 1 for u in store.ids)  # the samples
     assert store.peak <= 3, store.peak  # never the job's tables at once
     back = read_certificate(out)
-    assert len(back.samples) == len(store) and back.regions.n.sum() == len(store)
+    assert back.n_samples == len(store) and back.regions_df.n.sum() == len(store)
     # row groups, not one block: the writer was fed batch by batch
     assert pq.ParquetFile(out / "samples.parquet").metadata.num_row_groups == len(store)
     # the streamed certificate is the in-memory one

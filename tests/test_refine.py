@@ -409,7 +409,7 @@ def test_refined_map_finds_the_edge_and_the_ledger_holds(refined) -> None:
     assert reg.delta_cell.sum() <= spec.certify.delta
     for _, r in reg.iterrows():
         assert r.delta_cell == spec.delta_at(r.level)
-        assert r.confidence == 1 - r.delta_cell
+        assert r.ci_level == 1 - r.delta_cell
     cert = reg[reg.verdict == "certified"]
     assert (cert.fail_rate_hi <= spec.certify.epsilon).all() and (cert.failures == 0).all()
     assert (cert.n == cert.n_required).all()

@@ -81,7 +81,7 @@ def cert_dir(tmp_path_factory) -> Path:
 
 def test_lmi_verdicts_per_leaf_at_its_worst_corner(cert_dir: Path) -> None:
     data = read_certificate(cert_dir)
-    reg, lmi = data.regions, data.lmi
+    reg, lmi = data.regions_df, data.lmi_df
     leaves = reg[reg.leaf]
     assert reg[~reg.leaf].lmi_delay_margin_certified.isna().all()
     kdls = data.spec.nominal["kdls"]
@@ -98,7 +98,7 @@ def test_lmi_verdicts_per_leaf_at_its_worst_corner(cert_dir: Path) -> None:
 
 def test_report_draws_the_leaves_and_counts_only_them(cert_dir: Path, tmp_path: Path) -> None:
     data = read_certificate(cert_dir)
-    reg = data.regions
+    reg = data.regions_df
     s = summarize(data)
     for c in s["counts"]:
         r = reg[(reg.controller == c["controller"]) & reg.leaf]
@@ -162,5 +162,6 @@ def test_verify_compares_refined_certificates(tmp_path: Path) -> None:
     strong = _gains(2.0)
     cert = run_local(parse_spec(strong))
     now = read_certificate(write_certificate(cert, tmp_path / "strong", job_id="edge-3"))
-    assert not now.regions[["cell_id", "verdict"]].equals(base.regions[["cell_id", "verdict"]])
+    cols = ["cell_id", "verdict"]
+    assert not now.regions_df[cols].equals(base.regions_df[cols])
     assert compare(now, base) == []

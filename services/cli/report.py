@@ -62,6 +62,10 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
         title=f"{spec.name}: verdicts per cell ({spec.n_cells} cells, "
         f"{spec.samples_per_cell} samples each, ε={spec.certify.epsilon:g}, "
         f"δ={spec.certify.delta:g})"
+        if not spec.refine.levels
+        else f"{spec.name}: verdicts per leaf ({spec.n_cells} grid cells refined up to "
+        f"{spec.refine.levels} levels, ε={spec.certify.epsilon:g}, δ={spec.certify.delta:g} "
+        "for the whole certificate)"
     )
     for col in ("fidelity", "ctrl", "certified", "violated", "inconcl.", "LMI"):
         t.add_column(col, justify="left" if col in ("fidelity", "ctrl") else "right")

@@ -73,7 +73,9 @@ class Certificate:
     :func:`~bpicert.shared.mc.merge.merge_units` makes one (``metadata`` empty, ``path``
     None); :func:`read_certificate` returns one with the files' ``bpicert.*`` metadata (plus
     ``manifest``: "checked", or why not) and the directory it came from. Readers that want
-    pandas use the ``*_df`` views, which are converted once, on first use.
+    pandas use the ``*_df`` views, which are converted once, on first use. ``samples`` may
+    also be a :class:`~bpicert.shared.mc.merge.SampleStream` (``merge_units(...,
+    stream=True)``), which :func:`write_certificate` writes batch by batch.
     """
 
     spec: JobSpec

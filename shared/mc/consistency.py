@@ -26,9 +26,11 @@ lmi.parquet
     ``status`` an LMI status; a certified problem's β̄ finite in [0, π/2] and a delay
     margin, where given, ≥ 0.
 
-Adaptive refinement (a ``level`` column in regions.parquet) changes which rows exist and
-how many samples a cell holds; for such certificates the grid and sample-count rules
-apply to the leaves (rows with ``leaf`` true) and the per-spec counts are not checked.
+Adaptive refinement (``[refine] levels`` > 0) changes which rows exist and how many
+samples a cell holds: rows are keyed by their path id ``cell_id``, the sample-count rules
+apply to the leaves (rows with ``leaf`` true), the per-spec counts are not checked, and
+the δ ledger is: every row's ``delta_cell`` is the spec's for its ``level`` and they sum
+to at most the job's δ (docs/statistics.md §4).
 
 Cost: a few vectorised passes over each column (no per-sample Python).
 """
@@ -45,7 +47,7 @@ import pyarrow as pa
 from bpicert.shared.errors import IntegrityError
 from bpicert.shared.mc.criteria import CRITERIA
 from bpicert.shared.mc.envelope import PARAMETERS
-from bpicert.shared.mc.schema import SIM_STATUS
+from bpicert.shared.mc.schema import SIM_STATUS, WHOLE_CERTIFICATE_LEDGER
 from bpicert.shared.mc.verdict import Verdict, required_samples
 
 if TYPE_CHECKING:
@@ -146,19 +148,24 @@ def _check_regions(c: _Checker) -> np.ndarray:
     fid = reg.column("fidelity").to_pylist()
     ctrl = reg.column("controller").to_pylist()
     verdict = np.asarray(reg.column("verdict").to_pylist(), dtype=object)
+    refined = bool(spec.refine.levels)
+    ids = (
+        _strings(reg, "cell_id").to_pylist()
+        if "cell_id" in reg.column_names
+        else [f"c{i:03d}" for i in cell.tolist()]
+    )
 
     def where(i: int) -> str:
-        return f"cell c{cell[i]:03d} {fid[i]}/{ctrl[i]}"
+        return f"cell {ids[i]} {fid[i]}/{ctrl[i]}"
 
     first = c.first
-    keys = list(zip(cell.tolist(), fid, ctrl, strict=True))
+    keys = list(zip(ids if refined else cell.tolist(), fid, ctrl, strict=True))
     seen: set[tuple] = set()
     dup = np.zeros(len(keys), bool)
     for i, key in enumerate(keys):
         dup[i] = key in seen
         seen.add(key)
     first("regions", dup, "a cell × fidelity × controller given twice", where)
-    refined = "level" in reg.column_names
     n, k = _num(reg, "n"), _num(reg, "failures")
     if not refined:
         grid = {
@@ -177,10 +184,15 @@ def _check_regions(c: _Checker) -> np.ndarray:
                 f"{len(grid) - len(keys)} cell row(s) missing, e.g. cell "
                 f"c{lost[0]:03d} {lost[1]}/{lost[2]}",
             )
+        expect = spec.samples_per_cell
+        version = int(c.cert.metadata.get("schema_version", WHOLE_CERTIFICATE_LEDGER))
+        if version < WHOLE_CERTIFICATE_LEDGER and spec.certify.samples_per_cell is None:
+            # written when δ was spread over one map's cells only (schema.py, 2 → 3)
+            expect = required_samples(spec.certify.epsilon, spec.certify.delta / spec.n_cells)
         first(
             "regions",
-            n != spec.samples_per_cell,
-            f"n differs from the spec's {spec.samples_per_cell} samples per cell",
+            n != expect,
+            f"n differs from the spec's {expect} samples per cell",
             where,
         )
     first("regions", ~((n >= 0) & (n == np.floor(n))), "n is not a count", where)
@@ -193,6 +205,21 @@ def _check_regions(c: _Checker) -> np.ndarray:
         where,
     )
     first("regions", ~((dc > 0) & (dc < 1)), "delta_cell outside (0, 1)", where)
+    if refined:
+        c.columns("regions", reg, ("cell_id", "level", "leaf"))
+        level = _num(reg, "level").astype(np.int64)
+        want = np.array([spec.delta_at(int(lv)) for lv in level])
+        first(
+            "regions",
+            ~(np.abs(dc - want) <= 1e-12 * want),
+            "delta_cell is not the spec's for the cell's level",
+            where,
+        )
+        if dc.sum() > spec.certify.delta * (1 + 1e-12):
+            raise c.fail(
+                "regions",
+                f"the rows' delta_cell sum to {dc.sum():.6g}, more than δ {spec.certify.delta:g}",
+            )
     first("regions", ~(np.abs(lvl - (1 - dc)) <= 1e-12), "ci_level is not 1 − delta_cell", where)
     lo, hi = _num(reg, "fail_rate_lo"), _num(reg, "fail_rate_hi")
     first(
@@ -240,7 +267,7 @@ def _check_regions(c: _Checker) -> np.ndarray:
             f"{col} bounds not an interval inside the envelope",
             where,
         )
-    if refined and "leaf" in reg.column_names:
+    if refined:
         return np.flatnonzero(reg.column("leaf").to_numpy(zero_copy_only=False).astype(bool))
     return np.arange(len(keys))
 
@@ -253,17 +280,23 @@ def _check_samples(c: _Checker, leaves: np.ndarray) -> None:
     ctrls = sorted(set(reg.column("controller").to_pylist()))
     nf, nc = len(fids), len(ctrls)
 
+    # a refined certificate's samples belong to leaves named by path id
+    by_id = bool(spec.refine.levels)
+    cell_ids = sorted(set(_strings(reg, "cell_id").to_pylist())) if by_id else []
+
     def key(t: pa.Table) -> np.ndarray:
         f, g = _codes(t, "fidelity", fids), _codes(t, "controller", ctrls)
-        code = (_num(t, "cell").astype(np.int64) * nf + f) * nc + g
-        return np.where((f < 0) | (g < 0), -1, code)
+        cells = _codes(t, "cell_id", cell_ids) if by_id else _num(t, "cell").astype(np.int64)
+        code = (cells * nf + f) * nc + g
+        return np.where((f < 0) | (g < 0) | (cells < 0), -1, code)
 
     code, sample = key(smp), _num(smp, "sample")
     passed = smp.column("passed").to_numpy(zero_copy_only=False).astype(bool)
 
     def where(i: int) -> str:
         r = smp.slice(i, 1).to_pylist()[0]
-        return f"cell c{r['cell']:03d} {r['fidelity']}/{r['controller']} sample {r['sample']}"
+        cid = r.get("cell_id") or f"c{r['cell']:03d}"
+        return f"cell {cid} {r['fidelity']}/{r['controller']} sample {r['sample']}"
 
     first = c.first
     # the regions row of every sample (−1: none)
@@ -282,7 +315,8 @@ def _check_samples(c: _Checker, leaves: np.ndarray) -> None:
 
     def rwhere(i: int) -> str:
         r = reg.slice(i, 1).to_pylist()[0]
-        return f"cell c{r['cell']:03d} {r['fidelity']}/{r['controller']}"
+        cid = r.get("cell_id") or f"c{r['cell']:03d}"
+        return f"cell {cid} {r['fidelity']}/{r['controller']}"
 
     bad = np.zeros(len(n), bool)
     bad[leaves] = counts[leaves] != n[leaves]
@@ -349,13 +383,35 @@ def _check_samples(c: _Checker, leaves: np.ndarray) -> None:
             first("samples", ok & ~(_num(smp, col) >= 0), f"{col} negative or NaN", where)
 
 
+def _refined_problems(c: _Checker) -> int:
+    """A refined job's LMI problems: one per distinct worst corner of its leaves."""
+    from bpicert.shared.mc.lmicells import cell_problem
+    from bpicert.shared.mc.sampling import tree_of
+
+    spec, reg = c.spec, c.cert.regions
+    tree = tree_of(spec)
+    leaf = reg.column("leaf").to_numpy(zero_copy_only=False).astype(bool)
+    ids = _strings(reg, "cell_id").to_pylist()
+    ctrls = reg.column("controller").to_pylist()
+    probs = set()
+    for i in np.flatnonzero(leaf):
+        try:
+            cell = tree.cell(ids[i])
+        except ValueError:
+            raise c.fail(
+                "regions", f"row {i}: cell_id {ids[i]!r} is not a cell of the spec"
+            ) from None
+        probs |= {cell_problem(spec, cell, ctrls[i], x) for x in spec.lmi.notions}
+    return len(probs)
+
+
 def _check_lmi(c: _Checker) -> None:
     from bpicert.shared.lmi.result import LmiStatus
     from bpicert.shared.mc.lmicells import is_delay_notion
     from bpicert.shared.mc.work import problems_of
 
     spec, lmi = c.spec, c.cert.lmi
-    want = len(problems_of(spec))
+    want = len(problems_of(spec)) if not spec.refine.levels else _refined_problems(c)
     if lmi.num_rows != want:
         raise c.fail("lmi", f"{lmi.num_rows} rows, the spec has {want} LMI problems")
     if not want:

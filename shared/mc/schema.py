@@ -27,6 +27,16 @@ schema 2 → 3
       rotated the tool in the neutral phase, so a spec read from an older certificate gets
       ``neutral = "rotate"`` (:func:`upgrade_spec`) — its results, re-simulated worst cases
       and comparisons then mean what they meant when it was written.
+
+schema 3 → 4 (adaptive refinement, docs/statistics.md §4–§6)
+    - regions.parquet rows are cells of a refinement tree: ``cell_id`` (path id, ``c003``
+      at the grid), ``level``, ``leaf``, ``parent``; a split cell's verdict is ``split``;
+    - samples.parquet: ``cell_id`` (the leaf holding the sample), ``stream_level`` and
+      ``stream_index`` (where it was drawn);
+    - δ is spread over every map of the certificate (δ / (maps · cells · …)); a schema-3 (or
+      older) certificate's ``delta_cell`` was δ / cells, per map. Reading an older certificate
+      adds the new columns (a grid of leaves at level 0, each sample drawn by its cell's
+      own stream) and keeps its ``delta_cell``.
 """
 
 from __future__ import annotations
@@ -56,7 +66,9 @@ __all__ = [
 ]
 
 #: the schema this bpicert writes
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
+#: the first schema whose δ ledger spans every map (and has refinement columns)
+WHOLE_CERTIFICATE_LEDGER = 4
 
 #: metric (:mod:`bpicert.shared.sim.metrics`) → samples.parquet column, where the metric's
 #: name alone carries neither its unit nor its meaning
@@ -138,7 +150,14 @@ def upgrade(version: int, name: str, table: pa.Table) -> pa.Table:
     if version >= SCHEMA_VERSION:
         return table
     out = _upgrade_1(name, table) if version < 2 else table
-    # 2 → 3, each new column where the writer puts it: after the previous parameter's
+    if version < 3:
+        out = _hfm_parameters(name, out)
+    return _grid_as_tree(name, out)
+
+
+def _hfm_parameters(name: str, out: pa.Table) -> pa.Table:
+    """Schema 2 → 3 (module docstring)."""
+    # each new column where the writer puts it: after the previous parameter's
     after = {"samples": "gain_scale", "regions": "worst_gain_scale"}.get(name)
     for col, value in ADDED.items():
         key = col if name == "samples" else f"worst_{col}"
@@ -162,8 +181,32 @@ def upgrade_spec(version: int, spec: JobSpec) -> JobSpec:
     return replace(spec, hfm=replace(spec.hfm, neutral="rotate"))
 
 
+def _grid_as_tree(name: str, table: pa.Table) -> pa.Table:
+    """Schema 3 → 4: an unrefined certificate as a tree of level-0 leaves."""
+    n = table.num_rows
+    have = table.column_names
+    if name not in ("regions", "samples") or "cell" not in have or "cell_id" in have:
+        return table
+    cells = table.column("cell").to_numpy(zero_copy_only=False).astype(np.int64)
+    ids = pa.array([f"c{c:03d}" for c in np.unique(cells).tolist()], pa.string())
+    cell_id = pa.DictionaryArray.from_arrays(
+        pa.array(np.searchsorted(np.unique(cells), cells).astype(np.int32)), ids
+    ).cast(pa.string())
+    at = table.schema.get_field_index("cell") + 1
+    if name == "regions":
+        table = table.add_column(at, "cell_id", cell_id)
+        table = table.add_column(at + 1, "level", pa.array(np.zeros(n, np.int64)))
+        table = table.add_column(at + 2, "leaf", pa.array(np.ones(n, bool)))
+        return table.add_column(at + 3, "parent", pa.nulls(n, pa.string()))
+    table = table.add_column(at, "cell_id", cell_id)
+    i = table.schema.get_field_index("sample") + 1
+    sample = table.column("sample").to_numpy(zero_copy_only=False).astype(np.int64)
+    table = table.add_column(i, "stream_level", pa.array(np.zeros(n, np.int8)))
+    return table.add_column(i + 1, "stream_index", pa.array(sample))
+
+
 def _upgrade_1(name: str, table: pa.Table) -> pa.Table:
-    """Schema 1 → 2 (module docstring)."""
+    """Schema 1 → 2: renamed columns, named statuses, one-sided bounds."""
     renames = RENAMED[name]
     cols = [renames.get(c, c) for c in table.column_names]
     out = table.rename_columns(cols)

@@ -40,7 +40,7 @@ from bpicert.shared.mc.certificate import Certificate
 from bpicert.shared.mc.envelope import PARAMETERS
 from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
 from bpicert.shared.report.assets import asset
-from bpicert.shared.report.summary import field_factor, summarize
+from bpicert.shared.report.summary import field_factor, ledger_text, summarize
 
 __all__ = [
     "leaf_rows",
@@ -200,9 +200,11 @@ def _cells(data: Certificate, rows: Any, axes: list[dict[str, Any]]) -> list[dic
             "lmi": _lmi_cells(r, notions),
             "lmi_certified": None if r.get("lmi_certified") is None else bool(r["lmi_certified"]),
         }
-        for col in ("level", "parent"):
-            if col in r and r[col] is not None and not _isnan(r[col]):
-                cell[col] = int(r[col])
+        if "level" in r and r["level"] is not None and not _isnan(r["level"]):
+            cell["level"] = int(r["level"])
+        for col in ("cell_id", "parent"):  # path ids (docs/statistics.md §5)
+            if isinstance(r.get(col), str):
+                cell[col] = r[col]
         if _num(r.get("worst_sample")) is not None:
             cell["worst"] = {
                 "sample": int(r["worst_sample"]),
@@ -295,6 +297,7 @@ def report_data(data: Certificate, *, trajectories: bool = True) -> dict[str, An
             "samples_per_cell": spec.samples_per_cell,
             "n_required": spec.n_required,
             "n_cells": spec.n_cells,
+            "ledger": ledger_text(spec),  # how δ was spent, refinement levels included
             "settle_band": spec.criteria.settle_band,
             "settle_within_min": spec.criteria.settle_within,
             "step_inc_deg": math.degrees(spec.nominal["step_inc"])

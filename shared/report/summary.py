@@ -411,15 +411,15 @@ def plot_map(data: Certificate, fid: str, ctrl: str, path: Path) -> Path:
         ax.set_yticks([])
     spec = data.spec
     if spec.refine.levels:
-        what = f"verdict per leaf, refined up to {spec.refine.levels} levels"
-        per = f"{spec.n_cert_at(0)}–{spec.n_cert_at(spec.refine.levels)} samples to certify a leaf"
+        what = f"verdict per leaf, {spec.refine.levels} levels"
+        per = f"N = {spec.n_cert_at(0)}–{spec.n_cert_at(spec.refine.levels)}"
     else:
         what, per = "verdict per cell", f"{spec.samples_per_cell} samples per cell"
     ax.set_title(
         f"{spec.name}: {fid.upper()} × {ctrl.upper()} — {what} (failures/samples)\n"
-        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g} (whole certificate), "
+        f"ε = {spec.certify.epsilon:g}, δ = {spec.certify.delta:g} for the certificate, "
         f"{per}, seed {spec.seed}",
-        fontsize=10,
+        fontsize=9.5,
     )
     ax.legend(
         handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False

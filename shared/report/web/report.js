@@ -12,8 +12,8 @@
   h("h1", {}, app, `Certificate report: ${J.name}`);
   h("p", { class: "meta" }, app,
     `job ${J.job_id} · seed ${J.seed} · spec sha256 ${J.sha256.slice(0, 16)}… · bpicert ${J.bpicert} · ` +
-    `ε = ${fmt(J.epsilon)}, δ = ${fmt(J.delta)} over ${J.n_cells} cells (δ_cell = ${fmt(J.delta_cell, 3)}, ` +
-    `${J.samples_per_cell} samples per cell, ${J.n_required} needed to certify)`);
+    (J.ledger || `ε = ${fmt(J.epsilon)}, δ = ${fmt(J.delta)} over ${J.n_cells} cells (δ_cell = ` +
+      `${fmt(J.delta_cell, 3)}, ${J.samples_per_cell} samples per cell, ${J.n_required} needed to certify)`));
 
   // ---- verdict counts ---------------------------------------------------------------------
   BP.table(app, ["fidelity", "controller", "certified", "violated", "inconclusive", "LMI-certified", "certified cells"],
