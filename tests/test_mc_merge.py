@@ -115,11 +115,12 @@ def _job(tmp: Path, cells: int, n: int, chunk: int, levels: int = 0):
     """The spec, its unit results on disk, and (refined) the in-process certificate."""
     spec = parse_spec(SPEC.format(cells=cells, n=n, chunk=chunk, levels=levels))
     store = OnDisk(tmp)
-    ids = [u.unit_id for u in plan_units(spec)]
     cert = None
     if levels:  # the units the refinement asked for, as run_local ran them
-        ids = []
+        ids: list[str] = []
         cert = run_local(spec, progress=lambda u, done, total: ids.append(u.unit_id))
+    else:
+        ids = [u.unit_id for u in plan_units(spec)]
     for uid in ids:
         store.put(uid, compute_unit(spec, uid))
     return spec, store, cert

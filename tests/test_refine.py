@@ -467,6 +467,19 @@ def test_merge_refuses_missing_and_foreign_units(refined) -> None:
         merge_units(spec, {**results, "lmi/c000/bpi/delay-margin": results[deep]})
 
 
+def test_a_refined_job_has_no_plan_fixed_at_submit() -> None:
+    """plan_units/plan_groups refuse it in one line (a service that plans up front thus
+    refuses it at submit); its first units are the grid cells' probes."""
+    spec = _spec()
+    for plan in (work.plan_units, work.plan_groups):
+        with pytest.raises(SpecError) as info:
+            plan(spec)
+        assert info.value.field == "refine.levels" and "run_local" in info.value.allowed
+    first = [u.unit_id for u in work.first_units(spec)]
+    assert first[:2] == ["sim/c000/lfm/bpi/s0:0-16", "sim/c000/lfm/pi/s0:0-16"]
+    assert len(first) == 4 * 2
+
+
 def test_levels_zero_is_the_grid(refined) -> None:
     """levels = 0: today's units, every cell sampled to N (no probe, no early stop)."""
     spec = _spec(levels=0)

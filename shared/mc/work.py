@@ -43,6 +43,7 @@ __all__ = [
     "UnitGroup",
     "plan_groups",
     "plan_units",
+    "first_units",
     "unit_of",
     "sim_unit",
     "lmi_unit",
@@ -185,8 +186,9 @@ def plan_groups(spec: JobSpec) -> list[UnitGroup]:
         raise SpecError(
             "refine.levels",
             spec.refine.levels,
-            "0 for a plan fixed at submit; a refined job starts from plan_units(spec) and "
-            "grows by its refinement rule",
+            "0 for a plan fixed at submit: a refined job grows by its refinement rule as "
+            "results come (it runs in one process, run_local, until the service plans "
+            "units as cells are decided)",
         )
     groups = [
         _sim_group(spec, cell, fid, ctrl)
@@ -202,15 +204,11 @@ def plan_units(spec: JobSpec) -> list[Unit]:
     """Every unit of the job in a deterministic order (cells, fidelities, controllers,
     chunks; then the LMI batches): the expansion of :func:`plan_groups`.
 
-    For a refined job: the units known at submit, the probe of every grid cell × map
-    (what follows is decided by the results, :class:`bpicert.shared.mc.refine.MapTree`).
+    Only for jobs without refinement: a refined job has no plan fixed at submit (a
+    :class:`SpecError` on ``refine.levels`` says so, which is also how a service that
+    plans jobs up front refuses one); it starts from :func:`first_units`.
     """
-    if not spec.refine.levels:
-        return [u for g in plan_groups(spec) for u in g.units()]
-    out = []
-    for (_, fid, ctrl), tree in job_trees(spec).items():
-        out += [sim_unit(spec, c, fid, ctrl, a, b) for c, a, b in tree.take(eager=True)]
-    return out
+    return [u for g in plan_groups(spec) for u in g.units()]
 
 
 def job_trees(spec: JobSpec) -> dict[tuple[int, str, str], MapTree]:
@@ -246,6 +244,15 @@ def lmi_units(
         (p, lmi_unit(spec, first[p], p.controller, p.notion))
         for p in sorted(first, key=_problem_key)
     ]
+
+
+def first_units(spec: JobSpec) -> list[Unit]:
+    """A refined job's units known before any result: every grid cell × map's probe
+    (what follows is decided by the results, :class:`bpicert.shared.mc.refine.MapTree`)."""
+    out = []
+    for (_, fid, ctrl), tree in job_trees(spec).items():
+        out += [sim_unit(spec, c, fid, ctrl, a, b) for c, a, b in tree.take(eager=True)]
+    return out
 
 
 def sim_unit(spec: JobSpec, cell: Cell, fid: str, ctrl: str, start: int, stop: int) -> Unit:
