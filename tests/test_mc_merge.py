@@ -119,18 +119,31 @@ def _job(tmp: Path, cells: int, n: int, chunk: int, levels: int = 0):
     if levels:  # the units the refinement asked for, as run_local ran them
         ids: list[str] = []
         cert = run_local(spec, progress=lambda u, done, total: ids.append(u.unit_id))
-    else:
-        ids = [u.unit_id for u in plan_units(spec)]
-    for uid in ids:
-        store.put(uid, compute_unit(spec, uid))
+        for uid in ids:
+            store.put(uid, compute_unit(spec, uid))
+        return spec, store, cert
+    # one-sample units: each cell × map computed once as one unit of a chunk = n job and
+    # sliced (a unit's table is the same whatever the chunking, test_mc_pipeline.py)
+    whole = parse_spec(SPEC.format(cells=cells, n=n, chunk=n, levels=0))
+    tables = {
+        (u.cell, u.fidelity, u.controller): compute_unit(whole, u.unit_id)
+        for u in plan_units(whole)
+    }
+    for u in plan_units(spec):
+        store.put(u.unit_id, tables[u.cell, u.fidelity, u.controller].slice(u.start, 1))
     return spec, store, cert
 
 
 @pytest.mark.parametrize("scale", [1, 10])
-def test_merge_reads_each_unit_a_fixed_number_of_times_and_holds_few(tmp_path, scale) -> None:
-    """200 and 2,000 one-sample units: the same reads per unit and the same peak."""
-    spec, store, _ = _job(tmp_path, cells=2, n=50 * scale, chunk=1)
-    assert len(store) == 2 * 2 * 50 * scale
+def test_merge_reads_each_unit_a_fixed_number_of_times_and_holds_few(
+    tmp_path, scale, monkeypatch
+) -> None:
+    """100 and 1,000 one-sample units: the same reads per unit and the same peak."""
+    import bpicert.shared.mc.merge as merge
+
+    monkeypatch.setattr(merge, "SAMPLE_ROW_GROUP", 40)  # several row groups even here
+    spec, store, _ = _job(tmp_path, cells=2, n=25 * scale, chunk=1)
+    assert len(store) == 2 * 2 * 25 * scale
     cert = merge_units(spec, store, stream=True)
     # the aggregates: one pass, plus one read per violated cell for its worst sample
     violated = int((cert.regions.column("verdict").to_numpy(zero_copy_only=False)
@@ -139,11 +152,12 @@ def test_merge_reads_each_unit_a_fixed_number_of_times_and_holds_few(tmp_path, s
     before = dict(store.reads)
     out = write_certificate(cert, tmp_path / "cert", job_id="j")
     assert all(store.reads[u] - before.get(u, 0) == 1 for u in store.ids)  # the samples
-    assert store.peak <= 3, store.peak  # never the job's tables at once
+    assert store.peak <= 3 + 40, store.peak  # a row group's units, never the job's
     back = read_certificate(out)
     assert back.n_samples == len(store) and back.regions_df.n.sum() == len(store)
-    # row groups, not one block: the writer was fed batch by batch
-    assert pq.ParquetFile(out / "samples.parquet").metadata.num_row_groups == len(store)
+    # row groups of about SAMPLE_ROW_GROUP rows: not one block, not one per unit
+    groups = pq.ParquetFile(out / "samples.parquet").metadata.num_row_groups
+    assert groups == -(-len(store) // 40)
     # the streamed certificate is the in-memory one
     assert tables_equal(back, merge_units(spec, {u: store[u] for u in store.ids}))
 

@@ -391,8 +391,23 @@ def _row(spec, f: _Fed, node: Node, fails, results, by_problem, param_cols) -> d
 
 
 def _sample_batches(rep: _Replay, results, schema: pa.Schema) -> Iterator[pa.RecordBatch]:
-    """The samples in certificate order: per tree, its leaves depth first, each leaf's
-    samples by position in its sequence."""
+    """The samples in certificate order, in batches of about :data:`SAMPLE_ROW_GROUP`
+    rows (a batch per unit would make a Parquet row group per unit: one-row units write
+    100× slower)."""
+    held: list[pa.RecordBatch] = []
+    rows = 0
+    for batch in _tree_batches(rep, results, schema):
+        held.append(batch)
+        rows += batch.num_rows
+        if rows >= SAMPLE_ROW_GROUP:
+            yield from pa.Table.from_batches(held, schema).combine_chunks().to_batches()
+            held, rows = [], 0
+    if held:
+        yield from pa.Table.from_batches(held, schema).combine_chunks().to_batches()
+
+
+def _tree_batches(rep: _Replay, results, schema: pa.Schema) -> Iterator[pa.RecordBatch]:
+    """Per tree, its leaves depth first, each leaf's samples by position in its sequence."""
     for f in rep.fed:
         leaves = list(f.tree.leaves())
         root = f.tree.root
