@@ -133,8 +133,8 @@ def test_refinement_ledger_at_the_edge_of_the_guarantee() -> None:
     rate = _rate(_everywhere, RUNS)
     # the guarantee: P(any wrongly certified leaf) ≤ δ (with the sampling slack of RUNS)
     assert rate <= _upper(RUNS), rate
-    # and the bound is nearly tight here (about 0.16 of 0.25 observed), so a broken
-    # ledger shows (next test)
+    # and the bound is nearly tight here (0.175 of 0.25 observed), so a broken ledger
+    # shows (next test)
     assert rate > 0.4 * DELTA, rate
 
 
