@@ -133,10 +133,15 @@ def _codes(table: pa.Table, col: str, values: list[str]) -> np.ndarray:
 
 
 def check_certificate(cert: Certificate) -> None:
-    """Raise :class:`IntegrityError` on the first value of ``cert`` that cannot be right."""
+    """Raise :class:`IntegrityError` on the first value of ``cert`` that cannot be right.
+
+    Samples still streaming (``merge_units(..., stream=True)``: a writer that must not
+    hold the whole job) are not checked here; the reader checks them like any other.
+    """
     c = _Checker(cert)
     leaves = _check_regions(c)
-    _check_samples(c, leaves)
+    if isinstance(cert.samples, pa.Table):
+        _check_samples(c, leaves)
     _check_lmi(c)
 
 
