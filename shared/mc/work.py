@@ -4,11 +4,17 @@ A *sim* unit is (cell, fidelity, controller, chunk of the cell's samples), id
 ``sim/c007/lfm/bpi/k00``; an *lmi* unit is a batch of the job's distinct LMI problems,
 id ``lmi/b000``. :func:`compute_unit` depends only on the spec and the unit id, so any
 process computes the same table for it (LMI solve times aside).
+
+A job is planned compactly as :class:`UnitGroup` runs (:func:`plan_groups`): one per
+cell × fidelity × controller (its sample chunks) plus one for the LMI batches, so a
+million-unit job is a few hundred groups, and :func:`plan_units` is their expansion.
+A unit id parses back to its group and index in O(1) (:func:`unit_of`).
 """
 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +27,17 @@ from bpicert.shared.mc.lmicells import LmiProblem, is_delay_notion, lmi_problems
 from bpicert.shared.mc.sampling import cell_samples, parameter_columns, to_batch
 from bpicert.shared.mc.spec import FIDELITY_COST, JobSpec
 
-__all__ = ["Unit", "plan_units", "compute_unit", "cells_of", "problems_of", "sim_options"]
+__all__ = [
+    "Unit",
+    "UnitGroup",
+    "plan_groups",
+    "plan_units",
+    "unit_of",
+    "compute_unit",
+    "cells_of",
+    "problems_of",
+    "sim_options",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,11 +68,14 @@ def _memo(spec: JobSpec, key: str, make):
     return cache[key]
 
 
+def _cells(spec: JobSpec) -> tuple[Cell, ...]:
+    # the memoised tuple itself: the per-unit path must not copy it
+    return _memo(spec, "cells", lambda: tuple(region_cells(dict(spec.envelope), spec.regions)))
+
+
 def cells_of(spec: JobSpec) -> list[Cell]:
     """The job's cells in flat-index order."""
-    return list(
-        _memo(spec, "cells", lambda: tuple(region_cells(dict(spec.envelope), spec.regions)))
-    )
+    return list(_cells(spec))
 
 
 def problems_of(spec: JobSpec) -> list[LmiProblem]:
@@ -64,44 +83,134 @@ def problems_of(spec: JobSpec) -> list[LmiProblem]:
     return list(_memo(spec, "problems", lambda: tuple(lmi_problems(spec, cells_of(spec)))))
 
 
+@dataclass(frozen=True, slots=True)
+class UnitGroup:
+    """A run of consecutive units that differ only in their index ``k``.
+
+    Unit ``k`` (``0 <= k < count``) has id ``f"{id_prefix}{k:0{id_width}d}"`` and covers
+    items ``[k·per_unit, min((k+1)·per_unit, items))``: samples of one cell × fidelity ×
+    controller (kind ``sim``) or LMI problems (kind ``lmi``). ``cost_per_item`` is the
+    relative cost of one item (output steps × fidelity cost, or one LMI problem).
+    """
+
+    kind: str
+    id_prefix: str
+    id_width: int
+    count: int
+    items: int
+    per_unit: int
+    cost_per_item: float
+    cell: int = -1
+    fidelity: str = ""
+    controller: str = ""
+
+    @property
+    def n_samples(self) -> int:
+        """Samples over all the group's units (0 for LMI batches)."""
+        return self.items if self.kind == "sim" else 0
+
+    def unit_id(self, k: int) -> str:
+        return f"{self.id_prefix}{k:0{self.id_width}d}"
+
+    def unit(self, k: int) -> Unit:
+        """Unit ``k`` of the group (``IndexError`` outside ``[0, count)``)."""
+        if not 0 <= k < self.count:
+            raise IndexError(f"unit {k} of a {self.count}-unit group")
+        start = k * self.per_unit
+        stop = min(start + self.per_unit, self.items)
+        if self.kind == "lmi":
+            idx = tuple(range(start, stop))
+            return Unit(self.unit_id(k), "lmi", 0, self.cost_per_item * len(idx), problems=idx)
+        return Unit(
+            unit_id=self.unit_id(k),
+            kind="sim",
+            n_samples=stop - start,
+            cost=(stop - start) * self.cost_per_item,
+            cell=self.cell,
+            fidelity=self.fidelity,
+            controller=self.controller,
+            start=start,
+            stop=stop,
+        )
+
+    def units(self) -> Iterator[Unit]:
+        return (self.unit(k) for k in range(self.count))
+
+
+def _sim_group(spec: JobSpec, cell: Cell, fid: str, ctrl: str) -> UnitGroup:
+    n, chunk = spec.samples_per_cell, spec.certify.chunk
+    return UnitGroup(
+        kind="sim",
+        id_prefix=f"sim/{cell.cell_id}/{fid}/{ctrl}/k",
+        id_width=2,
+        count=-(-n // chunk),
+        items=n,
+        per_unit=chunk,
+        cost_per_item=spec.horizon / spec.dt_out * FIDELITY_COST[fid],
+        cell=cell.index,
+        fidelity=fid,
+        controller=ctrl,
+    )
+
+
+def _lmi_group(spec: JobSpec) -> UnitGroup:
+    n, b = len(problems_of(spec)), spec.lmi.batch
+    return UnitGroup("lmi", "lmi/b", 3, -(-n // b), n, b, _LMI_COST)
+
+
+def plan_groups(spec: JobSpec) -> list[UnitGroup]:
+    """The job's units as groups, in plan order (cells, fidelities, controllers; then the
+    LMI batches). Groups with no unit are left out, so there are at most cells ×
+    fidelities × controllers + 1 groups, whatever the number of units."""
+    groups = [
+        _sim_group(spec, cell, fid, ctrl)
+        for cell in cells_of(spec)
+        for fid in spec.fidelity
+        for ctrl in spec.controller
+    ]
+    groups.append(_lmi_group(spec))
+    return [g for g in groups if g.count]
+
+
 def plan_units(spec: JobSpec) -> list[Unit]:
     """Every unit of the job in a deterministic order (cells, fidelities, controllers,
-    chunks; then the LMI batches)."""
-    units: list[Unit] = []
-    n = spec.samples_per_cell
-    chunk = spec.certify.chunk
-    steps = spec.horizon / spec.dt_out
-    for cell in cells_of(spec):
-        for fid in spec.fidelity:
-            for ctrl in spec.controller:
-                for k, start in enumerate(range(0, n, chunk)):
-                    stop = min(start + chunk, n)
-                    units.append(
-                        Unit(
-                            unit_id=f"sim/{cell.cell_id}/{fid}/{ctrl}/k{k:02d}",
-                            kind="sim",
-                            n_samples=stop - start,
-                            cost=(stop - start) * steps * FIDELITY_COST[fid],
-                            cell=cell.index,
-                            fidelity=fid,
-                            controller=ctrl,
-                            start=start,
-                            stop=stop,
-                        )
-                    )
-    probs = problems_of(spec)
-    b = spec.lmi.batch
-    for j, first in enumerate(range(0, len(probs), b)):
-        idx = tuple(range(first, min(first + b, len(probs))))
-        units.append(Unit(f"lmi/b{j:03d}", "lmi", 0, _LMI_COST * len(idx), problems=idx))
-    return units
+    chunks; then the LMI batches): the expansion of :func:`plan_groups`."""
+    return [u for g in plan_groups(spec) for u in g.units()]
 
 
-def _unit(spec: JobSpec, unit_id: str) -> Unit:
-    for u in plan_units(spec):
-        if u.unit_id == unit_id:
-            return u
-    raise SpecError("unit_id", unit_id, f"not a unit of job {spec.name!r} (see plan_units)")
+def _bad_unit(spec: JobSpec, unit_id: str) -> SpecError:
+    return SpecError("unit_id", unit_id, f"not a unit of job {spec.name!r} (see plan_units)")
+
+
+def unit_of(spec: JobSpec, unit_id: str) -> Unit:
+    """The unit with this id, found by parsing the id (O(1) in the job's size).
+
+    Raises :class:`SpecError` on field ``unit_id`` for an id that is not in the plan
+    (including non-canonical spellings such as ``k0`` for ``k00``).
+    """
+    parts = unit_id.split("/")
+    try:
+        if len(parts) == 5 and parts[0] == "sim" and parts[1][:1] == "c":
+            _, cell_id, fid, ctrl, chunk = parts
+            cells = _cells(spec)
+            cell = int(cell_id[1:])
+            if (
+                fid not in spec.fidelity
+                or ctrl not in spec.controller
+                or not 0 <= cell < len(cells)
+            ):
+                raise _bad_unit(spec, unit_id)
+            group, k = _sim_group(spec, cells[cell], fid, ctrl), chunk[1:]
+        elif len(parts) == 2 and parts[0] == "lmi":
+            group, k = _lmi_group(spec), parts[1][1:]
+        else:
+            raise _bad_unit(spec, unit_id)
+        unit = group.unit(int(k))
+    except (ValueError, IndexError):
+        raise _bad_unit(spec, unit_id) from None
+    if unit.unit_id != unit_id:  # "k0", "k+1", "c7": not the canonical spelling
+        raise _bad_unit(spec, unit_id)
+    return unit
 
 
 def sim_options(spec: JobSpec, controller: str):
@@ -126,7 +235,7 @@ def compute_unit(spec: JobSpec, unit_id: str) -> pa.Table:
     parameters, the metrics, passed, failed_criterion, severity); an lmi unit one row
     per LMI problem. An unknown id is a :class:`SpecError`.
     """
-    unit = _unit(spec, unit_id)
+    unit = unit_of(spec, unit_id)
     if unit.kind == "lmi":
         return _compute_lmi(spec, unit)
     return _compute_sim(spec, unit)
@@ -143,7 +252,7 @@ def simulate_metrics(spec: JobSpec, fidelity: str, controller: str, params: dict
 
 
 def _compute_sim(spec: JobSpec, unit: Unit) -> pa.Table:
-    cell = cells_of(spec)[unit.cell]
+    cell = _cells(spec)[unit.cell]
     params = cell_samples(spec, cell, unit.start, unit.stop)
     cols = simulate_metrics(spec, unit.fidelity, unit.controller, params)
     passed, failed, severity = evaluate(cols, spec.criteria)
