@@ -1,88 +1,126 @@
 """The aggregator daemon: persist unit results, acknowledge, and write certificates.
 
-A result is persisted under ``ROOT/.partial/<job-id>/<unit-id>.arrow`` (temp file, fsync,
-rename, fsync of the directory) *before* it is acknowledged, so an acknowledged result
-survives a crash. The first result per (job, unit) wins; later ones — a worker that was
-stopped past its lease, a retry after a lost ack — are counted and dropped. After
-persisting, a notifier thread reports ``unit-done`` to the coordinator (retrying while
-it is away); when the coordinator answers that the job is complete, the merge thread
-merges every unit with the pipeline, writes the certificate atomically to
-``ROOT/<job-id>/`` and reports ``job-done``. On restart everything under ``.partial`` is
-re-announced (idempotent on the coordinator's side), so no persisted result is lost.
+Results arrive in messages of one or more units (a worker batches what it computed
+while its previous message was in flight). The serving thread takes every message
+waiting, appends their results to their jobs' segment logs
+(:mod:`~bpicert.services.segments`), fsyncs each touched log once and only then
+acknowledges them all: an acknowledged result survives a crash, and a thousand results
+cost one fsync. The first result per (job, unit) wins; later ones — a worker stopped
+past its lease, a retry after a lost acknowledgement — are counted and dropped. A
+notifier thread reports the persisted units to the coordinator in batches
+(``units-done``, retried while it is away); when the coordinator answers that a job is
+complete, the merge thread merges every unit with the pipeline, writes the certificate
+atomically to ``ROOT/<job-id>/`` and reports ``job-done``. On restart every job's log is
+checked and re-announced (idempotent on the coordinator's side), so no persisted
+result is lost.
 """
 
 from __future__ import annotations
 
-import os
 import queue
 import secrets
 import shutil
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-from urllib.parse import quote, unquote
 
 from bpicert.services import messages as m
 from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox, Rejected, Unavailable, payload_bytes, request_retry
-from bpicert.shared.mc.certificate import fsync_path
+from bpicert.services.segments import SegmentLog
+from bpicert.services.states import FINAL_JOB_STATES
+from bpicert.shared.errors import BpicertError
 
 if TYPE_CHECKING:
     import zenoh
 
 __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 
-
 #: decoded results held in memory for their job's merge, over all jobs
 MAX_HELD_BYTES = 1 << 30
+#: result messages persisted (and fsynced) together, and their bytes
+BATCH_MESSAGES = 64
+BATCH_BYTES = 128 << 20
 
 
 class _Held:
-    """Decoded results kept for their job's merge, within a byte budget (not locked:
-    the aggregator calls it under its own lock)."""
+    """Decoded result tables kept for their job's merge, within a byte budget; a job
+    that went over it is merged from its log instead (not locked: the aggregator calls
+    it under its own lock)."""
 
     def __init__(self, budget: int) -> None:
         self.budget = budget
         self.bytes = 0
-        self.jobs: dict[str, dict[str, tuple[Any, int]]] = {}
+        self.jobs: dict[str, list[tuple[list[tuple[str, int]], Any]]] = {}
+        self.spilled: set[str] = set()
 
-    def put(self, job_id: str, unit_id: str, table: Any, size: int) -> None:
-        if self.bytes + size <= self.budget:
-            self.jobs.setdefault(job_id, {})[unit_id] = (table, size)
-            self.bytes += size
+    def put(self, job_id: str, units: list[tuple[str, int]], table: Any) -> None:
+        if job_id in self.spilled:
+            return
+        if self.bytes + table.nbytes > self.budget:
+            self._free(job_id)
+            self.spilled.add(job_id)
+            return
+        self.jobs.setdefault(job_id, []).append((units, table))
+        self.bytes += table.nbytes
 
-    def drop(self, job_id: str, unit_id: str) -> None:
-        _, size = self.jobs.get(job_id, {}).pop(unit_id, (None, 0))
-        self.bytes -= size
+    def _free(self, job_id: str) -> None:
+        for _, table in self.jobs.pop(job_id, []):
+            self.bytes -= table.nbytes
 
-    def take(self, job_id: str) -> dict[str, Any]:
-        held = self.jobs.pop(job_id, {})
-        self.bytes -= sum(size for _, size in held.values())
-        return {unit_id: table for unit_id, (table, _) in held.items()}
+    def drop(self, job_id: str) -> None:
+        self._free(job_id)
+        self.spilled.discard(job_id)
+
+    def take(self, job_id: str) -> list[tuple[list[tuple[str, int]], Any]] | None:
+        """The job's records, or None when they must be read from its log."""
+        spilled = job_id in self.spilled
+        records = self.jobs.get(job_id, [])
+        self.drop(job_id)
+        return None if spilled else records
+
+
+class _Notices:
+    """What the notifier tells the coordinator, in order; consecutive completions of one
+    job come out as one list."""
+
+    def __init__(self) -> None:
+        self.items: deque[tuple[str, list[str]] | m.Message | None] = deque()
+        self.cond = threading.Condition()
+
+    def put(self, item: tuple[str, list[str]] | m.Message | None) -> None:
+        with self.cond:
+            self.items.append(item)
+            self.cond.notify()
+
+    def get(self, limit: int) -> tuple[str, list[str]] | m.Message | None:
+        with self.cond:
+            while not self.items:
+                self.cond.wait()
+            item = self.items.popleft()
+            if not isinstance(item, tuple):
+                return item
+            job_id, units = item[0], list(item[1])
+            while self.items and len(units) < limit:
+                nxt = self.items[0]
+                if not isinstance(nxt, tuple) or nxt[0] != job_id:
+                    break
+                self.items.popleft()
+                units.extend(nxt[1])
+            if len(units) > limit:
+                self.items.appendleft((job_id, units[limit:]))
+                units = units[:limit]
+            return job_id, units
 
 
 @dataclass(frozen=True)
 class AggregatorOptions:
     out: Path
-
-
-def _unit_file(job_dir: Path, unit_id: str) -> Path:
-    """One flat file per unit: the path-like unit id, percent-encoded (reversible)."""
-    return job_dir / f"{quote(unit_id, safe='')}.arrow"
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_path(path.parent)
 
 
 def _warm_imports() -> None:
@@ -111,21 +149,24 @@ class Aggregator:
         self.session = session
         self.log = log
         self.inbox = Inbox(session, log)
-        self.notices: queue.Queue[m.Message | None] = queue.Queue()
+        self.notices = _Notices()
         self.merges: queue.Queue[tuple[str, str] | None] = queue.Queue()
+        self.lock = threading.Lock()
+        # guarded by the lock: the serving thread appends, the others close and merge
+        self.logs: dict[str, SegmentLog] = {}
+        self.seen: dict[str, set[str]] = {}  # units persisted per job: the first one wins
         self.closed_jobs: set[str] = set()  # done/failed/canceled: further results dropped
         self.merging: set[str] = set()
-        # decoded results kept for the merge (zero-copy views of the received bytes), so
-        # completing a job does not read back and decode what was just written; bounded,
-        # and after a restart the merge reads the files instead
         self.held = _Held(MAX_HELD_BYTES)
-        self.lock = threading.Lock()
-        self.stats = {"received": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
+        self.stats = {"messages": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
 
     # -- results (serving thread) -------------------------------------------------------
-    def _result(self, data: bytes, query: Any) -> bytes:
-        self.stats["received"] += 1
+    def _accept(self, query: Any) -> tuple[m.ResultAck, dict[str, list[str]], set[str]]:
+        """Validate one result message and append its new results to their logs (not yet
+        durable). Returns the acknowledgement, the new units per job and the jobs touched.
+        A bad message raises :class:`MessageError` and changes nothing."""
+        self.stats["messages"] += 1
         try:
             header = m.decode(
                 payload_bytes(query.attachment, m.MAX_HEADER_BYTES),
@@ -135,47 +176,126 @@ class Aggregator:
         except m.MessageError as exc:
             self.stats["rejected"] += 1
             raise m.MessageError(f"header.{exc.field}", exc.what) from exc
-        log = self.log.bind(
-            job_id=header.job_id,
-            unit_id=header.unit_id,
-            lease_id=header.lease_id,
-            worker_id=header.worker_id,
-        )
-        job_dir = self.partial / header.job_id
-        path = _unit_file(job_dir, header.unit_id)
-        with self.lock:
-            closed = header.job_id in self.closed_jobs
-        if closed or path.exists() or (self.root / header.job_id).exists():
-            self.stats["duplicates"] += 1
-            log.info("result-duplicate", duplicates=self.stats["duplicates"])
-            return m.Ack(duplicate=True).to_bytes()
-        try:
-            table = m.decode_table(data)
-        except m.MessageError:
+        data = payload_bytes(query.payload, m.MAX_RESULT_BYTES)
+        if sum(p.size for p in header.parts) != len(data):
             self.stats["rejected"] += 1
-            raise
-        job_dir.mkdir(exist_ok=True)
-        _write_atomic(path, data)
-        self.stats["persisted"] += 1
+            raise m.MessageError("header.parts", f"sizes do not add up to {len(data)} bytes")
+        if sum(len(p.units) for p in header.parts) > m.MAX_UNITS_PER_MESSAGE:
+            self.stats["rejected"] += 1
+            raise m.MessageError("header.parts", f"more than {m.MAX_UNITS_PER_MESSAGE} units")
+        decoded = []
+        at = 0
+        for i, part in enumerate(header.parts):
+            chunk = memoryview(data)[at : at + part.size]
+            at += part.size
+            try:
+                table = m.decode_table(chunk)
+            except m.MessageError as exc:
+                self.stats["rejected"] += 1
+                raise m.MessageError(f"parts[{i}].{exc.field}", exc.what) from exc
+            rows = sum(u.rows for u in part.units)
+            if rows != table.num_rows:
+                self.stats["rejected"] += 1
+                raise m.MessageError(
+                    f"parts[{i}].units", f"{rows} rows listed, the table has {table.num_rows}"
+                )
+            decoded.append((part, chunk, table))
+        new: dict[str, list[str]] = {}
+        touched: set[str] = set()
+        duplicates = 0
+        for part, chunk, table in decoded:
+            job_id = part.job_id
+            with self.lock:
+                closed = job_id in self.closed_jobs or (self.root / job_id).exists()
+                seen = self.seen.setdefault(job_id, set())
+                fresh = [u for u in part.units if not closed and u.unit_id not in seen]
+                for u in part.units:
+                    if closed or u.unit_id in seen:
+                        duplicates += 1
+                        self.log.info(
+                            "result-duplicate",
+                            job_id=job_id,
+                            unit_id=u.unit_id,
+                            lease_id=u.lease_id,
+                            worker_id=header.worker_id,
+                        )
+                if not fresh:
+                    continue
+                units = [(u.unit_id, u.rows) for u in part.units]
+                log = self.logs.get(job_id)
+                if log is None:
+                    log = self.logs[job_id] = SegmentLog(self.partial / job_id)
+                log.append(units, chunk)
+                seen.update(u.unit_id for u in fresh)
+                self.held.put(job_id, units, table)
+            touched.add(job_id)
+            new.setdefault(job_id, []).extend(u.unit_id for u in fresh)
+        persisted = sum(len(v) for v in new.values())
+        self.stats["persisted"] += persisted
+        self.stats["duplicates"] += duplicates
+        return m.ResultAck(persisted=persisted, duplicates=duplicates), new, touched
+
+    def _serve_batch(self, first: tuple[str, Any]) -> None:
+        """Persist every result message waiting (with ``first``), one fsync per job log,
+        then acknowledge them and queue their completions."""
+        batch = [first]
+        size = len(first[1].payload or b"")
+        while len(batch) < BATCH_MESSAGES and size < BATCH_BYTES:
+            item = self.inbox.next_nowait()
+            if item is None:
+                break
+            batch.append(item)
+            size += len(item[1].payload or b"")
+        accepted: list[tuple[Any, m.ResultAck, dict[str, list[str]]]] = []
+        touched: set[str] = set()
+        for _name, query in batch:
+            try:
+                ack, new, jobs = self._accept(query)
+            except (m.MessageError, BpicertError) as exc:
+                self.log.warning("rejected", kind="result", error=str(exc)[:500])
+                self.inbox.reply_error(query, exc)
+                continue
+            except Exception as exc:  # a bug must cost one reply, not the daemon
+                self.log.error("handler-crash", kind="result", error=repr(exc)[:500])
+                self.inbox.reply_error(query, f"internal error: {exc!r}"[:500])
+                continue
+            accepted.append((query, ack, new))
+            touched |= jobs
+        t0 = time.perf_counter()
         with self.lock:
-            if header.job_id not in self.closed_jobs:
-                self.held.put(header.job_id, header.unit_id, table, len(data))
-        log.info("result-persisted", rows=table.num_rows, bytes=len(data))
-        self.notices.put(
-            m.UnitDone(
-                job_id=header.job_id,
-                unit_id=header.unit_id,
-                rows=table.num_rows,
-                lease_id=header.lease_id,
-                worker_id=header.worker_id,
+            for job_id in touched:
+                log = self.logs.get(job_id)
+                if log is not None:
+                    log.sync()
+        synced = time.perf_counter() - t0
+        n = 0
+        for query, ack, new in accepted:
+            self.inbox.reply(query, ack.to_bytes())
+            for job_id, units in new.items():
+                if units:
+                    self.notices.put((job_id, units))
+                    n += len(units)
+        if accepted:
+            self.log.info(
+                "results-persisted",
+                messages=len(accepted),
+                units=n,
+                jobs=sorted(touched),
+                fsync_ms=round(synced * 1e3, 2),
             )
-        )
-        return m.Ack(duplicate=False).to_bytes()
 
     # -- coordinator notices (notifier thread) ------------------------------------------
+    def _next_notice(self) -> m.Message | None:
+        """The next message for the coordinator: waiting completions of one job merged
+        into one ``units-done`` (up to the message limit)."""
+        item = self.notices.get(m.MAX_HELD)
+        if not isinstance(item, tuple):
+            return item
+        return m.UnitsDone(job_id=item[0], units=tuple(item[1]))
+
     def _notify_loop(self, stop: threading.Event) -> None:
         while True:
-            msg = self.notices.get()
+            msg = self._next_notice()
             if msg is None:
                 return
             job_id = msg.job_id  # type: ignore[attr-defined]
@@ -193,19 +313,14 @@ class Aggregator:
                 return  # stopping; the restart re-announces from disk
             except Rejected as exc:
                 self.log.error("done-rejected", job_id=job_id, error=str(exc)[:300])
-                unknown = str(exc).startswith(("job_id: unknown job", "unit_id: job"))
-                if isinstance(msg, m.UnitDone) and unknown:
-                    # the coordinator does not know this job/unit: it can never count,
-                    # so it must not sit in .partial forever
-                    _unit_file(self.partial / job_id, msg.unit_id).unlink(missing_ok=True)
-                    with self.lock:
-                        self.held.drop(job_id, msg.unit_id)
+                if str(exc).startswith("job_id: unknown job"):
+                    # the coordinator does not know this job: it can never count, so its
+                    # results must not sit in .partial forever
+                    self._close_job(job_id, "unknown")
                 continue
-            if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in (
-                "done",
-                "failed",
-                "canceled",
-            ):
+            if reply.unknown:
+                self.log.error("units-unknown", job_id=job_id, units=list(reply.unknown[:20]))
+            if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in FINAL_JOB_STATES:
                 self._close_job(job_id, reply.state)
             elif reply.complete and reply.spec is not None:
                 with self.lock:
@@ -214,14 +329,14 @@ class Aggregator:
                 if start:
                     self.merges.put((job_id, reply.spec))
 
-    def _release_held(self, job_id: str) -> dict[str, Any]:
-        with self.lock:
-            return self.held.take(job_id)
-
     def _close_job(self, job_id: str, state: str) -> None:
         with self.lock:
             self.closed_jobs.add(job_id)
-        self._release_held(job_id)
+            log = self.logs.pop(job_id, None)
+            if log is not None:
+                log.close()
+            self.seen.pop(job_id, None)
+            self.held.drop(job_id)
         shutil.rmtree(self.partial / job_id, ignore_errors=True)
         self.log.info("job-closed", job_id=job_id, state=state)
 
@@ -247,6 +362,20 @@ class Aggregator:
                 continue
             self.notices.put(m.JobDone(job_id=job_id, certificate=str(path)))
 
+    def _records(self, job_id: str) -> list[tuple[list[tuple[str, int]], Any]]:
+        """The job's results as (units, table) in arrival order: held ones, or its log."""
+        with self.lock:
+            held = self.held.take(job_id)
+            log = self.logs.get(job_id)
+            if log is not None:
+                log.sync()
+        if held is not None:
+            return held
+        out = []
+        for units, payload in SegmentLog(self.partial / job_id).records():
+            out.append((units, m.decode_table(payload)))
+        return out
+
     def _merge(self, job_id: str, spec_text: str) -> Path:
         import pyarrow as pa
 
@@ -262,15 +391,14 @@ class Aggregator:
             return final
         t0 = time.perf_counter()
         spec = parse_spec(spec_text, source=f"job {job_id}")
-        wanted = [u.unit_id for u in plan_units(spec)]
-        held = self._release_held(job_id)
+        wanted = {u.unit_id for u in plan_units(spec)}
         results: dict[str, pa.Table] = {}
-        for unit_id in wanted:
-            if unit_id in held:
-                results[unit_id] = held[unit_id]
-            else:
-                data = _unit_file(self.partial / job_id, unit_id).read_bytes()
-                results[unit_id] = m.decode_table(data)
+        for units, table in self._records(job_id):
+            at = 0
+            for unit_id, rows in units:
+                if unit_id in wanted and unit_id not in results:  # the first one wins
+                    results[unit_id] = table.slice(at, rows)
+                at += rows
         t1 = time.perf_counter()
         cert = merge_units(spec, results)
         t2 = time.perf_counter()
@@ -292,33 +420,47 @@ class Aggregator:
         n = 0
         for job_dir in sorted(p for p in self.partial.iterdir() if p.is_dir()):
             job_id = job_dir.name
-            for stale in job_dir.glob(".*.tmp-*"):
-                stale.unlink(missing_ok=True)
+            if not m.JOB_ID_RE.match(job_id):
+                continue
             if (self.root / job_id).exists():
                 self.notices.put(m.JobDone(job_id=job_id, certificate=str(self.root / job_id)))
                 n += 1
                 continue
-            for f in sorted(job_dir.glob("*.arrow")):
-                self.notices.put(m.UnitDone(job_id=job_id, unit_id=unquote(f.stem)))
-                n += 1
+            log = SegmentLog(job_dir)
+            try:
+                records = log.open()
+            except OSError as exc:
+                self.log.error("log-damaged", job_id=job_id, error=str(exc)[:300])
+                continue
+            seen: set[str] = set()
+            for units in records:
+                fresh = [u for u, _ in units if u not in seen]
+                seen.update(fresh)
+                if fresh:
+                    self.notices.put((job_id, fresh))
+                    n += len(fresh)
+            with self.lock:
+                self.logs[job_id] = log
+                self.seen[job_id] = seen
+                self.held.spilled.add(job_id)  # merged from the log, not from memory
         return n
 
     def serve(self, stop: threading.Event) -> None:
         notifier = threading.Thread(target=self._notify_loop, args=(stop,), name="notify")
         merger = threading.Thread(target=self._merge_loop, name="merge")
+        announced = self._reannounce()
         notifier.start()
         merger.start()
-        self.inbox.serve("result", self.keys.result, self._result, limit=m.MAX_RESULT_BYTES)
+        self.inbox.serve("result", self.keys.result, lambda d, q: b"", limit=m.MAX_RESULT_BYTES)
         token = self.session.liveliness().declare_token(
             self.keys.service_token("aggregator", self.ident)
         )
-        announced = self._reannounce()
         self.log.info("ready", out=str(self.root), reannounced=announced)
         try:
             while not stop.is_set():
                 item = self.inbox.next(timeout=0.1)
                 if item is not None:
-                    self.inbox.answer(*item)
+                    self._serve_batch(item)
         finally:
             self.inbox.close()
             undeclare_quietly(token)
@@ -326,6 +468,9 @@ class Aggregator:
             self.merges.put(None)
             notifier.join(timeout=10)
             merger.join(timeout=60)
+            with self.lock:
+                for log in self.logs.values():
+                    log.close()
             self.log.info("stopped", **self.stats)
 
 

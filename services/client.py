@@ -1,4 +1,11 @@
-"""Operator-side calls: submit, status, cancel and waiting for a job, over one session."""
+"""Operator-side calls: submit, status, cancel and waiting for a job, over one session.
+
+Every call has a time budget. When no coordinator answers within it the error says
+which request it was, on which key, through which router, how long it waited, and
+whether the request may still have taken effect (a query that waited its whole timeout
+may have reached a coordinator too busy to answer; one that Zenoh refused at once
+reached nothing).
+"""
 
 from __future__ import annotations
 
@@ -9,14 +16,23 @@ from typing import TYPE_CHECKING, TypeVar
 from bpicert.services import messages as m
 from bpicert.services.keys import Keys
 from bpicert.services.rpc import Rejected, Unavailable, request_retry
+from bpicert.services.states import FINAL_JOB_STATES
 from bpicert.shared.errors import SpecError, SpecErrors, TransportError
 
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["submit", "status", "cancel", "wait_job", "wait_service", "FINAL_STATES"]
+__all__ = [
+    "submit",
+    "status",
+    "status_reply",
+    "cancel",
+    "wait_job",
+    "wait_service",
+    "FINAL_STATES",
+]
 
-FINAL_STATES = ("done", "failed", "canceled")
+FINAL_STATES = tuple(sorted(FINAL_JOB_STATES))
 
 R = TypeVar("R", bound=m.Message)
 
@@ -49,21 +65,36 @@ def _ask(
     key: str,
     msg: m.Message,
     reply_cls: type[R],
-    give_up_after: float,
+    budget: float,
     *,
+    what: str,
+    router: str,
+    if_lost: str,
     timeout: float = 5.0,
 ) -> R:
-    """One coordinator request, retried for ``give_up_after`` s while nobody answers.
+    """One coordinator request, retried while nobody answers, ``budget`` s in all.
 
-    ``timeout`` bounds each attempt. A coordinator that never answers becomes a
-    :class:`TransportError` naming the key; an error reply stays :class:`Rejected`.
+    A coordinator that never answers becomes a :class:`TransportError` naming the
+    request, key, router and wait, and — from ``if_lost`` — what may still have
+    happened; an error reply stays :class:`Rejected`.
     """
+    t0 = time.monotonic()
     try:
         return request_retry(
-            session, key, msg, reply_cls, timeout=timeout, give_up_after=give_up_after
+            session, key, msg, reply_cls, timeout=min(timeout, budget), give_up_after=budget
         )
     except Unavailable as exc:
-        raise TransportError(f"no coordinator answered on {key}: {exc}") from None
+        waited = time.monotonic() - t0
+        fate = (
+            if_lost
+            if exc.timed_out
+            else "nothing serves that key there (no coordinator, or another namespace), "
+            "so the request had no effect"
+        )
+        via = f" via {router}" if router else ""
+        raise TransportError(
+            f"{what}: no coordinator answered on {key}{via} within {waited:.1f} s; {fate}"
+        ) from None
 
 
 def submit(
@@ -73,6 +104,7 @@ def submit(
     *,
     source: str = "<spec>",
     timeout: float = 30.0,
+    router: str = "",
 ) -> m.SubmitReply:
     """Submit a spec; the coordinator validates it again and answers with the job id."""
     try:
@@ -81,8 +113,11 @@ def submit(
             keys.submit,
             m.Submit(spec=spec_text, source=source[:256]),
             m.SubmitReply,
+            timeout,
             timeout=timeout,
-            give_up_after=timeout,
+            what=f"submit {source}",
+            router=router,
+            if_lost="the job may still have been submitted (check `bpicert status`)",
         )
     except Rejected as exc:
         spec_err = _spec_errors(exc)
@@ -91,16 +126,57 @@ def submit(
         raise
 
 
+def status_reply(
+    session: zenoh.Session,
+    keys: Keys,
+    job_id: str | None = None,
+    *,
+    timeout: float = 10.0,
+    router: str = "",
+) -> m.StatusReply:
+    """The jobs (one, or the open ones and the latest others) and the workers connected."""
+    return _ask(
+        session,
+        keys.status,
+        m.StatusRequest(job_id=job_id),
+        m.StatusReply,
+        timeout,
+        what="status" + (f" of {job_id}" if job_id else ""),
+        router=router,
+        if_lost="a status request changes nothing",
+    )
+
+
 def status(
-    session: zenoh.Session, keys: Keys, job_id: str | None = None, *, timeout: float = 10.0
+    session: zenoh.Session,
+    keys: Keys,
+    job_id: str | None = None,
+    *,
+    timeout: float = 10.0,
+    router: str = "",
 ) -> tuple[m.JobStatus, ...]:
-    reply = _ask(session, keys.status, m.StatusRequest(job_id=job_id), m.StatusReply, timeout)
-    return reply.jobs
+    return status_reply(session, keys, job_id, timeout=timeout, router=router).jobs
 
 
-def cancel(session: zenoh.Session, keys: Keys, job_id: str, *, timeout: float = 10.0) -> str:
-    reply = _ask(session, keys.cancel, m.Cancel(job_id=job_id), m.CancelReply, timeout)
-    return reply.state
+def cancel(
+    session: zenoh.Session,
+    keys: Keys,
+    job_id: str,
+    *,
+    timeout: float = 10.0,
+    router: str = "",
+) -> m.CancelReply:
+    """Cancel a job (idempotent: a job already ended keeps its state, ``changed`` false)."""
+    return _ask(
+        session,
+        keys.cancel,
+        m.Cancel(job_id=job_id),
+        m.CancelReply,
+        timeout,
+        what=f"cancel {job_id}",
+        router=router,
+        if_lost=f"the job may still be canceled (check `bpicert status {job_id}`)",
+    )
 
 
 def wait_service(
@@ -119,7 +195,7 @@ def wait_service(
             return
         if time.monotonic() - t0 > timeout:
             raise TransportError(f"nothing declared {key} within {timeout:g} s")
-        time.sleep(0.1)
+        time.sleep(0.05)
 
 
 def wait_job(
@@ -127,12 +203,13 @@ def wait_job(
     keys: Keys,
     job_id: str,
     *,
-    on_update: Callable[[m.JobStatus], None] = lambda s: None,
+    on_update: Callable[[m.JobStatus, int], None] = lambda s, w: None,
     check: Callable[[], None] = lambda: None,
     poll: float = 0.25,
     timeout: float | None = None,
 ) -> m.JobStatus:
-    """Poll the job's status until it is final; ``check`` may raise to abort (dead daemon).
+    """Poll the job's status until it is final; ``on_update(job, workers)`` gets every
+    answer, ``check`` may raise to abort (dead daemon).
 
     Polling (rather than only the events) keeps this correct across a coordinator
     restart, when progress events may be missed.
@@ -141,14 +218,15 @@ def wait_job(
     while True:
         check()
         try:
-            (job,) = status(session, keys, job_id, timeout=2.0)
+            reply = status_reply(session, keys, job_id, timeout=2.0)
         except TransportError as exc:
             if isinstance(exc, Rejected):
                 raise
-            job = None  # coordinator away for a moment (restart): keep waiting
-        if job is not None:
-            on_update(job)
-            if job.state in FINAL_STATES:
+            reply = None  # coordinator away for a moment (restart): keep waiting
+        if reply is not None:
+            (job,) = reply.jobs
+            on_update(job, reply.workers)
+            if job.state in FINAL_JOB_STATES:
                 return job
         if timeout is not None and time.monotonic() - t0 > timeout:
             raise TransportError(f"job {job_id} not finished within {timeout:g} s")

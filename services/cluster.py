@@ -106,16 +106,23 @@ class LocalCluster:
         )
 
     def start(self) -> None:
-        common = ["--namespace", self.namespace]
+        """Start every daemon at once: the others retry until the router listens, so
+        start-up costs the slowest daemon's, not the sum (a port taken between choosing
+        and binding it restarts them all on another)."""
         for attempt in range(5):
             self.port = free_port()
-            self._spawn("router", ["router", "--listen", self.endpoint])
+            self._spawn_all()
             _wait_port(self.port, 15.0, self.procs["router"])
             if self.procs["router"].poll() is None:
-                break
-            del self.procs["router"]  # the port was taken in between: another one
+                return
+            tail = self.tail("router")
+            self._kill_all()
             if attempt == 4:
-                raise ComponentDied("router could not start: " + self.tail("router"))
+                raise ComponentDied("router could not start: " + tail)
+
+    def _spawn_all(self) -> None:
+        common = ["--namespace", self.namespace]
+        self._spawn("router", ["router", "--listen", self.endpoint])
         conn = ["--connect", self.endpoint, *common]
         coord = ["coordinator", *conn, "--state", str(self.state_dir)]
         if self.lease_seconds is not None:
@@ -127,6 +134,13 @@ class LocalCluster:
         for i in range(self.workers):
             extra = ["--compute", self.compute] if self.compute else []
             self._spawn(f"worker-{i}", ["worker", *conn, *extra])
+
+    def _kill_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait(5)
+        self.procs.clear()
 
     def tail(self, name: str, lines: int = 5) -> str:
         try:

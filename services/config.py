@@ -130,18 +130,31 @@ def open_session(
     """
     import zenoh
 
-    delay = 0.05
+    delay = 0.02
     t0 = time.monotonic()
     while True:
         try:
             return zenoh.open(make_config(settings, mode=mode))
         except zenoh.ZError as exc:
-            if should_stop() or (max_wait is not None and time.monotonic() - t0 > max_wait):
-                raise TransportError(f"cannot open a Zenoh session: {exc}") from exc
+            waited = time.monotonic() - t0
+            if should_stop() or (max_wait is not None and waited > max_wait):
+                raise TransportError(_unreachable(settings, exc, waited)) from None
             if on_retry is not None:
                 on_retry(delay, exc)
             time.sleep(delay * (0.5 + random.random()))
-            delay = min(delay * 2, 2.0)
+            # gently: a router started at the same moment listens within a second
+            delay = min(delay * 1.5, 2.0)
+
+
+def _unreachable(settings: Settings, exc: Exception, waited: float) -> str:
+    from bpicert.services.rpc import zenoh_error_text
+
+    where = ", ".join(settings.connect) or f"the endpoints of {settings.config_file}"
+    return (
+        f"cannot reach a Zenoh router at {where} (tried for {waited:.1f} s: "
+        f"{zenoh_error_text(exc)}); is a router running there? (`bpicert router --listen "
+        f"{settings.connect[0] if settings.connect else 'ENDPOINT'}` starts one)"
+    )
 
 
 def die_with_parent() -> None:

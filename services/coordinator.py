@@ -1,14 +1,18 @@
 """The coordinator daemon: the job queue, served over Zenoh from a durable ledger.
 
 One thread owns the :class:`~bpicert.services.ledger.Ledger`; Zenoh callbacks only queue
-queries and liveliness changes (:class:`~bpicert.services.rpc.Inbox`). Between requests
-the loop expires overdue leases. Worker presence comes from liveliness tokens: when a
-worker's token disappears its leases are re-queued at once instead of waiting for the
-deadline; the failure is counted against those units only if the worker has not come back
-within a grace period (``max(10 s, lease)``), so a router restart — which drops every
-token for a moment — costs no attempts, while a worker that crashed on a unit does. On
-start the ledger is reloaded and every outstanding lease is voided (without counting a
-failure — see the ledger's docstring).
+queries and liveliness changes (:class:`~bpicert.services.rpc.Inbox`), operators' first.
+Between requests the loop expires overdue leases. Worker presence comes from liveliness
+tokens: when a worker's token disappears its leases are re-queued at once instead of
+waiting for the deadline; the failure is counted against those units only if the worker
+has not come back within a grace period (``max(10 s, lease)``), so a router restart —
+which drops every token for a moment — costs no attempts, while a worker that crashed on
+a unit does. On start the ledger is reloaded and every outstanding lease is voided
+(without counting a failure — see the ledger's docstring).
+
+Every request costs the same whatever the size of the job it touches (the ledger keeps
+counters and stores jobs as unit ranges), so status and cancel answer at once even while
+a million-unit job is being served.
 """
 
 from __future__ import annotations
@@ -24,9 +28,9 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from bpicert.services import messages as m
 from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
-from bpicert.services.ledger import JobRow, Ledger, Requeued, UnitPlan
+from bpicert.services.ledger import JobRow, Ledger, LedgerError, RangePlan, Requeued
 from bpicert.services.logs import Log
-from bpicert.services.rpc import Inbox
+from bpicert.services.rpc import OPERATOR, Inbox
 
 if TYPE_CHECKING:
     import zenoh
@@ -53,12 +57,21 @@ HOUSEKEEPING_S = 0.25
 
 #: published on ``work`` when units become available; idle workers back off to seconds
 #: between lease requests and come back at once on it (the payload is not read)
-WAKE = b'{"v": 1, "type": "work"}'
+WAKE = b'{"v": 2, "type": "work"}'
 
 
-def _from_row(cls: type[M], row: JobRow) -> M:
+def _from_row(cls: type[M], row: JobRow, **extra: Any) -> M:
     """A job's status or progress message: their fields are named as the ledger's columns."""
-    return cls(**{f.name: getattr(row, f.name) for f in dataclasses.fields(cls)})
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{n: getattr(row, n) for n in names if hasattr(row, n)}, **extra)
+
+
+def _warm_imports() -> None:
+    """What the first submit needs (the spec parser, the planner): imported while the
+    coordinator connects, not while the first ``bpicert run`` waits for its job id."""
+    import bpicert.services.limits
+    import bpicert.shared.mc.spec
+    import bpicert.shared.mc.work  # noqa: F401
 
 
 class Coordinator:
@@ -80,52 +93,60 @@ class Coordinator:
         self.inbox = Inbox(session, log)
         self.ident = secrets.token_hex(4)
         self._last_event: dict[str, float] = {}
+        self._event_seq: dict[str, int] = {}
+        self._pending_events: set[str] = set()
         # worker id -> (when to count the failures, its re-queued units)
         self._suspects: dict[str, tuple[float, list[tuple[str, str]]]] = {}
+        self.workers: set[str] = set()
         self.grace = (
             options.lost_grace
             if options.lost_grace is not None
             else max(10.0, options.lease_seconds)
         )
-        self._pending_events: set[str] = set()
 
-    # -- handlers (run on the serving thread) -------------------------------------------
+    # -- operators ----------------------------------------------------------------------
     def _submit(self, data: bytes, query: Any) -> bytes:
-        from bpicert.shared.mc.pipeline import parse_spec, plan_units
+        from bpicert.services.limits import check_job
+        from bpicert.shared.mc.spec import parse_spec
 
         msg = m.decode(data, m.Submit)
         spec = parse_spec(msg.spec, source=msg.source, max_work=self.options.max_work)
-        units = [
-            UnitPlan(u.unit_id, u.kind, int(u.n_samples), float(u.cost)) for u in plan_units(spec)
-        ]
-        for u in units:
-            m.unit_id("unit_id", u.unit_id)  # the wire and the aggregator's files need this form
+        ranges = [RangePlan.of_group(g) for g in check_job(spec)]
+        for r in ranges:  # the wire and the aggregator's files need this form
+            m.unit_id("unit_id", r.unit_id(r.first + r.count - 1))
         job_id = m.make_job_id(spec.name, spec.sha256, secrets.token_hex(3))
         self.ledger.submit(
-            job_id, name=spec.name, spec_text=msg.spec, sha256=spec.sha256, units=units
+            job_id, name=spec.name, spec_text=msg.spec, sha256=spec.sha256, ranges=ranges
         )
-        n_samples = sum(u.n_samples for u in units)
+        n_units = sum(r.count for r in ranges)
+        n_samples = sum(r.samples for r in ranges)
         self.log.info(
-            "job-submitted", job_id=job_id, name=spec.name, units=len(units), samples=n_samples
+            "job-submitted", job_id=job_id, name=spec.name, units=n_units, samples=n_samples
         )
         self._progress(job_id)
         self._wake_workers()
         return m.SubmitReply(
-            job_id=job_id, name=spec.name, n_units=len(units), n_samples=n_samples
+            job_id=job_id, name=spec.name, n_units=n_units, n_samples=n_samples
         ).to_bytes()
 
     def _status(self, data: bytes, query: Any) -> bytes:
         msg = m.decode(data, m.StatusRequest) if data else m.StatusRequest()
         rows = self.ledger.jobs(msg.job_id)
-        return m.StatusReply(jobs=tuple(_from_row(m.JobStatus, r) for r in rows)).to_bytes()
+        return m.StatusReply(
+            jobs=tuple(_from_row(m.JobStatus, r) for r in rows), workers=len(self.workers)
+        ).to_bytes()
 
     def _cancel(self, data: bytes, query: Any) -> bytes:
         msg = m.decode(data, m.Cancel)
+        before = self.ledger.jobs(msg.job_id)[0].state
         state = self.ledger.cancel(msg.job_id)
-        self.log.info("job-canceled", job_id=msg.job_id, state=state)
-        self._progress(msg.job_id)
-        return m.CancelReply(job_id=msg.job_id, state=state).to_bytes()
+        changed = state != before
+        self.log.info("job-canceled", job_id=msg.job_id, state=state, changed=changed)
+        if changed:
+            self._progress(msg.job_id)
+        return m.CancelReply(job_id=msg.job_id, state=state, changed=changed).to_bytes()
 
+    # -- workers -------------------------------------------------------------------------
     def _lease(self, data: bytes, query: Any) -> bytes:
         msg = m.decode(data, m.Lease)
         grants = self.ledger.lease(msg.worker_id, msg.max_units)
@@ -133,14 +154,15 @@ class Coordinator:
         specs = {g.job_id: "" for g in grants if g.job_id not in have}
         for job_id in specs:
             specs[job_id] = self.ledger.spec(job_id)
-        for g in grants:
+        if grants:
+            # one line per request, not per unit: a million-unit job is a million units
             self.log.info(
-                "unit-leased",
-                job_id=g.job_id,
-                unit_id=g.unit_id,
-                lease_id=g.lease_id,
+                "units-leased",
                 worker_id=msg.worker_id,
+                units=[[g.job_id, g.unit_id, g.lease_id] for g in grants],
             )
+        for job_id in {g.job_id for g in grants}:
+            self._progress(job_id, force=False)
         return m.LeaseReply(
             leases=tuple(
                 m.Grant(
@@ -166,8 +188,9 @@ class Coordinator:
             self._requeued([out], worker_id=msg.worker_id)
         return m.Ack(duplicate=out is None).to_bytes()
 
+    # -- the aggregator ------------------------------------------------------------------
     def _done(self, data: bytes, query: Any) -> bytes:
-        msg = m.decode_any(data, (m.UnitDone, m.JobDone, m.JobFailed))
+        msg = m.decode_any(data, (m.UnitsDone, m.JobDone, m.JobFailed))
         if isinstance(msg, m.JobFailed):
             state = self.ledger.fail_job(msg.job_id, msg.error)
             self.log.error("job-failed", job_id=msg.job_id, why=msg.error[:500])
@@ -178,32 +201,50 @@ class Coordinator:
             self.log.info("job-done", job_id=msg.job_id, certificate=msg.certificate)
             self._progress(msg.job_id)
             return m.DoneReply(job_id=msg.job_id, state=state).to_bytes()
-        assert isinstance(msg, m.UnitDone)
-        state, duplicate, complete = self.ledger.unit_done(
-            msg.job_id, msg.unit_id, lease_id=msg.lease_id
-        )
+        assert isinstance(msg, m.UnitsDone)
+        add = [
+            RangePlan(r.kind, r.id_prefix, r.id_width, r.count, r.samples, r.per_unit, r.first)
+            for r in msg.add
+        ]
+        try:
+            out = self.ledger.units_done(msg.job_id, msg.units, add=add, skip=msg.skip)
+        except LedgerError as exc:
+            if not (msg.add or msg.skip) or str(exc).startswith("job_id: unknown job"):
+                raise
+            # units the results asked to add or skip that the job cannot take: a bug in
+            # the refinement, which would otherwise stall the job for ever
+            why = f"refinement of {msg.job_id} rejected: {exc}"
+            self.ledger.fail_job(msg.job_id, why)
+            self.log.error("job-failed", job_id=msg.job_id, why=why[:500])
+            self._progress(msg.job_id)
+            return m.DoneReply(job_id=msg.job_id, state="failed").to_bytes()
         self.log.info(
-            "unit-done",
+            "units-done",
             job_id=msg.job_id,
-            unit_id=msg.unit_id,
-            lease_id=msg.lease_id,
-            duplicate=duplicate,
-            state=state,
+            units=list(msg.units),
+            ignored=len(out.ignored),
+            unknown=list(out.unknown[:20]),
+            added=out.added or None,
+            skipped=out.skipped or None,
+            state=out.state,
         )
-        if not duplicate:
-            self._progress(msg.job_id, force=complete)
+        if len(out.ignored) < len(msg.units) or out.added or out.skipped:
+            self._progress(msg.job_id, force=out.complete)
+        if out.added:
+            self._wake_workers()
         return m.DoneReply(
             job_id=msg.job_id,
-            state=state,
-            duplicate=duplicate,
-            complete=complete,
-            spec=self.ledger.spec(msg.job_id) if complete else None,
+            state=out.state,
+            ignored=len(out.ignored),
+            unknown=out.unknown,
+            complete=out.complete,
+            spec=self.ledger.spec(msg.job_id) if out.complete else None,
         ).to_bytes()
 
     # -- helpers -------------------------------------------------------------------------
     def _progress(self, job_id: str, *, force: bool = True) -> None:
-        """Publish the job's progress; unit-by-unit updates at most every 0.25 s per job
-        (counting a big job's units per event would otherwise cost O(units) per unit)."""
+        """Publish the job's progress event (from the job row's counters); unit-by-unit
+        updates at most every 0.25 s per job, state changes at once."""
         import zenoh
 
         now = time.monotonic()
@@ -212,10 +253,15 @@ class Coordinator:
             return
         self._pending_events.discard(job_id)
         self._last_event[job_id] = now
-        rows = self.ledger.jobs(job_id)
-        if not rows:
+        try:
+            (row,) = self.ledger.jobs(job_id)
+        except LedgerError:
             return
-        event = _from_row(m.Progress, rows[0])
+        seq = self._event_seq[job_id] = self._event_seq.get(job_id, 0) + 1
+        event = _from_row(m.Progress, row, workers=len(self.workers), seq=seq, ts=time.time())
+        if row.state in ("done", "failed", "canceled"):  # no more events for this job
+            self._last_event.pop(job_id, None)
+            self._event_seq.pop(job_id, None)
         try:
             self.session.put(
                 self.keys.events(job_id),
@@ -245,7 +291,8 @@ class Coordinator:
                 self.log.warning(
                     "unit-requeued", job_id=it.job_id, unit_id=it.unit_id, why=it.why, **fields
                 )
-            self._progress(it.job_id)
+        for job_id in {it.job_id for it in items}:
+            self._progress(job_id)
 
     def _liveliness(self, sample: Any) -> None:
         import zenoh
@@ -253,6 +300,7 @@ class Coordinator:
         key = str(sample.key_expr)
         worker = key.rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.DELETE:
+            self.workers.discard(worker)
             # re-queue at once, but count the failure only if the worker stays gone: a
             # router restart drops every token for a moment, a crash drops one for good
             lost = self.ledger.worker_lost(worker, count=False)
@@ -263,6 +311,7 @@ class Coordinator:
                 units = units + [(r.job_id, r.unit_id) for r in lost]
                 self._suspects[worker] = (time.monotonic() + self.grace, units)
         else:
+            self.workers.add(worker)
             if self._suspects.pop(worker, None) is not None:
                 self.log.info("worker-back", worker_id=worker)
             else:
@@ -284,9 +333,10 @@ class Coordinator:
         k = self.keys
         recovered = self.ledger.recover()
         inbox = self.inbox
-        inbox.serve("submit", k.submit, self._submit, limit=m.MAX_SPEC_BYTES + (64 << 10))
-        inbox.serve("status", k.status, self._status)
-        inbox.serve("cancel", k.cancel, self._cancel)
+        limit = m.MAX_SPEC_BYTES + (64 << 10)
+        inbox.serve("submit", k.submit, self._submit, limit=limit, priority=OPERATOR)
+        inbox.serve("status", k.status, self._status, priority=OPERATOR)
+        inbox.serve("cancel", k.cancel, self._cancel, priority=OPERATOR)
         inbox.serve("lease", k.lease, self._lease)
         inbox.serve("renew", k.renew, self._renew)
         inbox.serve("release", k.release, self._release)
@@ -329,6 +379,8 @@ class Coordinator:
 def run_coordinator(settings: Settings, options: CoordinatorOptions) -> int:
     """Entry point of ``bpicert coordinator``: serve until SIGTERM/SIGINT."""
     log, stop = start_daemon("coordinator")
+    warm = threading.Thread(target=_warm_imports, name="warm-imports", daemon=True)
+    warm.start()
     session = daemon_session(settings, log, stop)
     try:
         Coordinator(settings, options, session, log).serve(stop)

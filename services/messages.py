@@ -1,9 +1,9 @@
 """Wire messages: frozen, versioned JSON control messages and Arrow IPC result tables.
 
-Every control message is a JSON object ``{"v": 1, "type": "<kind>", ...}``. On receipt it
+Every control message is a JSON object ``{"v": 2, "type": "<kind>", ...}``. On receipt it
 is checked field by field (types, ranges, id formats, no unknown fields) and against size
 limits *before* anything else looks at it; a bad one raises :class:`MessageError`, which a
-daemon turns into an error reply ``{"v": 1, "type": "error", "error": "<field>: <what>"}``
+daemon turns into an error reply ``{"v": 2, "type": "error", "error": "<field>: <what>"}``
 and one log line — never a crash. Results are Arrow IPC streams with a small JSON header
 sent as the Zenoh attachment. Nothing is ever pickled.
 """
@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
+from bpicert.services.states import JobState
 from bpicert.shared.errors import TransportError
 
 if TYPE_CHECKING:
@@ -42,13 +43,17 @@ __all__ = [
     "Renew",
     "RenewReply",
     "Release",
-    "UnitDone",
+    "UnitRange",
+    "UnitsDone",
     "JobDone",
     "JobFailed",
     "DoneReply",
     "Ack",
     "ErrorReply",
+    "ResultUnit",
+    "ResultPart",
     "ResultHeader",
+    "ResultAck",
     "Progress",
     "decode",
     "decode_any",
@@ -60,20 +65,24 @@ __all__ = [
     "JOB_ID_RE",
 ]
 
-VERSION = 1
+#: the wire protocol: 2 batches leases, results and completions (docs/service.md §3)
+VERSION = 2
+#: the progress event's own schema, stable for dashboards (docs/service.md §3)
+PROGRESS_SCHEMA = 1
 MAX_CONTROL_BYTES = 1 << 20  # 1 MiB: any JSON control message
 MAX_SPEC_BYTES = 256 << 10  # a job spec's TOML text
-MAX_RESULT_BYTES = 64 << 20  # one unit's Arrow IPC table
-MAX_HEADER_BYTES = 4 << 10  # the JSON header attached to a result
+MAX_RESULT_BYTES = 64 << 20  # one result message's Arrow IPC payload
+MAX_HEADER_BYTES = 256 << 10  # the JSON header attached to a result
 MAX_ERROR_CHARS = 8 << 10  # an exception text reported by a worker
 MAX_LIST = 1024
+MAX_UNITS_PER_MESSAGE = 1024  # units leased, or results sent, in one message
+MAX_HELD = 4096  # leases one worker renews at once; units in one completion message
 
 JOB_ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,47}-[0-9a-f]{8}-[0-9a-f]{6}$")
 # unit ids are path-like ("sim/c003/lfm/bpi/k00"); ".." never appears in a valid one
 UNIT_ID_RE = re.compile(r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9_.:=+/-]{0,127}$")
 WORKER_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 LEASE_ID_RE = re.compile(r"^[0-9a-f]{16}$")
-_STATES = {"running", "merging", "done", "failed", "canceled"}
 
 
 class MessageError(TransportError):
@@ -173,7 +182,7 @@ job_id = _str(64, JOB_ID_RE, "a job id (<name>-<8 hex>-<6 hex>)")
 unit_id = _str(128, UNIT_ID_RE, "a unit id")
 worker_id = _str(64, WORKER_ID_RE, "a worker id")
 lease_id = _str(16, LEASE_ID_RE, "a lease id (16 hex digits)")
-state = _str(16, re.compile("^(" + "|".join(sorted(_STATES)) + ")$"), "a job state")
+state = _str(16, re.compile("^(" + "|".join(sorted(JobState)) + ")$"), "a job state")
 count = _int(0, 1 << 53)
 
 
@@ -238,24 +247,34 @@ class StatusRequest(Message):
 
 @dataclass(frozen=True)
 class JobStatus(Message):
+    """A job's row in the ledger: its state and its units counted by state."""
+
     TYPE: ClassVar[str] = "job"
     job_id: str = _f(job_id)
     name: str = _f(_str(256))
     state: str = _f(state)
     reason: str | None = _f(_opt(_str(MAX_ERROR_CHARS)), None)
     units_total: int = _f(count, 0)
+    units_queued: int = _f(count, 0)
+    units_leased: int = _f(count, 0)
     units_done: int = _f(count, 0)
+    units_failed: int = _f(count, 0)
+    units_canceled: int = _f(count, 0)
+    units_skipped: int = _f(count, 0)
     samples_total: int = _f(count, 0)
     samples_done: int = _f(count, 0)
-    leased: int = _f(count, 0)
     created: float = _f(_float(0, 1e12), 0.0)
+    finished: float | None = _f(_opt(_float(0, 1e12)), None)
     certificate: str | None = _f(_opt(_str(4096)), None)
 
 
 @dataclass(frozen=True)
 class StatusReply(Message):
+    """Jobs (one, or the open ones and the latest others) and the workers connected."""
+
     TYPE: ClassVar[str] = "status-reply"
     jobs: tuple[JobStatus, ...] = _f(_list(_record(JobStatus), 10_000), ())
+    workers: int = _f(count, 0)
 
 
 @dataclass(frozen=True)
@@ -266,16 +285,20 @@ class Cancel(Message):
 
 @dataclass(frozen=True)
 class CancelReply(Message):
+    """``state`` after the request; ``changed`` is false when the job had already
+    ended (a repeated cancel, or a job that finished first)."""
+
     TYPE: ClassVar[str] = "canceled"
     job_id: str = _f(job_id)
     state: str = _f(state)
+    changed: bool = _f(_bool, True)
 
 
 @dataclass(frozen=True)
 class Lease(Message):
     TYPE: ClassVar[str] = "lease"
     worker_id: str = _f(worker_id)
-    max_units: int = _f(_int(1, 256), 1)
+    max_units: int = _f(_int(1, MAX_UNITS_PER_MESSAGE), 1)
     have: tuple[str, ...] = _f(_list(job_id, 64), ())
 
 
@@ -291,7 +314,7 @@ class Grant(Message):
 @dataclass(frozen=True)
 class LeaseReply(Message):
     TYPE: ClassVar[str] = "leased"
-    leases: tuple[Grant, ...] = _f(_list(_record(Grant), 256), ())
+    leases: tuple[Grant, ...] = _f(_list(_record(Grant), MAX_UNITS_PER_MESSAGE), ())
     specs: dict[str, str] = field(
         default_factory=dict, metadata={"check": _mapping(job_id, _str(MAX_SPEC_BYTES), 64)}
     )
@@ -302,14 +325,14 @@ class LeaseReply(Message):
 class Renew(Message):
     TYPE: ClassVar[str] = "renew"
     worker_id: str = _f(worker_id)
-    lease_ids: tuple[str, ...] = _f(_list(lease_id, 256), ())
+    lease_ids: tuple[str, ...] = _f(_list(lease_id, MAX_HELD), ())
 
 
 @dataclass(frozen=True)
 class RenewReply(Message):
     TYPE: ClassVar[str] = "renewed"
-    valid: tuple[str, ...] = _f(_list(lease_id, 256), ())
-    revoked: tuple[str, ...] = _f(_list(lease_id, 256), ())
+    valid: tuple[str, ...] = _f(_list(lease_id, MAX_HELD), ())
+    revoked: tuple[str, ...] = _f(_list(lease_id, MAX_HELD), ())
 
 
 @dataclass(frozen=True)
@@ -325,13 +348,34 @@ class Release(Message):
 
 
 @dataclass(frozen=True)
-class UnitDone(Message):
-    TYPE: ClassVar[str] = "unit-done"
+class UnitRange(Message):
+    """Units ``first .. first+count-1`` with ids ``<id_prefix><k, id_width digits>``
+    holding ``samples`` in order, ``per_unit`` each (the ledger's range of units)."""
+
+    TYPE: ClassVar[str] = "range"
+    kind: str = _f(_str(16, re.compile(r"^[a-z][a-z0-9_-]*$"), "a unit kind"))
+    id_prefix: str = _f(_str(120, UNIT_ID_RE, "a unit id prefix"))
+    id_width: int = _f(_int(1, 12))
+    first: int = _f(_int(0, 1 << 40), 0)
+    samples: int = _f(_int(0, 1 << 53), 0)
+    per_unit: int = _f(_int(0, 1 << 53), 0)
+    count: int = _f(_int(1, 1 << 40), 1)  # last: the name shadows the module's check
+
+
+@dataclass(frozen=True)
+class UnitsDone(Message):
+    """The aggregator has persisted these units' results (one job).
+
+    ``add`` and ``skip`` are for adaptive refinement: units the persisted results call
+    for and planned units they make unnecessary, applied by the coordinator in the same
+    transaction as the completions (docs/service.md §4).
+    """
+
+    TYPE: ClassVar[str] = "units-done"
     job_id: str = _f(job_id)
-    unit_id: str = _f(unit_id)
-    rows: int = _f(count, 0)
-    lease_id: str | None = _f(_opt(lease_id), None)
-    worker_id: str | None = _f(_opt(worker_id), None)
+    units: tuple[str, ...] = _f(_list(unit_id, MAX_HELD), ())
+    add: tuple[UnitRange, ...] = _f(_list(_record(UnitRange), MAX_UNITS_PER_MESSAGE), ())
+    skip: tuple[str, ...] = _f(_list(unit_id, MAX_HELD), ())
 
 
 @dataclass(frozen=True)
@@ -352,12 +396,15 @@ class JobFailed(Message):
 
 @dataclass(frozen=True)
 class DoneReply(Message):
-    """Coordinator's answer to unit-done / job-done; ``spec`` comes with ``complete``."""
+    """Coordinator's answer to units-done / job-done / job-failed: the job's state, how
+    many reported units changed nothing (already done, or the job stopped), the ids the
+    job does not have, and — with ``complete`` — the spec to merge."""
 
     TYPE: ClassVar[str] = "done-reply"
     job_id: str = _f(job_id)
     state: str = _f(state)
-    duplicate: bool = _f(_bool, False)
+    ignored: int = _f(count, 0)
+    unknown: tuple[str, ...] = _f(_list(unit_id, MAX_HELD), ())
     complete: bool = _f(_bool, False)
     spec: str | None = _f(_opt(_str(MAX_SPEC_BYTES)), None)
 
@@ -375,24 +422,74 @@ class ErrorReply(Message):
 
 
 @dataclass(frozen=True)
-class ResultHeader(Message):
-    TYPE: ClassVar[str] = "result"
-    job_id: str = _f(job_id)
+class ResultUnit(Message):
+    """One unit of a result part: its rows are the next ``rows`` of the part's table."""
+
+    TYPE: ClassVar[str] = "result-unit"
     unit_id: str = _f(unit_id)
     lease_id: str = _f(lease_id)
+    rows: int = _f(count)
+
+
+@dataclass(frozen=True)
+class ResultPart(Message):
+    """``size`` bytes of the payload: one Arrow IPC stream holding the tables of
+    ``units`` (one job) concatenated in order."""
+
+    TYPE: ClassVar[str] = "result-part"
+    job_id: str = _f(job_id)
+    size: int = _f(_int(1, MAX_RESULT_BYTES))
+    units: tuple[ResultUnit, ...] = _f(_list(_record(ResultUnit), MAX_UNITS_PER_MESSAGE))
+
+
+@dataclass(frozen=True)
+class ResultHeader(Message):
+    """The JSON attachment of a result message: its payload is the parts' IPC streams
+    back to back."""
+
+    TYPE: ClassVar[str] = "result"
     worker_id: str = _f(worker_id)
+    parts: tuple[ResultPart, ...] = _f(_list(_record(ResultPart), MAX_UNITS_PER_MESSAGE))
+
+
+@dataclass(frozen=True)
+class ResultAck(Message):
+    """The aggregator persisted the message's results (``duplicates`` of them were
+    already there and dropped): only now may the worker forget them."""
+
+    TYPE: ClassVar[str] = "result-ack"
+    persisted: int = _f(count, 0)
+    duplicates: int = _f(count, 0)
 
 
 @dataclass(frozen=True)
 class Progress(Message):
+    """A job's progress event on ``events/<job_id>`` (docs/service.md §3, schema 1).
+
+    Published on every state change and at most every 0.25 s while units complete.
+    ``seq`` numbers one coordinator's events for a job (a gap means events were
+    dropped, which they may be: status is the truth); ``ts`` is the coordinator's wall
+    clock (s since the epoch); ``workers`` the workers connected to the coordinator.
+    """
+
     TYPE: ClassVar[str] = "progress"
     job_id: str = _f(job_id)
     state: str = _f(state)
-    units_done: int = _f(count, 0)
-    units_total: int = _f(count, 0)
-    samples_done: int = _f(count, 0)
-    samples_total: int = _f(count, 0)
+    name: str = _f(_str(256), "")
     reason: str | None = _f(_opt(_str(MAX_ERROR_CHARS)), None)
+    units_total: int = _f(count, 0)
+    units_queued: int = _f(count, 0)
+    units_leased: int = _f(count, 0)
+    units_done: int = _f(count, 0)
+    units_failed: int = _f(count, 0)
+    units_canceled: int = _f(count, 0)
+    units_skipped: int = _f(count, 0)
+    samples_total: int = _f(count, 0)
+    samples_done: int = _f(count, 0)
+    workers: int = _f(count, 0)
+    seq: int = _f(count, 0)
+    ts: float = _f(_float(0, 1e12), 0.0)
+    schema: int = _f(_int(PROGRESS_SCHEMA, PROGRESS_SCHEMA), PROGRESS_SCHEMA)
 
 
 def _from_obj(cls: type[T], obj: Any, prefix: str = "") -> T:

@@ -2,19 +2,28 @@
 
 Each worker process opens its own session and declares a liveliness token
 ``workers/<worker_id>`` — the coordinator re-queues its units the moment the token goes.
-The main thread leases and computes; a renewal thread keeps the held leases alive. A
-result is an Arrow IPC stream sent to the aggregator with the JSON header as attachment,
-and the worker waits for the acknowledgement before it leases again. With
-``--concurrency N`` the parent starts N such processes with the ``spawn`` start method
-(fork is unsafe with Zenoh's threads) and forwards SIGTERM to them.
+A worker never waits on the network between units. The main thread only computes;
+around it:
 
-SIGTERM drains: the unit being computed is finished and delivered, units leased but not
-started are handed back (``release`` without error, no failure counted), then exit 0.
-The coordinator being absent is normal (restart, not started yet): leasing backs off
-exponentially up to 2 s. With nothing to lease a worker waits 0.2 s, doubling up to 2 s,
-unless the coordinator's wake-up on ``work`` (published on submit and on every re-queue)
-ends the wait at once — so an idle fleet costs the coordinator little and a new job
-still starts within milliseconds.
+- the **leaser** keeps a queue of leased units ahead of the computation: at least the
+  next unit, and about ``batch_seconds`` of work when units are short (several per
+  request, up to ``max_units``), so the lease round trip overlaps the computation;
+- the **sender** delivers results while the next unit is computed: everything computed
+  while its previous message was in flight goes in the next one (one Arrow IPC stream
+  per job, the JSON header as attachment), and a unit's lease is let go only when the
+  aggregator has acknowledged its result — which it does after persisting it;
+- the **renewer** keeps every held lease alive: the one being computed, the ones
+  leased ahead and the ones whose result is in flight.
+
+With ``--concurrency N`` the parent starts N such processes with the ``spawn`` start
+method (fork is unsafe with Zenoh's threads) and forwards SIGTERM to them.
+
+SIGTERM drains: the unit being computed is finished and delivered, units leased ahead
+are handed back (``release`` without error, no failure counted), results in flight are
+delivered, then exit 0. The coordinator being absent is normal (restart, not started
+yet): leasing backs off exponentially up to 2 s. With nothing to lease a worker waits
+0.2 s, doubling up to 2 s, unless the coordinator's wake-up on ``work`` (published on
+submit and on every re-queue) ends the wait at once.
 
 ``--compute MODULE:FUNC`` is the extension point for custom unit kinds: a function
 ``(spec: JobSpec, unit_id: str) -> pyarrow.Table``; the default is the pipeline's
@@ -32,7 +41,7 @@ import signal
 import socket
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
@@ -56,16 +65,19 @@ DEFAULT_COMPUTE = "bpicert.shared.mc.pipeline:compute_unit"
 class WorkerOptions:
     concurrency: int = 1
     compute: str = DEFAULT_COMPUTE
-    max_units: int = 16
+    #: most units leased ahead (tiny units); at least one is always held ahead
+    max_units: int = 256
     #: with nothing to lease, wait this long, doubling up to idle_max; the coordinator's
     #: wake-up on ``work`` (submit, re-queue) ends the wait at once
     idle_poll: float = 0.2
     idle_max: float = 2.0
     result_timeout: float = 60.0
-    #: how much work one lease request should fetch when units are short: enough to make
-    #: the lease round trip negligible, little enough that the last units of a job are
-    #: not hoarded by one worker while others idle
+    #: how much work to hold leased ahead when units are short: enough that the lease
+    #: round trip is hidden, little enough that a job's last units are not hoarded by one
+    #: worker while others idle
     batch_seconds: float = 0.2
+    #: results waiting for delivery before the computation waits for the sender
+    max_outbox: int = 2048
 
 
 def load_compute(target: str) -> Callable[[Any, str], Any]:
@@ -87,8 +99,14 @@ def _worker_id() -> str:
     return f"{host}-{os.getpid()}-{secrets.token_hex(2)}"
 
 
+@dataclass
+class _Result:
+    grant: m.Grant
+    table: Any
+
+
 class Worker:
-    """One worker process's loop over one session."""
+    """One worker process's threads over one session."""
 
     def __init__(
         self,
@@ -97,6 +115,7 @@ class Worker:
         session: zenoh.Session,
         stop: threading.Event,
         log: Log,
+        load: Callable[[], Callable[[Any, str], Any]] | None = None,
     ) -> None:
         self.keys = settings.keys
         self.options = options
@@ -104,29 +123,109 @@ class Worker:
         self.stop = stop
         self.worker_id = _worker_id()
         self.log = log.bind(worker_id=self.worker_id)
-        self.compute = load_compute(options.compute)
-        self.lock = threading.Lock()
+        # the compute function, or how to get it (an import still running: see _Importer)
+        self._load = load or (lambda: load_compute(options.compute))
+        self.compute: Callable[[Any, str], Any] | None = None
+        self.cond = threading.Condition()
+        # all guarded by cond: leases held (ahead, computing, in flight), the units leased
+        # ahead in order, revoked leases, results waiting for the sender
         self.held: dict[str, m.Grant] = {}
+        self.ahead: deque[m.Grant] = deque()
         self.revoked: set[str] = set()
+        self.outbox: deque[_Result] = deque()
+        self.sending = False
         self.lease_seconds = 30.0
+        self.spec_texts: dict[str, str] = {}
         self.specs: OrderedDict[str, Any] = OrderedDict()
+        self.per_unit = 0.0  # seconds per unit, smoothed (0 before the first one)
         self.done = 0
         self.idle_polls = 0
         self.wakes = 0
         self.wake = threading.Event()
+        self.leasing_done = threading.Event()
+        self.sender_done = threading.Event()
         self.finished = threading.Event()
+        self.computing_done = False
 
-    # -- leases --------------------------------------------------------------------------
+    # -- leases ahead (leaser thread) -----------------------------------------------------
+    def _want(self) -> int:
+        """Units to ask for now: enough ahead for ``batch_seconds`` (at least one)."""
+        if self.per_unit <= 0:
+            target = 1
+        else:
+            ahead = self.options.batch_seconds / self.per_unit
+            target = int(min(max(ahead, 1), self.options.max_units))
+        return target - len(self.ahead)
+
+    def _lease_loop(self) -> None:
+        backoff = 0.05
+        idle = self.options.idle_poll
+        absent_logged = False
+        try:
+            while not self.stop.is_set():
+                with self.cond:
+                    while not self.stop.is_set() and self._want() <= 0:
+                        self.cond.wait(0.5)
+                    want = self._want()
+                if self.stop.is_set():
+                    return
+                self.wake.clear()  # before asking: a wake-up after the answer is not lost
+                lease = m.Lease(
+                    worker_id=self.worker_id,
+                    max_units=min(max(want, 1), m.MAX_UNITS_PER_MESSAGE),
+                    have=tuple(self.spec_texts)[-64:],
+                )
+                try:
+                    reply = request(self.session, self.keys.lease, lease, m.LeaseReply, timeout=2.0)
+                except (Unavailable, Rejected) as exc:
+                    if not absent_logged:
+                        self.log.warning("coordinator-unreachable", error=str(exc)[:200])
+                        absent_logged = True
+                    self.stop.wait(backoff * (0.5 + secrets.randbelow(1000) / 1000))
+                    backoff = min(backoff * 2, 2.0)
+                    continue
+                backoff, absent_logged = 0.05, False
+                if not reply.leases:
+                    self.idle_polls += 1
+                    self._idle(idle)
+                    idle = min(idle * 2, self.options.idle_max)
+                    continue
+                idle = self.options.idle_poll
+                with self.cond:
+                    self.lease_seconds = reply.lease_seconds
+                    self.spec_texts.update(reply.specs)
+                    for g in reply.leases:
+                        self.held[g.lease_id] = g
+                        self.ahead.append(g)
+                    self.cond.notify_all()
+        finally:
+            self.leasing_done.set()
+            with self.cond:
+                self.cond.notify_all()
+
+    def _woken(self, _sample: Any) -> None:  # a Zenoh callback: set a flag, nothing more
+        self.wakes += 1
+        self.wake.set()
+
+    def _idle(self, seconds: float) -> None:
+        """Wait up to ``seconds`` for a wake-up (or a stop) before leasing again."""
+        deadline = time.monotonic() + seconds
+        while not self.stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0 or self.wake.wait(min(left, 0.1)):
+                return
+
     def _renew_loop(self) -> None:
-        # runs until the main loop has finished, so a draining worker keeps its lease;
+        # runs until everything else has finished, so a draining worker keeps its leases;
         # ticks often so a lease granted just now (its length known only from the grant)
         # is renewed at a quarter of its duration, never a stale longer period
         last = 0.0
         while not self.finished.wait(0.05):
-            with self.lock:
-                ids = tuple(self.held)
+            with self.cond:
+                ids = tuple(self.held)[: m.MAX_HELD]
+                period = self.lease_seconds / 4
             now = time.monotonic()
-            if not ids or now - last < self.lease_seconds / 4:
+            if not ids or now - last < period:
                 continue
             last = now
             try:
@@ -141,13 +240,14 @@ class Worker:
                 self.log.warning("renew-failed", error=str(exc)[:200])
                 continue
             if reply.revoked:
-                with self.lock:
+                with self.cond:
                     self.revoked.update(reply.revoked)
                 self.log.warning("lease-revoked", lease_ids=list(reply.revoked))
 
     def _release(self, g: m.Grant, error: str | None) -> None:
-        with self.lock:
+        with self.cond:
             self.held.pop(g.lease_id, None)
+            self.revoked.discard(g.lease_id)
         msg = m.Release(
             worker_id=self.worker_id,
             lease_id=g.lease_id,
@@ -169,49 +269,86 @@ class Worker:
         # the lease deadline will return the unit anyway
         self.log.warning("release-undelivered", job_id=g.job_id, unit_id=g.unit_id)
 
-    def _spec(self, job_id: str, text: str | None) -> Any:
-        from bpicert.shared.mc.pipeline import parse_spec
+    # -- results (sender thread) ---------------------------------------------------------
+    def _take_batch(self) -> list[_Result] | None:
+        with self.cond:
+            while not self.outbox:
+                if self.leasing_done.is_set() and self.computing_done:
+                    return None
+                self.cond.wait(0.5)
+            batch = []
+            while self.outbox and len(batch) < m.MAX_UNITS_PER_MESSAGE:
+                batch.append(self.outbox.popleft())
+            self.sending = True
+            self.cond.notify_all()
+            return batch
 
-        spec = self.specs.get(job_id)
-        if spec is None:
-            if text is None:
-                raise SpecError("job_id", job_id, "a job whose spec came with the lease")
-            spec = parse_spec(text, source=f"job {job_id}")
-            self.specs[job_id] = spec
-            while len(self.specs) > 32:
-                self.specs.popitem(last=False)
-        return spec
-
-    # -- one unit ------------------------------------------------------------------------
-    def _run_unit(self, g: m.Grant, spec_text: str | None) -> None:
+    def _send_loop(self) -> None:
         try:
-            self._compute_and_deliver(g, spec_text)
+            while True:
+                batch = self._take_batch()
+                if batch is None:
+                    return
+                try:
+                    self._deliver(batch)
+                finally:
+                    with self.cond:
+                        self.sending = False
+                        for r in batch:  # whatever happened, these leases are not ours now
+                            self.held.pop(r.grant.lease_id, None)
+                            self.revoked.discard(r.grant.lease_id)
+                        self.cond.notify_all()
         finally:
-            with self.lock:  # whatever happened, this lease is no longer ours to renew
-                self.held.pop(g.lease_id, None)
-                self.revoked.discard(g.lease_id)
+            self.sender_done.set()
 
-    def _compute_and_deliver(self, g: m.Grant, spec_text: str | None) -> None:
-        log = self.log.bind(job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id)
-        t0 = time.monotonic()
-        try:
-            spec = self._spec(g.job_id, spec_text)
-            table = self.compute(spec, g.unit_id)
-            payload = m.encode_table(table)
-        except Exception as exc:  # the unit's own failure: reported, counted, never fatal
-            text = f"{type(exc).__name__}: {exc}"
-            log.error("unit-failed", error=text[:500])
-            self._release(g, text)
+    def _encode(self, batch: list[_Result]) -> tuple[bytes, bytes, list[_Result]]:
+        """Payload and header: consecutive results of one job with one schema share an
+        Arrow IPC stream. Results that cannot be encoded are released with the error."""
+        import pyarrow as pa
+
+        parts: list[tuple[str, list[_Result]]] = []
+        for r in batch:
+            last = parts[-1] if parts else None
+            if (
+                last is not None
+                and last[0] == r.grant.job_id
+                and last[1][0].table.schema.equals(r.table.schema)
+            ):
+                last[1].append(r)
+            else:
+                parts.append((r.grant.job_id, [r]))
+        payloads, headers, sent = [], [], []
+        for job_id, results in parts:
+            try:
+                table = pa.concat_tables([r.table for r in results])
+                data = m.encode_table(table)
+            except Exception as exc:  # the units' own failure: reported, never fatal
+                for r in results:
+                    self._release(r.grant, f"result not encodable: {type(exc).__name__}: {exc}")
+                continue
+            payloads.append(data)
+            headers.append(
+                m.ResultPart(
+                    job_id=job_id,
+                    size=len(data),
+                    units=tuple(
+                        m.ResultUnit(
+                            unit_id=r.grant.unit_id,
+                            lease_id=r.grant.lease_id,
+                            rows=r.table.num_rows,
+                        )
+                        for r in results
+                    ),
+                )
+            )
+            sent.extend(results)
+        header = m.ResultHeader(worker_id=self.worker_id, parts=tuple(headers))
+        return b"".join(payloads), header.to_bytes(), sent
+
+    def _deliver(self, batch: list[_Result]) -> None:
+        payload, header, sent = self._encode(batch)
+        if not sent:
             return
-        log.info(
-            "unit-computed",
-            rows=table.num_rows,
-            seconds=round(time.monotonic() - t0, 3),
-            bytes=len(payload),
-        )
-        header = m.ResultHeader(
-            job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id, worker_id=self.worker_id
-        ).to_bytes()
         delay = 0.05
         t_send = time.monotonic()
         while True:
@@ -220,106 +357,138 @@ class Worker:
                     self.session,
                     self.keys.result,
                     None,
-                    m.Ack,
+                    m.ResultAck,
                     payload=payload,
                     attachment=header,
                     timeout=self.options.result_timeout,
                 )
-                log.info("result-acked", duplicate=ack.duplicate)
-                self.done += 1
-                break
+                self.done += len(sent)
+                self.log.info(
+                    "results-acked",
+                    units=[[r.grant.unit_id, r.grant.lease_id] for r in sent],
+                    duplicates=ack.duplicates,
+                    bytes=len(payload),
+                )
+                return
             except Rejected as exc:
-                log.error("result-rejected", error=str(exc)[:500])
-                self._release(g, f"aggregator rejected the result: {exc}")
+                self.log.error("result-rejected", error=str(exc)[:500])
+                for r in sent:
+                    self._release(r.grant, f"aggregator rejected the result: {exc}")
                 return
             except Unavailable:
-                with self.lock:
-                    revoked = g.lease_id in self.revoked
+                with self.cond:
+                    live = [r for r in sent if r.grant.lease_id not in self.revoked]
                 waited = time.monotonic() - t_send
-                if revoked or (self.stop.is_set() and waited > 5.0) or waited > 600.0:
-                    # someone else has (or will get) this unit; results are deterministic
-                    log.warning("result-abandoned", revoked=revoked, waited_s=round(waited, 1))
-                    if not revoked:
-                        self._release(g, None)
+                if not live or (self.stop.is_set() and waited > 5.0) or waited > 600.0:
+                    # someone else has (or will get) these units; results are deterministic
+                    self.log.warning("result-abandoned", units=len(sent), waited_s=round(waited, 1))
+                    for r in live:
+                        self._release(r.grant, None)
                     return
-                log.warning("aggregator-unreachable", retry_s=round(delay, 2))
+                self.log.warning("aggregator-unreachable", retry_s=round(delay, 2))
                 time.sleep(delay)
                 delay = min(delay * 2, 2.0)
 
-    # -- loop ----------------------------------------------------------------------------
-    def _woken(self, _sample: Any) -> None:  # a Zenoh callback: set a flag, nothing more
-        self.wakes += 1
-        self.wake.set()
+    # -- computing (main thread) ---------------------------------------------------------
+    def _spec(self, job_id: str) -> Any:
+        from bpicert.shared.mc.spec import parse_spec
 
-    def _idle(self, seconds: float) -> None:
-        """Wait up to ``seconds`` for a wake-up (or a stop) before leasing again."""
-        deadline = time.monotonic() + seconds
-        while not self.stop.is_set():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return
-            if self.wake.wait(min(left, 0.1)):
-                return
+        spec = self.specs.get(job_id)
+        if spec is None:
+            text = self.spec_texts.get(job_id)
+            if text is None:
+                raise SpecError("job_id", job_id, "a job whose spec came with the lease")
+            spec = parse_spec(text, source=f"job {job_id}")
+            self.specs[job_id] = spec
+            while len(self.specs) > 32:
+                self.specs.popitem(last=False)
+        return spec
+
+    def _next_unit(self) -> m.Grant | None:
+        """The next unit leased ahead that is still ours; None once draining or done."""
+        with self.cond:
+            while True:
+                if self.stop.is_set():
+                    return None
+                while self.ahead:
+                    g = self.ahead.popleft()
+                    if g.lease_id in self.revoked:  # reassigned before we started it
+                        self.held.pop(g.lease_id, None)
+                        self.revoked.discard(g.lease_id)
+                        continue
+                    self.cond.notify_all()  # the leaser may top up
+                    return g
+                if self.leasing_done.is_set():
+                    return None
+                self.cond.wait(0.5)
+
+    def _compute_one(self, g: m.Grant) -> None:
+        if self.compute is None:
+            try:
+                self.compute = self._load()
+            except BaseException:
+                self._release(g, None)  # not the unit's fault: hand it back and stop
+                self.stop.set()
+                raise
+        t0 = time.monotonic()
+        try:
+            table = self.compute(self._spec(g.job_id), g.unit_id)
+        except Exception as exc:  # the unit's own failure: reported, counted, never fatal
+            text = f"{type(exc).__name__}: {exc}"
+            self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
+            self._release(g, text)
+            return
+        seconds = time.monotonic() - t0
+        self.per_unit = seconds if self.per_unit <= 0 else 0.8 * self.per_unit + 0.2 * seconds
+        self.log.info(
+            "unit-computed",
+            job_id=g.job_id,
+            unit_id=g.unit_id,
+            lease_id=g.lease_id,
+            rows=table.num_rows,
+            seconds=round(seconds, 4),
+        )
+        with self.cond:
+            while len(self.outbox) >= self.options.max_outbox:
+                self.cond.wait(0.5)  # the sender is behind: wait instead of piling up
+            self.outbox.append(_Result(g, table))
+            self.cond.notify_all()
+
+    def _hand_back(self) -> None:
+        """Draining: every unit leased ahead goes back to the queue, no failure counted."""
+        with self.cond:
+            back = list(self.ahead)
+            self.ahead.clear()
+        for g in back:
+            self.log.info("handing-back", job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id)
+            self._release(g, None)
 
     def run(self) -> None:
         token = self.session.liveliness().declare_token(self.keys.worker_token(self.worker_id))
         wake_sub = self.session.declare_subscriber(self.keys.work, self._woken)
-        renewer = threading.Thread(target=self._renew_loop, name="renew", daemon=True)
-        renewer.start()
+        threads = [
+            threading.Thread(target=self._renew_loop, name="renew", daemon=True),
+            threading.Thread(target=self._lease_loop, name="lease", daemon=True),
+            threading.Thread(target=self._send_loop, name="send", daemon=True),
+        ]
+        for t in threads:
+            t.start()
         self.log.info("ready", compute=self.options.compute)
-        batch = 1
-        backoff = 0.05
-        idle = self.options.idle_poll
-        absent_logged = False
         try:
-            while not self.stop.is_set():
-                self.wake.clear()  # before asking: a wake-up after the answer is not lost
-                lease = m.Lease(
-                    worker_id=self.worker_id, max_units=batch, have=tuple(self.specs)[-64:]
-                )
-                try:
-                    reply = request(self.session, self.keys.lease, lease, m.LeaseReply, timeout=2.0)
-                except (Unavailable, Rejected) as exc:
-                    if not absent_logged:
-                        self.log.warning("coordinator-unreachable", error=str(exc)[:200])
-                        absent_logged = True
-                    self.stop.wait(backoff * (0.5 + secrets.randbelow(1000) / 1000))
-                    backoff = min(backoff * 2, 2.0)
-                    continue
-                backoff, absent_logged = 0.05, False
-                if not reply.leases:
-                    self.idle_polls += 1
-                    self._idle(idle)
-                    idle = min(idle * 2, self.options.idle_max)
-                    continue
-                idle = self.options.idle_poll
-                self.lease_seconds = reply.lease_seconds
-                with self.lock:
-                    for g in reply.leases:
-                        self.held[g.lease_id] = g
-                t0 = time.monotonic()
-                ran = 0
-                for g in reply.leases:
-                    with self.lock:
-                        revoked = g.lease_id in self.revoked
-                        if revoked:  # reassigned before we started it: skip
-                            self.held.pop(g.lease_id, None)
-                            self.revoked.discard(g.lease_id)
-                    if revoked:
-                        continue
-                    if self.stop.is_set():
-                        self.log.info("handing-back", job_id=g.job_id, unit_id=g.unit_id)
-                        self._release(g, None)
-                        continue
-                    self._run_unit(g, reply.specs.get(g.job_id))
-                    ran += 1
-                if ran:
-                    per_unit = (time.monotonic() - t0) / ran
-                    target = self.options.batch_seconds / max(per_unit, 1e-4)
-                    batch = int(min(max(target, 1), self.options.max_units))
+            while True:
+                g = self._next_unit()
+                if g is None:
+                    break
+                self._compute_one(g)
         finally:
+            threads[1].join(timeout=5)  # no more leases once stopping
+            self._hand_back()
+            with self.cond:
+                self.computing_done = True
+                self.cond.notify_all()
+            self.sender_done.wait(timeout=self.options.result_timeout + 10)
             self.finished.set()
-            renewer.join(timeout=5)
+            threads[0].join(timeout=5)
             undeclare_quietly(wake_sub)
             undeclare_quietly(token)
             self.log.info("stopped", units=self.done, idle_polls=self.idle_polls, wakes=self.wakes)
@@ -341,14 +510,47 @@ def _single_threaded_numerics() -> None:
         os.environ.setdefault(var, "1")
 
 
+class _Importer(threading.Thread):
+    """Imports the compute target while the session opens: a fresh worker's numerical
+    stack takes longer to import than reaching the router and the first lease."""
+
+    def __init__(self, target: str) -> None:
+        super().__init__(name="import", daemon=True)
+        self.target = target
+        self.fn: Callable[[Any, str], Any] | None = None
+        self.error: BaseException | None = None
+        self.start()
+
+    def run(self) -> None:
+        try:
+            self.fn = load_compute(self.target)
+            import pyarrow  # noqa: F401  (the sender's)
+        except BaseException as exc:
+            self.error = exc
+
+    def result(self) -> Callable[[Any, str], Any]:
+        """The compute function, once imported (raises the import's error)."""
+        self.join()
+        if self.error is not None:
+            raise self.error
+        assert self.fn is not None
+        return self.fn
+
+    def failed(self) -> bool:
+        return not self.is_alive() and self.error is not None
+
+
 def _one_process(settings_json: dict[str, Any], options_json: dict[str, Any]) -> int:
     _single_threaded_numerics()  # before numpy is first imported (by the compute target)
     log, stop = start_daemon("worker")
     settings = Settings.from_json(settings_json)
     options = WorkerOptions(**options_json)
-    load_compute(options.compute)  # fail before connecting if the target is wrong
+    importer = _Importer(options.compute)
     with daemon_session(settings, log, stop) as session:
-        Worker(settings, options, session, stop, log).run()
+        if importer.failed():  # a wrong target fails before the worker declares itself
+            importer.result()
+        # leasing starts while a slow import finishes; the first unit waits for it
+        Worker(settings, options, session, stop, log, load=importer.result).run()
     return 0
 
 

@@ -130,6 +130,25 @@ class Procs:
             time.sleep(0.1)
         raise AssertionError(f"{name}: no {event!r} within {timeout} s: {self.tail(name)}")
 
+    def leases(self, name: str = "coordinator") -> list[dict]:
+        """Every lease the coordinator granted, one dict per unit (its log has one line
+        per lease request): job_id, unit_id, lease_id, worker_id."""
+        return [
+            {"job_id": j, "unit_id": u, "lease_id": lid, "worker_id": e["worker_id"]}
+            for e in self.events(name)
+            if e.get("event") == "units-leased"
+            for j, u, lid in e["units"]
+        ]
+
+    def acked(self, name: str) -> list[dict]:
+        """Every result a worker had acknowledged: unit_id, lease_id."""
+        return [
+            {"unit_id": u, "lease_id": lid}
+            for e in self.events(name)
+            if e.get("event") == "results-acked"
+            for u, lid in e["units"]
+        ]
+
     def tail(self, name: str, n: int = 15) -> str:
         try:
             lines = (self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()

@@ -8,13 +8,14 @@ from pathlib import Path
 
 import pytest
 
-from bpicert.services.ledger import Ledger, LedgerError, UnitPlan
+from bpicert.services.ledger import Ledger, LedgerError, RangePlan
 
 T0 = 1_000_000.0
 
 
-def _units(n: int, prefix: str = "u") -> list[UnitPlan]:
-    return [UnitPlan(f"{prefix}{i}", "sim", 10, 1.0) for i in range(n)]
+def _units(n: int, prefix: str = "u") -> list[RangePlan]:
+    """Units u0, u1, ... of 10 samples each."""
+    return [RangePlan("sim", prefix, 1, n, 10 * n, 10)]
 
 
 @pytest.fixture
@@ -25,7 +26,7 @@ def ledger(tmp_path: Path) -> Ledger:
 
 
 def _submit(lg: Ledger, job: str = "a-00000000-000000", n: int = 3) -> str:
-    lg.submit(job, name="a", spec_text="spec", sha256="0" * 64, units=_units(n), now=T0)
+    lg.submit(job, name="a", spec_text="spec", sha256="0" * 64, ranges=_units(n), now=T0)
     return job
 
 
@@ -39,13 +40,13 @@ def test_lease_hands_out_each_unit_once_in_plan_order(ledger: Ledger) -> None:
     assert len({g.lease_id for g in a + b}) == 5
     assert all(g.deadline == T0 + 10 for g in a + b)
     (row,) = ledger.jobs(job)
-    assert (row.units_total, row.leased, row.samples_total) == (5, 5, 50)
+    assert (row.units_total, row.units_leased, row.samples_total) == (5, 5, 50)
 
 
 def test_oldest_job_first(ledger: Ledger) -> None:
     _submit(ledger, "a-00000000-000001", 1)
     ledger.submit(
-        "b-00000000-000002", name="b", spec_text="s", sha256="1" * 64, units=_units(1), now=T0 + 1
+        "b-00000000-000002", name="b", spec_text="s", sha256="1" * 64, ranges=_units(1), now=T0 + 1
     )
     assert [g.job_id for g in ledger.lease("w", 5, now=T0)] == [
         "a-00000000-000001",
@@ -74,12 +75,12 @@ def test_expiry_requeues_and_a_late_result_still_counts_once(ledger: Ledger) -> 
     (g2,) = ledger.lease("w2", 1, now=T0 + 12)
     assert g2.unit_id == g.unit_id and g2.lease_id != g.lease_id
     # the stopped worker's result arrives first: accepted, the unit is done once
-    assert ledger.unit_done(job, g.unit_id, lease_id=g.lease_id, now=T0 + 13) == (
+    assert ledger.unit_done(job, g.unit_id, now=T0 + 13) == (
         "merging",
         False,
         True,
     )
-    assert ledger.unit_done(job, g.unit_id, lease_id=g2.lease_id, now=T0 + 14) == (
+    assert ledger.unit_done(job, g.unit_id, now=T0 + 14) == (
         "merging",
         True,
         True,
@@ -101,7 +102,9 @@ def test_worker_lost_requeues_at_once(ledger: Ledger) -> None:
 def test_attempt_limit_fails_the_job_with_the_reason_and_spares_others(ledger: Ledger) -> None:
     job = _submit(ledger, "a-00000000-000001", 2)
     other = "b-00000000-000002"
-    ledger.submit(other, name="b", spec_text="s", sha256="1" * 64, units=_units(1, "v"), now=T0 + 1)
+    ledger.submit(
+        other, name="b", spec_text="s", sha256="1" * 64, ranges=_units(1, "v"), now=T0 + 1
+    )
     for attempt in range(3):
         (g,) = [x for x in ledger.lease("w", 1, now=T0) if x.job_id == job] or [None]
         assert g is not None and g.unit_id == "u0", attempt
@@ -144,7 +147,7 @@ def test_restart_voids_leases_without_counting_failures(tmp_path: Path) -> None:
         lg = Ledger(path, lease_seconds=10, max_attempts=1)
         assert lg.recover(now=T0 + 2) == (1 if restart == 0 else 0)
         (row,) = lg.jobs(job)
-        assert (row.state, row.units_done, row.leased) == ("running", 1, 0)
+        assert (row.state, row.units_done, row.units_leased) == ("running", 1, 0)
         if restart < 2:
             lg.lease("w2", 1, now=T0 + 3)
             lg.recover(now=T0 + 4)
@@ -153,7 +156,7 @@ def test_restart_voids_leases_without_counting_failures(tmp_path: Path) -> None:
     assert lg.unit(job, "u0")["failures"] == 0
     (g,) = lg.lease("w3", 5, now=T0 + 5)
     assert g.unit_id == "u0"
-    assert lg.unit_done(job, "u0", lease_id=g.lease_id, now=T0 + 6) == ("merging", False, True)
+    assert lg.unit_done(job, "u0", now=T0 + 6) == ("merging", False, True)
     assert lg.job_done(job, "/certs/x", now=T0 + 7) == "done"
     assert lg.job_done(job, "/certs/x", now=T0 + 8) == "done"  # idempotent
     (row,) = lg.jobs(job)
@@ -175,7 +178,7 @@ def test_cancel_stops_handing_out(ledger: Ledger) -> None:
     assert ledger.cancel(job, now=T0) == "canceled"
     assert ledger.lease("w", 5, now=T0) == []
     assert ledger.renew("w", [g.lease_id], now=T0) == ([], [g.lease_id])
-    assert ledger.unit_done(job, g.unit_id, now=T0) == ("canceled", False, False)
+    assert ledger.unit_done(job, g.unit_id, now=T0) == ("canceled", True, False)
     assert ledger.cancel(job, now=T0) == "canceled"
 
 
@@ -190,7 +193,7 @@ def test_bad_transitions_are_errors(ledger: Ledger) -> None:
     with pytest.raises(LedgerError, match="still has units"):
         ledger.job_done(job, "/x")
     with pytest.raises(LedgerError, match="at least one unit"):
-        ledger.submit("c-00000000-000000", name="c", spec_text="", sha256="", units=[])
+        ledger.submit("c-00000000-000000", name="c", spec_text="", sha256="", ranges=[])
     assert ledger.release("w", "0" * 16) is None
 
 

@@ -15,7 +15,7 @@ LEASE = "0123456789abcdef"
 
 
 def _obj(**kw: object) -> bytes:
-    return json.dumps({"v": 1, **kw}).encode()
+    return json.dumps({"v": m.VERSION, **kw}).encode()
 
 
 @pytest.mark.parametrize(
@@ -25,8 +25,11 @@ def _obj(**kw: object) -> bytes:
         m.SubmitReply(job_id=JOB, name="smoke", n_units=3, n_samples=90),
         m.StatusRequest(),
         m.StatusRequest(job_id=JOB),
-        m.StatusReply(jobs=(m.JobStatus(job_id=JOB, name="s", state="done", certificate="/c"),)),
+        m.StatusReply(
+            jobs=(m.JobStatus(job_id=JOB, name="s", state="done", certificate="/c"),), workers=2
+        ),
         m.Cancel(job_id=JOB),
+        m.CancelReply(job_id=JOB, state="done", changed=False),
         m.Lease(worker_id="host-1-ab12", max_units=4, have=(JOB,)),
         m.LeaseReply(
             leases=(
@@ -40,12 +43,39 @@ def _obj(**kw: object) -> bytes:
         m.Release(
             worker_id="w", lease_id=LEASE, job_id=JOB, unit_id="lmi/b000", error="ValueError: x"
         ),
-        m.UnitDone(job_id=JOB, unit_id="lmi/b000", rows=3, lease_id=LEASE),
+        m.UnitsDone(
+            job_id=JOB,
+            units=("lmi/b000", "sim/c000/lfm/bpi/k00"),
+            add=(
+                m.UnitRange(
+                    kind="sim",
+                    id_prefix="sim/c000/lfm/bpi/k",
+                    id_width=2,
+                    first=2,
+                    count=3,
+                    samples=25,
+                    per_unit=10,
+                ),
+            ),
+            skip=("sim/c000/lfm/bpi/k01",),
+        ),  # fmt: skip
         m.JobDone(job_id=JOB, certificate="/out/x"),
-        m.DoneReply(job_id=JOB, state="merging", complete=True, spec="s"),
+        m.DoneReply(job_id=JOB, state="merging", complete=True, spec="s", unknown=("u",)),
         m.Ack(duplicate=True),
-        m.ResultHeader(job_id=JOB, unit_id="u", lease_id=LEASE, worker_id="w"),
-        m.Progress(job_id=JOB, state="running", units_done=1, units_total=2),
+        m.ResultHeader(
+            worker_id="w",
+            parts=(
+                m.ResultPart(
+                    job_id=JOB,
+                    size=100,
+                    units=(m.ResultUnit(unit_id="u", lease_id=LEASE, rows=3),),
+                ),
+            ),
+        ),
+        m.ResultAck(persisted=3, duplicates=1),
+        m.Progress(
+            job_id=JOB, state="running", units_done=1, units_total=2, workers=2, seq=7, ts=1.5
+        ),
     ],
 )
 def test_round_trip(msg: m.Message) -> None:
@@ -57,21 +87,21 @@ def test_round_trip(msg: m.Message) -> None:
 @pytest.mark.parametrize(
     ("data", "error"),
     [
-        (b'{"v": 2, "type": "lease", "worker_id": "w"}', "v: unsupported version 2"),
+        (b'{"v": 1, "type": "lease", "worker_id": "w"}', "v: unsupported version 1"),
         (b'{"type": "lease", "worker_id": "w"}', "v: missing"),
         (b'{"v": true, "type": "lease", "worker_id": "w"}', "v: missing or not an integer"),
-        (b'{"v": 1, "worker_id": "w"}', "type: missing"),
-        (b'{"v": 1, "type": "renew", "worker_id": "w"}', "type: 'renew' not accepted"),
+        (b'{"v": 2, "worker_id": "w"}', "type: missing"),
+        (b'{"v": 2, "type": "renew", "worker_id": "w"}', "type: 'renew' not accepted"),
         (_obj(type="lease"), "worker_id: missing"),
         (_obj(type="lease", worker_id=3), "worker_id: expected a string"),
         (_obj(type="lease", worker_id="w/../x"), "worker_id: 'w/../x' is not a worker id"),
-        (_obj(type="lease", worker_id="w", max_units=0), "max_units: 0 outside [1, 256]"),
+        (_obj(type="lease", worker_id="w", max_units=0), "max_units: 0 outside [1, 1024]"),
         (_obj(type="lease", worker_id="w", max_units=True), "max_units: expected an integer"),
         (_obj(type="lease", worker_id="w", max_units=2.0), "max_units: expected an integer"),
         (_obj(type="lease", worker_id="w", extra=1), "extra: unknown field"),
         (_obj(type="lease", worker_id="w", have="x"), "have: expected a list"),
         (_obj(type="lease", worker_id="w", have=["nope"]), "have[0]: 'nope' is not a job id"),
-        (b'{"v": 1, "type": "lease", "worker_id": "w", "max_units": NaN}', "message: not JSON"),
+        (b'{"v": 2, "type": "lease", "worker_id": "w", "max_units": NaN}', "message: not JSON"),
         (b"\xff\xfe\x00", "message: not JSON"),
         (b"[]", "message: expected a JSON object"),
         (b"1" * (m.MAX_CONTROL_BYTES + 1), "message: 1048577 bytes exceeds the limit"),
@@ -82,7 +112,7 @@ def test_rejections_name_the_field(data: bytes, error: str) -> None:
         m.decode(data, m.Lease)
     assert str(exc.value).startswith(error), str(exc.value)
     reply = json.loads(m.error_bytes(exc.value))
-    assert reply == {"v": 1, "type": "error", "error": str(exc.value)}
+    assert reply == {"v": m.VERSION, "type": "error", "error": str(exc.value)}
 
 
 def test_nested_records_are_validated() -> None:
@@ -105,7 +135,7 @@ def test_spec_size_limit() -> None:
 
 
 def test_decode_any_picks_by_type() -> None:
-    got = m.decode_any(m.JobDone(job_id=JOB, certificate="/c").to_bytes(), (m.UnitDone, m.JobDone))
+    got = m.decode_any(m.JobDone(job_id=JOB, certificate="/c").to_bytes(), (m.UnitsDone, m.JobDone))
     assert isinstance(got, m.JobDone)
 
 
@@ -202,7 +232,7 @@ def test_corrupted_ipc_streams_fail_as_message_errors(data: st.DataObject) -> No
 
 @given(st.binary(max_size=300))
 def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
-    for cls in (m.Lease, m.Submit, m.UnitDone, m.ResultHeader):
+    for cls in (m.Lease, m.Submit, m.UnitsDone, m.ResultHeader):
         try:
             m.decode(data, cls)
         except m.MessageError:
@@ -222,7 +252,9 @@ def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
 )
 def test_arbitrary_json_fields_never_escape(value: object) -> None:
     for field in ("worker_id", "max_units", "have"):
-        data = json.dumps({"v": 1, "type": "lease", "worker_id": "w", field: value}).encode()
+        data = json.dumps(
+            {"v": m.VERSION, "type": "lease", "worker_id": "w", field: value}
+        ).encode()
         try:
             m.decode(data, m.Lease)
         except m.MessageError:

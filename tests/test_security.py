@@ -761,6 +761,6 @@ def test_daemons_behind_the_secure_router_refuse_bad_clients_and_complete_a_job(
     assert (Path(certificate) / "regions.parquet").is_file()
     assert _ledger_jobs(state) == [(job_id, "done")]
     leased_by = {
-        e.get("worker_id") for e in procs.events("coordinator") if e.get("event") == "unit-leased"
+        e.get("worker_id") for e in procs.events("coordinator") if e.get("event") == "units-leased"
     }
     assert len(leased_by) == 1

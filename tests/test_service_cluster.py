@@ -47,54 +47,89 @@ def test_separate_daemons_match_single_worker_run(cluster, procs, job_spec, refe
     job = cluster.status(job_id)
     assert job.state == "done" and job.units_done == job.units_total
     # both workers took part
-    workers = {e["worker_id"] for e in procs.events("coordinator") if e["event"] == "unit-leased"}
+    workers = {e["worker_id"] for e in procs.leases()}
     assert len(workers) == 2
 
 
 def _leased_to(procs, wid: str) -> list[dict]:
-    return [
-        e
-        for e in procs.events("coordinator")
-        if e["event"] == "unit-leased" and e["worker_id"] == wid
-    ]
+    return [e for e in procs.leases() if e["worker_id"] == wid]
 
 
-def _catch_mid_unit(procs, name: str = "worker-0") -> tuple[str, dict]:
-    """Wait until the worker is into a unit after its first (warm) one; return its id and
-    that lease."""
+def _catch_mid_unit(procs, name: str = "worker-0") -> tuple[str, dict, dict]:
+    """Wait until the worker is into a unit after its first (warm) one while it holds the
+    next one leased ahead; return its id, the lease being computed and the one ahead."""
     wid = procs.wait_event(name, "ready")["worker_id"]
     procs.wait_event(name, "unit-computed")
     t0 = time.monotonic()
     while time.monotonic() - t0 < 60:
         leased = _leased_to(procs, wid)
         computed = [e for e in procs.events(name) if e["event"] == "unit-computed"]
-        if len(leased) > len(computed):
-            return wid, leased[len(computed)]
+        # units are computed in the order they were leased
+        if len(leased) >= len(computed) + 2:
+            return wid, leased[len(computed)], leased[len(computed) + 1]
         time.sleep(0.01)
     raise AssertionError(f"{name} got no further unit")
 
 
+def _ledger_failures(cluster) -> int:
+    """Failures counted against the units, read from the coordinator's ledger."""
+    import sqlite3
+
+    db = sqlite3.connect(f"file:{cluster.state / 'ledger.sqlite3'}?mode=ro", uri=True)
+    try:
+        return int(db.execute("SELECT COALESCE(SUM(failures), 0) FROM units").fetchone()[0])
+    finally:
+        db.close()
+
+
+def _done_units(procs) -> list[str]:
+    return [
+        u for e in procs.events("coordinator") if e["event"] == "units-done" for u in e["units"]
+    ]
+
+
+def _wait_done(procs, unit: str, timeout: float = 30.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if unit in _done_units(procs):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{unit} not done within {timeout} s")
+
+
 def test_worker_sigkill_mid_unit(cluster, procs, job_spec, reference_certificate):
+    """Killed while computing one unit and holding the next leased ahead: both are
+    re-queued at once, computed by the other worker, each counted once."""
     _start(cluster, env=SLOW)
     job_id = cluster.submit(job_spec)
-    wid, _lease = _catch_mid_unit(procs)
+    wid, current, ahead = _catch_mid_unit(procs)
     procs.kill("worker-0")
     gone = procs.wait_event("coordinator", "worker-gone", timeout=30, worker_id=wid)
-    assert gone["requeued"] >= 1
+    assert gone["requeued"] >= 2  # the unit being computed and the one leased ahead
+    requeued = {
+        e["unit_id"]
+        for e in procs.events("coordinator")
+        if e["event"] == "unit-requeued" and e.get("worker_id") == wid
+    }
+    assert {current["unit_id"], ahead["unit_id"]} <= requeued
     job = cluster.wait(job_id)
     assert job.state == "done", job.reason
     _assert_same_certificate(job.certificate, reference_certificate)
+    done = _done_units(procs)
+    assert len(done) == len(set(done)) == job.units_total  # nothing lost, nothing twice
 
 
 def test_worker_sigstop_past_lease_then_sigcont(cluster, procs, job_spec, reference_certificate):
     _start(cluster, lease="2", env=SLOW)
     job_id = cluster.submit(job_spec)
-    wid, lease = _catch_mid_unit(procs)
+    wid, lease, ahead = _catch_mid_unit(procs)
     procs.signal("worker-0", signal.SIGSTOP)
     unit = lease["unit_id"]
-    # its lease expires, the unit goes to worker-1, which delivers it first
-    procs.wait_event("coordinator", "unit-requeued", timeout=30, unit_id=unit, why="lease expired")
-    procs.wait_event("coordinator", "unit-done", timeout=30, unit_id=unit)
+    # both leases expire — the unit being computed and the one leased ahead — and both go
+    # to worker-1, which delivers them first
+    for u in (unit, ahead["unit_id"]):
+        procs.wait_event("coordinator", "unit-requeued", timeout=30, unit_id=u, why="lease expired")
+        _wait_done(procs, u)
     procs.signal("worker-0", signal.SIGCONT)
     job = cluster.wait(job_id)
     assert job.state == "done", job.reason
@@ -103,8 +138,10 @@ def test_worker_sigstop_past_lease_then_sigcont(cluster, procs, job_spec, refere
     late = procs.wait_event(
         "aggregator", "result-duplicate", timeout=30, unit_id=unit, lease_id=lease["lease_id"]
     )
-    assert late["duplicates"] >= 1
+    assert late["worker_id"] == wid
     assert procs.procs["worker-0"].poll() is None  # and the worker carried on
+    done = _done_units(procs)
+    assert len(done) == len(set(done)) == job.units_total
 
 
 def test_coordinator_sigkill_and_restart(cluster, procs, job_spec, reference_certificate):
@@ -154,24 +191,30 @@ def test_sigterm_drains_a_worker(cluster, procs, job_spec, reference_certificate
     # is about the drain, and any re-queue other than a hand-back would fail it
     _start(cluster, workers=1, lease="15", env=SLOW)
     job_id = cluster.submit(job_spec)
-    wid, _lease = _catch_mid_unit(procs)
+    wid, current, ahead = _catch_mid_unit(procs)
     time.sleep(0.15)  # inside the unit's 0.4 s
     procs.signal("worker-0", signal.SIGTERM)
     assert procs.procs["worker-0"].wait(30) == 0
     ev = procs.events("worker-0")
-    acked = {e["lease_id"] for e in ev if e["event"] == "result-acked"}
-    handed = {e["unit_id"] for e in ev if e["event"] == "handing-back"}
-    assert len(acked) >= 2, "the unit in progress was not finished"
+    acked = {e["lease_id"] for e in procs.acked("worker-0")}
+    handed = {e["lease_id"] for e in ev if e["event"] == "handing-back"}
+    assert current["lease_id"] in acked, "the unit in progress was not finished and delivered"
+    assert ahead["lease_id"] in handed, "the unit leased ahead was not handed back"
     for e in _leased_to(procs, wid):  # every unit it held: delivered or handed back
-        assert e["lease_id"] in acked or e["unit_id"] in handed, e
-    failures = [
+        assert e["lease_id"] in acked or e["lease_id"] in handed, e
+    # a drain is not a failure: no unit re-queued for any other reason than the hand-back,
+    # except one whose result the worker had delivered and whose completion reached the
+    # coordinator just after the worker's token went (re-queued, then done; not charged)
+    others = [
         e
         for e in procs.events("coordinator")
         if e["event"] == "unit-requeued" and e["why"] != "released"
     ]
-    assert failures == []  # a drain is not a failure
+    delivered = {e["unit_id"] for e in procs.acked("worker-0")}
+    assert all(e["why"] == f"worker {wid} lost" and e["unit_id"] in delivered for e in others)
+    assert _ledger_failures(cluster) == 0
     job = cluster.status(job_id)
-    assert job.state == "running" and job.leased == 0
+    assert job.state == "running" and job.units_leased == 0
     cluster.worker(1)
     job = cluster.wait(job_id)
     assert job.state == "done", job.reason
@@ -189,9 +232,7 @@ def test_worker_concurrency_spawns_processes(cluster, procs, job_spec, reference
         job = cluster.wait(cluster.submit(job_spec))
         assert job.state == "done", job.reason
         _assert_same_certificate(job.certificate, reference_certificate)
-        workers = {
-            e["worker_id"] for e in procs.events("coordinator") if e["event"] == "unit-leased"
-        }
+        workers = {e["worker_id"] for e in procs.leases()}
         assert len(workers) == 2  # two processes, two sessions, two tokens
         time.sleep(0.5)
     finally:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 
+import pyarrow as pa
 import pytest
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -30,7 +31,7 @@ def _err(session, key: str, payload: bytes, attachment: bytes | None = None) -> 
     (reply,) = replies
     assert reply.ok is None and reply.err is not None, f"{key} accepted a bad message"
     body = json.loads(reply.err.payload.to_bytes())
-    assert body["v"] == 1 and body["type"] == "error"
+    assert body["v"] == 2 and body["type"] == "error"
     return str(body["error"])
 
 
@@ -65,7 +66,7 @@ def test_malformed_messages_are_rejected_and_daemons_keep_serving(cluster, procs
             "job_id": "a-01234567-abcdef",
             "unit_id": "u",
         },
-        k.done: {"type": "unit-done", "job_id": "a-01234567-abcdef", "unit_id": "u", "rows": -1},
+        k.done: {"type": "units-done", "job_id": "a-01234567-abcdef", "units": "u"},
     }
     bad_field = {
         k.submit: "spec",
@@ -74,38 +75,49 @@ def test_malformed_messages_are_rejected_and_daemons_keep_serving(cluster, procs
         k.lease: "max_units",
         k.renew: "lease_ids",
         k.release: "worker_id",
-        k.done: "rows",
+        k.done: "units",
     }
+    from bpicert.services import messages as m
+
     for key, msg in typed.items():
-        wrong_version = json.dumps({**msg, "v": 2}).encode()
-        assert _err(s, key, wrong_version).startswith("v: unsupported version 2")
-        wrong_types = json.dumps({**msg, "v": 1}).encode()
+        wrong_version = json.dumps({**msg, "v": m.VERSION + 1}).encode()
+        assert _err(s, key, wrong_version).startswith(f"v: unsupported version {m.VERSION + 1}")
+        wrong_types = json.dumps({**msg, "v": m.VERSION}).encode()
         assert _err(s, key, wrong_types).startswith(bad_field[key] + ":")
         assert _err(s, key, os.urandom(512) + b"\xff").startswith("message: not JSON")
-        assert _err(s, key, b'{"v": 1, "type": "nonsense"}').startswith("type:")
+        assert _err(s, key, b'{"v": 2, "type": "nonsense"}').startswith("type:")
         assert _err(s, key, b"[1, 2, 3]").startswith("message: expected a JSON object")
     for key in (k.submit, k.lease):
         assert "exceeds the limit" in _err(s, key, b"{" + b" " * HUGE + b"}")
 
     # the aggregator's result key: header and table are both checked
-    header = json.dumps(
-        {
-            "v": 1,
-            "type": "result",
-            "job_id": "a-01234567-abcdef",
-            "unit_id": "sim/c000/lfm/bpi/k00",
-            "lease_id": "0" * 16,
-            "worker_id": "w-1",
-        }
-    ).encode()
+    def header(size: int, rows: int = 1) -> bytes:
+        return m.ResultHeader(
+            worker_id="w-1",
+            parts=(
+                m.ResultPart(
+                    job_id="a-01234567-abcdef",
+                    size=size,
+                    units=(
+                        m.ResultUnit(unit_id="sim/c000/lfm/bpi/k00", lease_id="0" * 16, rows=rows),
+                    ),
+                ),
+            ),
+        ).to_bytes()
+
     assert _err(s, k.result, b"\x00" * 64, None).startswith("header.message: not JSON")
     assert _err(s, k.result, b"\x00" * 64, b"garbage").startswith("header.message: not JSON")
-    assert _err(s, k.result, b"not arrow", header).startswith("result: not an Arrow IPC")
-    assert "exceeds the limit" in _err(s, k.result, b"\x00" * HUGE, header)
+    assert _err(s, k.result, b"not arrow", header(9)).startswith("parts[0].result: not an Arrow")
+    assert _err(s, k.result, b"not arrow", header(8)).startswith("header.parts: sizes do not")
+    one_row = m.encode_table(pa.table({"x": [1.0]}))
+    assert _err(s, k.result, one_row, header(len(one_row), rows=2)).startswith(
+        "parts[0].units: 2 rows listed, the table has 1"
+    )
+    assert "exceeds the limit" in _err(s, k.result, b"\x00" * HUGE, header(8))
     # a few kB that decompress into 100 MiB: refused before anything is decompressed
     bomb = _zstd_bomb(HUGE)
     assert len(bomb) < 64 << 10
-    assert "decodes into" in _err(s, k.result, bomb, header)
+    assert "decodes into" in _err(s, k.result, bomb, header(len(bomb)))
 
     # still serving: a real status query works and nobody crashed
     from bpicert.services import client

@@ -54,13 +54,15 @@ def _settings(connect: tuple[str, ...], config_file: str | None, namespace: str)
 @contextmanager
 def _operator_session(
     connect: tuple[str, ...], config_file: str | None, namespace: str
-) -> Iterator[tuple[Any, Any]]:
-    """A short-lived session for one operator command (10 s to reach a router), and keys."""
+) -> Iterator[tuple[Any, Any, str]]:
+    """A short-lived session for one operator command (10 s to reach a router), its keys,
+    and the router it goes through (for error messages)."""
     from bpicert.services.config import open_session
 
     settings = _settings(connect, config_file, namespace)
+    router = ", ".join(settings.connect) or f"the routers of {settings.config_file}"
     with open_session(settings, max_wait=10.0) as session:
-        yield session, settings.keys
+        yield session, settings.keys, router
 
 
 def _positive(name: str, value: float) -> None:
@@ -174,10 +176,10 @@ def coordinator(
 )
 @click.option(
     "--max-units",
-    default=16,
+    default=256,
     show_default=True,
     type=int,
-    help="Most units leased at once (when units are short).",
+    help="Most units held leased ahead (when units are short).",
 )
 def worker(
     connect: tuple[str, ...],
@@ -193,8 +195,8 @@ def worker(
 
     if not 1 <= concurrency <= 1024:
         raise SpecError("--concurrency", concurrency, "an integer in [1, 1024]")
-    if not 1 <= max_units <= 256:
-        raise SpecError("--max-units", max_units, "an integer in [1, 256]")
+    if not 1 <= max_units <= 1024:
+        raise SpecError("--max-units", max_units, "an integer in [1, 1024]")
     opts = WorkerOptions(
         concurrency=concurrency, compute=compute or DEFAULT_COMPUTE, max_units=max_units
     )
@@ -220,14 +222,21 @@ def aggregator(connect: tuple[str, ...], config_file: str | None, namespace: str
 
 
 def _read_spec(path: str) -> tuple[Any, str]:
+    """The spec and its text, refused (one line, exit 2) if unreadable, over the size of a
+    submit message, invalid, or bigger than a job may be — before anything starts."""
+    from bpicert.services.limits import check_job, check_spec_size
     from bpicert.shared.errors import SpecError
-    from bpicert.shared.mc.pipeline import parse_spec
 
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError("JOB", path, f"a readable UTF-8 TOML file ({exc})") from exc
-    return parse_spec(text, source=path), text
+    check_spec_size(text, path)
+    from bpicert.shared.mc.spec import parse_spec
+
+    spec = parse_spec(text, source=path)
+    check_job(spec)
+    return spec, text
 
 
 @click.command("submit")
@@ -240,10 +249,9 @@ def submit(
     """Submit JOB.toml to a running coordinator and print the job id."""
     from bpicert.services import client
 
-    _read_spec(job)  # client-side validation, same errors as the coordinator's
-    text = Path(job).read_text(encoding="utf-8")
-    with _operator_session(connect, config_file, namespace) as (session, keys):
-        reply = client.submit(session, keys, text, source=job)
+    _, text = _read_spec(job)  # client-side validation, same errors as the coordinator's
+    with _operator_session(connect, config_file, namespace) as (session, keys, router):
+        reply = client.submit(session, keys, text, source=job, router=router)
         click.echo(reply.job_id)
         if not wait:
             return 0
@@ -276,19 +284,24 @@ def status(
 
     if job_id is not None:
         m.job_id("JOB_ID", job_id)
-    with _operator_session(connect, config_file, namespace) as (session, keys):
-        jobs = client.status(session, keys, job_id)
+    with _operator_session(connect, config_file, namespace) as (session, keys, router):
+        reply = client.status_reply(session, keys, job_id, router=router)
+    jobs = reply.jobs
     if as_json:
         click.echo(json.dumps([j.to_obj() for j in jobs], indent=1))
         return 0
     for j in jobs:
         extra = j.certificate if j.state == "done" else (j.reason or "")
+        busy = f"{j.units_queued} queued, {j.units_leased} leased"
+        if j.units_skipped:
+            busy += f", {j.units_skipped} skipped"
         click.echo(
-            f"{j.job_id}  {j.state:<8}  {j.units_done}/{j.units_total} units  "
-            f"{j.samples_done}/{j.samples_total} samples  {extra}"
+            f"{j.job_id}  {j.state:<8}  {j.units_done}/{j.units_total} units ({busy})  "
+            f"{j.samples_done}/{j.samples_total} samples  {extra}".rstrip()
         )
     if not jobs:
         click.echo("no jobs")
+    click.echo(f"{reply.workers} worker(s) connected", err=True)
     return 0
 
 
@@ -296,14 +309,16 @@ def status(
 @_zenoh_options
 @click.argument("job_id")
 def cancel(connect: tuple[str, ...], config_file: str | None, namespace: str, job_id: str) -> int:
-    """Cancel a job: no more units are handed out."""
+    """Cancel a job: no more units are handed out (a job already ended keeps its state)."""
     from bpicert.services import client
     from bpicert.services import messages as m
 
     m.job_id("JOB_ID", job_id)
-    with _operator_session(connect, config_file, namespace) as (session, keys):
-        state = client.cancel(session, keys, job_id)
-    click.echo(f"{job_id} {state}")
+    with _operator_session(connect, config_file, namespace) as (session, keys, router):
+        reply = client.cancel(session, keys, job_id, router=router)
+    click.echo(f"{job_id} {reply.state}")
+    if not reply.changed:
+        click.echo(f"note: {job_id} had already ended ({reply.state}); nothing changed", err=True)
     return 0
 
 
@@ -333,6 +348,11 @@ def _summary(cert_dir: Path) -> str:
 @click.argument("job", type=click.Path(dir_okay=False))
 @click.option("--workers", default=None, type=int, help="Worker processes [default: cores].")
 @click.option(
+    "--in-process",
+    is_flag=True,
+    help="Compute every unit in this process, no cluster (the same certificate).",
+)
+@click.option(
     "--out",
     default=None,
     type=click.Path(file_okay=False),
@@ -350,24 +370,20 @@ def _summary(cert_dir: Path) -> str:
 def run(
     job: str,
     workers: int | None,
+    in_process: bool,
     out: str | None,
     state_dir: str | None,
     lease_seconds: float | None,
     compute: str | None,
 ) -> int:
     """Run JOB.toml on an embedded local cluster and write its certificate."""
-    import secrets
-    import shutil
     import signal
-    import tempfile
 
-    from bpicert.services import client
-    from bpicert.services.cluster import LocalCluster, move_certificate
-    from bpicert.services.config import Settings, open_session
-    from bpicert.services.progress import follow_job
-    from bpicert.shared.errors import SpecError, TransportError
+    from bpicert.shared.errors import SpecError
 
     spec, text = _read_spec(job)
+    if in_process and (workers is not None or state_dir or lease_seconds is not None):
+        raise SpecError("--in-process", "with --workers/--state", "either one or the other")
     n = workers if workers is not None else (os.cpu_count() or 1)
     if not 1 <= n <= 256:
         raise SpecError("--workers", n, "an integer in [1, 256]")
@@ -376,13 +392,41 @@ def run(
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists() and not (dest / "job.toml").is_file():
         raise SpecError("--out", str(dest), "a new path or an existing certificate to replace")
-    # beside the destination, so the finished certificate is moved by a rename
-    work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent))
 
     def on_term(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
+    if in_process:
+        path = _run_in_process(spec, dest, compute)
+    else:
+        path = _run_cluster(job, text, n, dest, state_dir, lease_seconds, compute)
+    click.echo(str(path))
+    click.echo(_summary(path))
+    return 0
+
+
+def _run_cluster(
+    job: str,
+    text: str,
+    n: int,
+    dest: Path,
+    state_dir: str | None,
+    lease_seconds: float | None,
+    compute: str | None,
+) -> Path:
+    import secrets
+    import shutil
+    import tempfile
+
+    from bpicert.services import client
+    from bpicert.services.cluster import LocalCluster, move_certificate
+    from bpicert.services.config import Settings, open_session
+    from bpicert.services.progress import follow_job
+    from bpicert.shared.errors import TransportError
+
+    # beside the destination, so the finished certificate is moved by a rename
+    work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent))
     cluster = LocalCluster(
         workers=n,
         work_dir=work,
@@ -393,19 +437,15 @@ def run(
     ok = False
     try:
         with cluster:
-            click.echo(
-                f"cluster: router {cluster.endpoint}, {n} worker(s); logs in {cluster.log_dir}",
-                err=True,
-            )
+            click.echo(f"cluster: router {cluster.endpoint}, {n} worker(s)", err=True)
             settings = Settings(connect=(cluster.endpoint,))
             with open_session(settings, max_wait=15.0) as session:
                 client.wait_service(
                     session, settings.keys.service_token("coordinator"), check=cluster.check
                 )
-                client.wait_service(
-                    session, settings.keys.service_token("aggregator"), check=cluster.check
+                reply = client.submit(
+                    session, settings.keys, text, source=job, router=cluster.endpoint
                 )
-                reply = client.submit(session, settings.keys, text, source=job)
                 click.echo(
                     f"job {reply.job_id}: {reply.n_units} units, {reply.n_samples} samples",
                     err=True,
@@ -416,10 +456,67 @@ def run(
         path = move_certificate(Path(final.certificate), dest)
         ok = True
     finally:
-        if ok:
+        if ok:  # nothing of the run is left behind, so no path of it was ever printed
             shutil.rmtree(work, ignore_errors=True)
         else:
             click.echo(f"logs kept in {work / 'logs'}", err=True)
-    click.echo(str(path))
-    click.echo(_summary(path))
-    return 0
+    return path
+
+
+def _run_in_process(spec: Any, dest: Path, compute: str | None) -> Path:
+    """The job in this process: the pipeline's run_local, the same certificate and the
+    same progress and summary lines as on a cluster."""
+    import secrets
+    import shutil
+    import tempfile
+    import time
+    from dataclasses import replace
+
+    from bpicert.services import messages as m
+    from bpicert.services.cluster import move_certificate
+    from bpicert.services.progress import ProgressDisplay
+    from bpicert.services.worker import load_compute
+    from bpicert.shared.mc import work as work_mod
+    from bpicert.shared.mc.pipeline import merge_units, write_certificate
+
+    fn = load_compute(compute) if compute else work_mod.compute_unit
+    job_id = m.make_job_id(spec.name, spec.sha256, secrets.token_hex(3))
+    groups = work_mod.plan_groups(spec)
+    total = sum(g.count for g in groups)
+    samples_total = sum(g.n_samples for g in groups)
+    click.echo(f"in process: job {job_id}: {total} units, {samples_total} samples", err=True)
+    display = ProgressDisplay(job_id)
+    status = m.JobStatus(
+        job_id=job_id, name=spec.name, state="running", units_total=total,
+        units_queued=total, samples_total=samples_total, created=time.time(),
+    )  # fmt: skip
+    done = samples = 0
+    results = {}
+    try:
+        for g in groups:
+            for unit in g.units():
+                results[unit.unit_id] = fn(spec, unit.unit_id)
+                done += 1
+                samples += unit.n_samples
+                status = replace(
+                    status, units_done=done, units_queued=total - done, samples_done=samples
+                )
+                display.update(status, 1)
+        status = replace(status, state="merging")
+        display.update(status, 1)
+        cert = merge_units(spec, results)
+        work = Path(
+            tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent)
+        )
+        try:
+            written = Path(write_certificate(cert, work / job_id, job_id=job_id))
+            path = move_certificate(written, dest)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        status = replace(status, state="done", certificate=str(path))
+    except BaseException:
+        status = replace(status, state="failed")
+        raise
+    finally:
+        display.close(status)
+    return path
