@@ -3,6 +3,8 @@
 Merging needs exactly the planned units, concatenates them in plan order (so the
 mapping's order never matters) and a unit given twice under one id counts once by
 construction. Regions rows are one per cell × fidelity × controller (plan order).
+:func:`merge_samples` takes the samples already assembled in plan order instead of one
+table per unit (checked row by row), for results held in large batches.
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ from bpicert.shared.mc.lmicells import (
 )
 from bpicert.shared.mc.spec import JobSpec
 from bpicert.shared.mc.verdict import cell_verdict, clopper_pearson
-from bpicert.shared.mc.work import cells_of, plan_units, problems_of, rows_to_table
+from bpicert.shared.mc.work import cells_of, plan_groups, plan_units, problems_of, rows_to_table
 
-__all__ = ["Certificate", "merge_units"]
+__all__ = ["Certificate", "merge_units", "merge_samples"]
 
 
 @dataclass(frozen=True)
@@ -75,9 +77,77 @@ def merge_units(spec: JobSpec, results: Mapping[str, pa.Table]) -> Certificate:
         if tables and not t.schema.equals(tables[0].schema):
             raise SchemaError(f"unit {u.unit_id}: columns differ from {sims[0].unit_id}")
         tables.append(t)
-    samples = pa.concat_tables(tables) if tables else _empty_samples()
+    # one chunk: a chunk per unit makes every later pass (regions, Parquet) slow
+    samples = pa.concat_tables(tables).combine_chunks() if tables else _empty_samples()
+    lmi = [results[u.unit_id] for u in plan if u.kind == "lmi"]
+    return _certificate(spec, samples, lmi)
 
-    rows = [r for u in plan if u.kind == "lmi" for r in results[u.unit_id].to_pylist()]
+
+def merge_samples(
+    spec: JobSpec, samples: pa.Table, lmi_results: Mapping[str, pa.Table]
+) -> Certificate:
+    """Build the certificate from the whole samples table and every LMI unit's table.
+
+    For callers that hold results in large batches rather than one table per unit (the
+    service's aggregator: a million one-row tables would take gigabytes as Arrow
+    objects). ``samples`` must already be in plan order — one block of
+    ``samples_per_cell`` rows per cell × fidelity × controller (plan order), each in
+    sample order — which is checked, as is that ``lmi_results`` holds exactly the
+    planned LMI units.
+
+    Raises
+    ------
+    SpecError
+        On field ``units`` when LMI units are missing or not part of the plan.
+    SchemaError
+        When the samples are not exactly the plan's, in plan order.
+    """
+    planned = [u.unit_id for g in plan_groups(spec) if g.kind == "lmi" for u in g.units()]
+    missing = [u for u in planned if u not in lmi_results]
+    extra = sorted(set(lmi_results) - set(planned))
+    if missing or extra:
+        raise SpecError(
+            "units",
+            f"LMI units missing {missing[:20]}, not in the plan {extra[:20]}",
+            "exactly the LMI units of plan_units(spec)",
+        )
+    _check_plan_order(spec, samples)
+    samples = samples.combine_chunks() if samples.num_rows else _empty_samples()
+    return _certificate(spec, samples, [lmi_results[u] for u in planned])
+
+
+def _check_plan_order(spec: JobSpec, samples: pa.Table) -> None:
+    """Every planned (cell, fidelity, controller, sample) row exactly once, in plan order."""
+    import pyarrow.compute as pc
+
+    n = spec.samples_per_cell
+    n_fid, n_ctrl = len(spec.fidelity), len(spec.controller)
+    blocks = len(cells_of(spec)) * n_fid * n_ctrl
+    if samples.num_rows != blocks * n:
+        raise SchemaError(f"samples: {samples.num_rows} rows, the plan has {blocks * n}")
+    if not n:
+        return
+    block = np.arange(blocks).repeat(n)
+    expected = {
+        "cell": block // (n_fid * n_ctrl),
+        "fidelity": block // n_ctrl % n_fid,
+        "controller": block % n_ctrl,
+        "sample": np.tile(np.arange(n), blocks),
+    }
+    names = {"fidelity": spec.fidelity, "controller": spec.controller}
+    for col, want in expected.items():
+        if col not in samples.column_names:
+            raise SchemaError(f"samples: no column {col!r}")
+        got = samples.column(col)
+        if col in names:
+            got = pc.index_in(got, value_set=pa.array(list(names[col]), pa.string()))
+        values = got.to_numpy(zero_copy_only=False)
+        if not np.array_equal(values, want):
+            raise SchemaError(f"samples: column {col!r} is not in plan order")
+
+
+def _certificate(spec: JobSpec, samples: pa.Table, lmi_tables: list[pa.Table]) -> Certificate:
+    rows = [r for t in lmi_tables for r in t.to_pylist()]
     rows.sort(key=lambda r: r["problem"])
     if [r["problem"] for r in rows] != list(range(len(problems_of(spec)))):
         raise SchemaError("LMI units do not hold every problem exactly once")
