@@ -46,6 +46,8 @@ MAX_HELD_BYTES = 1 << 30
 #: result messages persisted (and fsynced) together, and their bytes
 BATCH_MESSAGES = 64
 BATCH_BYTES = 128 << 20
+#: how long a completion may wait for others before it goes to the coordinator
+NOTICE_DELAY = 0.02
 
 
 class _Held:
@@ -56,22 +58,23 @@ class _Held:
     def __init__(self, budget: int) -> None:
         self.budget = budget
         self.bytes = 0
-        self.jobs: dict[str, list[tuple[list[tuple[str, int]], Any]]] = {}
+        self.jobs: dict[str, list[tuple[list[tuple[str, int]], Any, int]]] = {}
         self.spilled: set[str] = set()
 
-    def put(self, job_id: str, units: list[tuple[str, int]], table: Any) -> None:
+    def put(self, job_id: str, units: list[tuple[str, int]], table: Any, size: int) -> None:
+        """Keep a decoded table of ``size`` bytes (the IPC bytes it views)."""
         if job_id in self.spilled:
             return
-        if self.bytes + table.nbytes > self.budget:
+        if self.bytes + size > self.budget:
             self._free(job_id)
             self.spilled.add(job_id)
             return
-        self.jobs.setdefault(job_id, []).append((units, table))
-        self.bytes += table.nbytes
+        self.jobs.setdefault(job_id, []).append((units, table, size))
+        self.bytes += size
 
     def _free(self, job_id: str) -> None:
-        for _, table in self.jobs.pop(job_id, []):
-            self.bytes -= table.nbytes
+        for _, _, size in self.jobs.pop(job_id, []):
+            self.bytes -= size
 
     def drop(self, job_id: str) -> None:
         self._free(job_id)
@@ -80,7 +83,7 @@ class _Held:
     def take(self, job_id: str) -> list[tuple[list[tuple[str, int]], Any]] | None:
         """The job's records, or None when they must be read from its log."""
         spilled = job_id in self.spilled
-        records = self.jobs.get(job_id, [])
+        records = [(units, table) for units, table, _ in self.jobs.get(job_id, [])]
         self.drop(job_id)
         return None if spilled else records
 
@@ -98,10 +101,15 @@ class _Notices:
             self.items.append(item)
             self.cond.notify()
 
-    def get(self, limit: int) -> tuple[str, list[str]] | m.Message | None:
+    def get(self, limit: int, gather: float = 0.0) -> tuple[str, list[str]] | m.Message | None:
+        """The next item; completions wait up to ``gather`` s for more to join them."""
         with self.cond:
             while not self.items:
                 self.cond.wait()
+            if isinstance(self.items[0], tuple):
+                deadline = time.monotonic() + gather
+                while len(self.items) < 64 and (left := deadline - time.monotonic()) > 0:
+                    self.cond.wait(left)
             item = self.items.popleft()
             if not isinstance(item, tuple):
                 return item
@@ -227,7 +235,7 @@ class Aggregator:
                     log = self.logs[job_id] = SegmentLog(self.partial / job_id)
                 log.append(units, chunk)
                 seen.update(u.unit_id for u in fresh)
-                self.held.put(job_id, units, table)
+                self.held.put(job_id, units, table, len(chunk))
             touched.add(job_id)
             new.setdefault(job_id, []).extend(u.unit_id for u in fresh)
         persisted = sum(len(v) for v in new.values())
@@ -288,7 +296,7 @@ class Aggregator:
     def _next_notice(self) -> m.Message | None:
         """The next message for the coordinator: waiting completions of one job merged
         into one ``units-done`` (up to the message limit)."""
-        item = self.notices.get(m.MAX_HELD)
+        item = self.notices.get(m.MAX_HELD, gather=NOTICE_DELAY)
         if not isinstance(item, tuple):
             return item
         return m.UnitsDone(job_id=item[0], units=tuple(item[1]))
@@ -377,30 +385,29 @@ class Aggregator:
         return out
 
     def _merge(self, job_id: str, spec_text: str) -> Path:
-        import pyarrow as pa
-
-        from bpicert.shared.mc.pipeline import (
-            merge_units,
-            parse_spec,
-            plan_units,
-            write_certificate,
-        )
+        from bpicert.shared.mc.certificate import write_certificate
+        from bpicert.shared.mc.merge import merge_samples
+        from bpicert.shared.mc.spec import parse_spec
 
         final = self.root / job_id
         if final.exists():
             return final
         t0 = time.perf_counter()
         spec = parse_spec(spec_text, source=f"job {job_id}")
-        wanted = {u.unit_id for u in plan_units(spec)}
-        results: dict[str, pa.Table] = {}
+        sims, lmi = [], {}
+        n_units = 0
         for units, table in self._records(job_id):
-            at = 0
-            for unit_id, rows in units:
-                if unit_id in wanted and unit_id not in results:  # the first one wins
-                    results[unit_id] = table.slice(at, rows)
-                at += rows
+            n_units += len(units)
+            if units and units[0][0].startswith("lmi/"):
+                at = 0
+                for unit_id, rows in units:
+                    lmi.setdefault(unit_id, table.slice(at, rows))  # the first one wins
+                    at += rows
+            else:
+                sims.append(table)
+        samples = _plan_order(spec, sims)
         t1 = time.perf_counter()
-        cert = merge_units(spec, results)
+        cert = merge_samples(spec, samples, lmi)
         t2 = time.perf_counter()
         path = Path(write_certificate(cert, final, job_id=job_id))
         t3 = time.perf_counter()
@@ -408,7 +415,8 @@ class Aggregator:
             "certificate-written",
             job_id=job_id,
             path=str(path),
-            units=len(results),
+            units=n_units,
+            samples=cert.samples.num_rows,
             read_s=round(t1 - t0, 3),
             merge_s=round(t2 - t1, 3),
             write_s=round(t3 - t2, 3),
@@ -472,6 +480,37 @@ class Aggregator:
                 for log in self.logs.values():
                     log.close()
             self.log.info("stopped", **self.stats)
+
+
+def _plan_order(spec: Any, tables: list[Any]) -> Any:
+    """The samples of result tables (any split, any order, a unit possibly twice) as one
+    table in plan order: rows sorted by (cell, fidelity, controller, sample), the first
+    of equal rows kept (results are deterministic: copies are equal), rows outside the
+    plan dropped. The merge checks that exactly the plan's rows are left."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if not tables:
+        return pa.table({})
+    samples = pa.concat_tables(tables)
+    n, fids, ctrls = spec.samples_per_cell, list(spec.fidelity), list(spec.controller)
+    cells = spec.n_cells
+    cell = samples.column("cell").to_numpy().astype(np.int64)
+    sample = samples.column("sample").to_numpy().astype(np.int64)
+    fid = pc.index_in(samples.column("fidelity"), value_set=pa.array(fids, pa.string()))
+    ctrl = pc.index_in(samples.column("controller"), value_set=pa.array(ctrls, pa.string()))
+    f = fid.to_numpy(zero_copy_only=False)
+    c = ctrl.to_numpy(zero_copy_only=False)
+    ok = (0 <= cell) & (cell < cells) & (0 <= sample) & (sample < n) & ~np.isnan(f) & ~np.isnan(c)
+    f, c = np.nan_to_num(f).astype(np.int64), np.nan_to_num(c).astype(np.int64)
+    key = ((cell * len(fids) + f) * len(ctrls) + c) * n + sample
+    rows = np.flatnonzero(ok)
+    rows = rows[np.argsort(key[rows], kind="stable")]
+    keys = key[rows]
+    first = np.ones(len(rows), bool)
+    first[1:] = keys[1:] != keys[:-1]
+    return samples.take(pa.array(rows[first])).combine_chunks()
 
 
 def run_aggregator(settings: Settings, options: AggregatorOptions) -> int:

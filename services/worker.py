@@ -78,6 +78,12 @@ class WorkerOptions:
     batch_seconds: float = 0.2
     #: results waiting for delivery before the computation waits for the sender
     max_outbox: int = 2048
+    #: how long a computed result may wait for others to travel with it
+    send_delay: float = 0.02
+
+
+#: results that go out at once without waiting for send_delay
+SEND_BATCH = 256
 
 
 def load_compute(target: str) -> Callable[[Any, str], Any]:
@@ -126,7 +132,12 @@ class Worker:
         # the compute function, or how to get it (an import still running: see _Importer)
         self._load = load or (lambda: load_compute(options.compute))
         self.compute: Callable[[Any, str], Any] | None = None
-        self.cond = threading.Condition()
+        # one lock; a condition per waiter, so that each event wakes only the thread it
+        # concerns (waking every thread per unit cost tiny units a GIL hand-off each)
+        self.cond = threading.Lock()
+        self.lease_cv = threading.Condition(self.cond)  # the leaser: room ahead
+        self.unit_cv = threading.Condition(self.cond)  # the computation: units, outbox room
+        self.send_cv = threading.Condition(self.cond)  # the sender: results
         # all guarded by cond: leases held (ahead, computing, in flight), the units leased
         # ahead in order, revoked leases, results waiting for the sender
         self.held: dict[str, m.Grant] = {}
@@ -149,13 +160,15 @@ class Worker:
 
     # -- leases ahead (leaser thread) -----------------------------------------------------
     def _want(self) -> int:
-        """Units to ask for now: enough ahead for ``batch_seconds`` (at least one)."""
+        """Units to ask for now: enough ahead for ``batch_seconds`` (at least one), asked
+        for once half of it is used, so that tiny units come in a few large leases."""
         if self.per_unit <= 0:
             target = 1
         else:
             ahead = self.options.batch_seconds / self.per_unit
             target = int(min(max(ahead, 1), self.options.max_units))
-        return target - len(self.ahead)
+        have = len(self.ahead)
+        return target - have if have <= target // 2 else 0
 
     def _lease_loop(self) -> None:
         backoff = 0.05
@@ -165,7 +178,7 @@ class Worker:
             while not self.stop.is_set():
                 with self.cond:
                     while not self.stop.is_set() and self._want() <= 0:
-                        self.cond.wait(0.5)
+                        self.lease_cv.wait(0.5)
                     want = self._want()
                 if self.stop.is_set():
                     return
@@ -197,11 +210,10 @@ class Worker:
                     for g in reply.leases:
                         self.held[g.lease_id] = g
                         self.ahead.append(g)
-                    self.cond.notify_all()
+                    self.unit_cv.notify()
         finally:
             self.leasing_done.set()
-            with self.cond:
-                self.cond.notify_all()
+            self._wake_all()
 
     def _woken(self, _sample: Any) -> None:  # a Zenoh callback: set a flag, nothing more
         self.wakes += 1
@@ -270,17 +282,30 @@ class Worker:
         self.log.warning("release-undelivered", job_id=g.job_id, unit_id=g.unit_id)
 
     # -- results (sender thread) ---------------------------------------------------------
+    def _wake_all(self) -> None:
+        with self.cond:
+            for cv in (self.lease_cv, self.unit_cv, self.send_cv):
+                cv.notify_all()
+
     def _take_batch(self) -> list[_Result] | None:
         with self.cond:
             while not self.outbox:
                 if self.leasing_done.is_set() and self.computing_done:
                     return None
-                self.cond.wait(0.5)
+                self.send_cv.wait(0.5)
+            # gather for a moment more (Nagle): tiny units then travel by the hundred,
+            # which is what keeps the aggregator's and coordinator's cost per unit low
+            deadline = time.monotonic() + self.options.send_delay
+            while len(self.outbox) < SEND_BATCH and not self.stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self.send_cv.wait(left)
             batch = []
             while self.outbox and len(batch) < m.MAX_UNITS_PER_MESSAGE:
                 batch.append(self.outbox.popleft())
             self.sending = True
-            self.cond.notify_all()
+            self.unit_cv.notify()  # room in the outbox
             return batch
 
     def _send_loop(self) -> None:
@@ -297,7 +322,6 @@ class Worker:
                         for r in batch:  # whatever happened, these leases are not ours now
                             self.held.pop(r.grant.lease_id, None)
                             self.revoked.discard(r.grant.lease_id)
-                        self.cond.notify_all()
         finally:
             self.sender_done.set()
 
@@ -320,7 +344,9 @@ class Worker:
         payloads, headers, sent = [], [], []
         for job_id, results in parts:
             try:
-                table = pa.concat_tables([r.table for r in results])
+                # one record batch: a batch per unit would carry its own metadata (1-2 kB)
+                # and cost the aggregator a decode each
+                table = pa.concat_tables([r.table for r in results]).combine_chunks()
                 data = m.encode_table(table)
             except Exception as exc:  # the units' own failure: reported, never fatal
                 for r in results:
@@ -416,11 +442,12 @@ class Worker:
                         self.held.pop(g.lease_id, None)
                         self.revoked.discard(g.lease_id)
                         continue
-                    self.cond.notify_all()  # the leaser may top up
+                    if self._want() > 0:
+                        self.lease_cv.notify()  # time to top up
                     return g
                 if self.leasing_done.is_set():
                     return None
-                self.cond.wait(0.5)
+                self.unit_cv.wait(0.5)
 
     def _compute_one(self, g: m.Grant) -> None:
         if self.compute is None:
@@ -450,9 +477,11 @@ class Worker:
         )
         with self.cond:
             while len(self.outbox) >= self.options.max_outbox:
-                self.cond.wait(0.5)  # the sender is behind: wait instead of piling up
+                self.unit_cv.wait(0.5)  # the sender is behind: wait instead of piling up
             self.outbox.append(_Result(g, table))
-            self.cond.notify_all()
+            # the sender sleeps until its first result, then gathers for send_delay
+            if len(self.outbox) == 1 or len(self.outbox) >= SEND_BATCH:
+                self.send_cv.notify()
 
     def _hand_back(self) -> None:
         """Draining: every unit leased ahead goes back to the queue, no failure counted."""
@@ -485,7 +514,7 @@ class Worker:
             self._hand_back()
             with self.cond:
                 self.computing_done = True
-                self.cond.notify_all()
+            self._wake_all()
             self.sender_done.wait(timeout=self.options.result_timeout + 10)
             self.finished.set()
             threads[0].join(timeout=5)
