@@ -68,6 +68,7 @@ class LocalCluster:
         workers: int,
         work_dir: Path,
         state_dir: Path | None = None,
+        log_dir: Path | None = None,
         namespace: str = "default",
         lease_seconds: float | None = None,
         max_attempts: int | None = None,
@@ -77,7 +78,7 @@ class LocalCluster:
         self.work_dir = work_dir
         self.state_dir = state_dir or work_dir / "state"
         self.out_root = work_dir / "out"
-        self.log_dir = work_dir / "logs"
+        self.log_dir = log_dir or work_dir / "logs"
         self.namespace = namespace
         self.lease_seconds = lease_seconds
         self.max_attempts = max_attempts

@@ -150,10 +150,11 @@ def _unreachable(settings: Settings, exc: Exception, waited: float) -> str:
     from bpicert.services.rpc import zenoh_error_text
 
     where = ", ".join(settings.connect) or f"the endpoints of {settings.config_file}"
+    first = settings.connect[0] if settings.connect else "ENDPOINT"
     return (
-        f"cannot reach a Zenoh router at {where} (tried for {waited:.1f} s: "
-        f"{zenoh_error_text(exc)}); is a router running there? (`bpicert router --listen "
-        f"{settings.connect[0] if settings.connect else 'ENDPOINT'}` starts one)"
+        f"cannot reach a Zenoh router at {where} within {waited:.1f} s "
+        f"({zenoh_error_text(exc)}): is a router running at {where}? "
+        f"(`bpicert router --listen {first}` starts one)"
     )
 
 

@@ -287,6 +287,33 @@ def cluster(procs: Procs, port: int) -> Iterator[ServiceCluster]:
         c.close()
 
 
+def assert_identical_certificates(a: Path, b: Path) -> None:
+    """Same files; job.toml byte for byte; every Parquet table equal in schema, metadata
+    and values, except the job id in the metadata and the LMI solve-time columns."""
+    import pyarrow.parquet as pq
+
+    from bpicert.shared.mc.pipeline import TIMING_COLUMNS
+
+    a, b = Path(a), Path(b)
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+    assert (a / "job.toml").read_bytes() == (b / "job.toml").read_bytes()
+    for f in sorted(a.glob("*.parquet")):
+        ta, tb = pq.read_table(f), pq.read_table(b / f.name)
+        meta_a, meta_b = dict(ta.schema.metadata), dict(tb.schema.metadata)
+        assert meta_a.pop(b"bpicert.job_id") != meta_b.pop(b"bpicert.job_id")
+        assert meta_a == meta_b, f.name
+        drop = [c for c in TIMING_COLUMNS if c in ta.column_names]
+        ta = ta.drop_columns(drop).replace_schema_metadata(None)
+        tb = tb.drop_columns(drop).replace_schema_metadata(None)
+        assert ta.equals(tb), f.name
+
+
+@pytest.fixture(scope="session")
+def identical_certificates():
+    """:func:`assert_identical_certificates`, for the test modules."""
+    return assert_identical_certificates
+
+
 @pytest.fixture(scope="session")
 def reference_certificate(
     tmp_path_factory: pytest.TempPathFactory, compute_dir: Path, job_spec: Path

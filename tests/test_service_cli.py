@@ -23,7 +23,13 @@ def test_submit_status_cancel(cluster, procs, job_spec):
     assert job["job_id"] == job_id and job["units_done"] == 0 and job["samples_total"] > 0
     res = procs.run("cancel", job_id, *conn)
     assert res.returncode == 0 and res.stdout.split() == [job_id, "canceled"]
-    assert cluster.status(job_id).state == "canceled"
+    assert res.stderr == ""
+    job = cluster.status(job_id)
+    assert job.state == "canceled" and job.units_canceled == job.units_total > 0
+    # idempotent: a second cancel changes nothing and says so
+    res = procs.run("cancel", job_id, *conn)
+    assert res.returncode == 0 and res.stdout.split() == [job_id, "canceled"]
+    assert res.stderr.strip() == f"note: {job_id} had already ended (canceled); nothing changed"
     # unknown and malformed ids are one-line errors, exit 2
     res = procs.run("cancel", "nope-00000000-000000", *conn)
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "unknown job" in res.stderr

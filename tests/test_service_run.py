@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -13,6 +14,10 @@ from pathlib import Path
 import pytest
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+SUMMARY = re.compile(
+    r"^[a-z0-9_-]+-[0-9a-f]{8}-[0-9a-f]{6}: done, (\d+)/\1 units, \d+ samples in [\d.]+ s$"
+)
 
 LAUNCH = "import sys; from bpicert.services.cli import main; sys.exit(main(sys.argv[1:]))"
 COMPUTE = "svc_test_compute:compute_unit"
@@ -86,9 +91,9 @@ def _wait_children(run: subprocess.Popen[str], n: int, timeout: float = 30.0) ->
     raise AssertionError("the cluster did not start")
 
 
-def test_run_writes_certificate_and_replaces_it(procs, tmp_path, job_spec, reference_certificate):
-    from bpicert.shared.mc.pipeline import read_certificate, tables_equal
-
+def test_run_writes_certificate_and_replaces_it(
+    procs, tmp_path, job_spec, reference_certificate, identical_certificates
+):
     out = tmp_path / "cert"
     for _ in range(2):  # the second run replaces the first certificate
         res = procs.run(
@@ -98,9 +103,26 @@ def test_run_writes_certificate_and_replaces_it(procs, tmp_path, job_spec, refer
         lines = res.stdout.splitlines()
         assert lines[0] == str(out)
         assert " certified, " in lines[1] and " violated, " in lines[1]
-        assert tables_equal(read_certificate(out), read_certificate(reference_certificate))
+        identical_certificates(out, reference_certificate)
+        # the summary line; and no path printed that the run then deleted
+        assert any(SUMMARY.match(line) for line in res.stderr.splitlines()), res.stderr
+        assert ".bpicert-run" not in res.stderr
     leftovers = [p.name for p in tmp_path.iterdir() if p.name != "cert" and p.name != "logs"]
     assert leftovers == []
+
+
+def test_in_process_run_writes_the_same_certificate(
+    procs, tmp_path, job_spec, reference_certificate, identical_certificates
+):
+    """`bpicert run --in-process`: no cluster, the same certificate, the same summary."""
+    out = tmp_path / "cert"
+    res = procs.run("run", str(job_spec), "--in-process", "--out", str(out), "--compute", COMPUTE)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.splitlines()[0] == str(out)
+    assert [line for line in res.stderr.splitlines() if SUMMARY.match(line)], res.stderr
+    assert "cluster:" not in res.stderr
+    identical_certificates(out, reference_certificate)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cert", "logs"]  # logs: the fixture's
 
 
 @pytest.mark.parametrize("how", ["ctrl-c", "sigkill-run", "component-dies"])

@@ -53,16 +53,27 @@ def _settings(connect: tuple[str, ...], config_file: str | None, namespace: str)
 
 @contextmanager
 def _operator_session(
-    connect: tuple[str, ...], config_file: str | None, namespace: str
+    connect: tuple[str, ...], config_file: str | None, namespace: str, timeout: float = 10.0
 ) -> Iterator[tuple[Any, Any, str]]:
-    """A short-lived session for one operator command (10 s to reach a router), its keys,
-    and the router it goes through (for error messages)."""
+    """A short-lived session for one operator command (``timeout`` s to reach a router),
+    its keys, and the router it goes through (for error messages)."""
     from bpicert.services.config import open_session
 
+    _positive("--timeout", timeout)
     settings = _settings(connect, config_file, namespace)
     router = ", ".join(settings.connect) or f"the routers of {settings.config_file}"
-    with open_session(settings, max_wait=10.0) as session:
+    with open_session(settings, max_wait=timeout) as session:
         yield session, settings.keys, router
+
+
+def _timeout_option(fn: Callable[..., Any]) -> Callable[..., Any]:
+    return click.option(
+        "--timeout",
+        default=10.0,
+        show_default=True,
+        type=float,
+        help="Seconds to wait for a router, and then for the coordinator's answer.",
+    )(fn)
 
 
 def _positive(name: str, value: float) -> None:
@@ -243,15 +254,21 @@ def _read_spec(path: str) -> tuple[Any, str]:
 @_zenoh_options
 @click.argument("job", type=click.Path(dir_okay=False))
 @click.option("--wait", is_flag=True, help="Show progress until the job ends; print the path.")
+@_timeout_option
 def submit(
-    connect: tuple[str, ...], config_file: str | None, namespace: str, job: str, wait: bool
+    connect: tuple[str, ...],
+    config_file: str | None,
+    namespace: str,
+    job: str,
+    wait: bool,
+    timeout: float,
 ) -> int:
     """Submit JOB.toml to a running coordinator and print the job id."""
     from bpicert.services import client
 
     _, text = _read_spec(job)  # client-side validation, same errors as the coordinator's
-    with _operator_session(connect, config_file, namespace) as (session, keys, router):
-        reply = client.submit(session, keys, text, source=job, router=router)
+    with _operator_session(connect, config_file, namespace, timeout) as (session, keys, router):
+        reply = client.submit(session, keys, text, source=job, router=router, timeout=timeout)
         click.echo(reply.job_id)
         if not wait:
             return 0
@@ -269,12 +286,14 @@ def submit(
 @_zenoh_options
 @click.argument("job_id", required=False)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@_timeout_option
 def status(
     connect: tuple[str, ...],
     config_file: str | None,
     namespace: str,
     job_id: str | None,
     as_json: bool,
+    timeout: float,
 ) -> int:
     """Show the status of one job, or of all jobs."""
     import json
@@ -284,8 +303,8 @@ def status(
 
     if job_id is not None:
         m.job_id("JOB_ID", job_id)
-    with _operator_session(connect, config_file, namespace) as (session, keys, router):
-        reply = client.status_reply(session, keys, job_id, router=router)
+    with _operator_session(connect, config_file, namespace, timeout) as (session, keys, router):
+        reply = client.status_reply(session, keys, job_id, router=router, timeout=timeout)
     jobs = reply.jobs
     if as_json:
         click.echo(json.dumps([j.to_obj() for j in jobs], indent=1))
@@ -308,14 +327,17 @@ def status(
 @click.command("cancel")
 @_zenoh_options
 @click.argument("job_id")
-def cancel(connect: tuple[str, ...], config_file: str | None, namespace: str, job_id: str) -> int:
+@_timeout_option
+def cancel(
+    connect: tuple[str, ...], config_file: str | None, namespace: str, job_id: str, timeout: float
+) -> int:
     """Cancel a job: no more units are handed out (a job already ended keeps its state)."""
     from bpicert.services import client
     from bpicert.services import messages as m
 
     m.job_id("JOB_ID", job_id)
-    with _operator_session(connect, config_file, namespace) as (session, keys, router):
-        reply = client.cancel(session, keys, job_id, router=router)
+    with _operator_session(connect, config_file, namespace, timeout) as (session, keys, router):
+        reply = client.cancel(session, keys, job_id, router=router, timeout=timeout)
     click.echo(f"{job_id} {reply.state}")
     if not reply.changed:
         click.echo(f"note: {job_id} had already ended ({reply.state}); nothing changed", err=True)
@@ -365,6 +387,13 @@ def _summary(cert_dir: Path) -> str:
     type=click.Path(file_okay=False),
     help="Keep the coordinator's ledger here [default: a temp dir].",
 )
+@click.option(
+    "--logs",
+    "log_dir",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Keep the daemons' logs here [default: kept only if the job fails].",
+)
 @click.option("--lease-seconds", default=None, type=float, hidden=True)
 @click.option("--compute", default=None, hidden=True)
 def run(
@@ -373,6 +402,7 @@ def run(
     in_process: bool,
     out: str | None,
     state_dir: str | None,
+    log_dir: str | None,
     lease_seconds: float | None,
     compute: str | None,
 ) -> int:
@@ -382,8 +412,10 @@ def run(
     from bpicert.shared.errors import SpecError
 
     spec, text = _read_spec(job)
-    if in_process and (workers is not None or state_dir or lease_seconds is not None):
-        raise SpecError("--in-process", "with --workers/--state", "either one or the other")
+    if in_process and (workers is not None or state_dir or log_dir or lease_seconds is not None):
+        raise SpecError(
+            "--in-process", "with --workers/--state/--logs", "either one or the other"
+        )
     n = workers if workers is not None else (os.cpu_count() or 1)
     if not 1 <= n <= 256:
         raise SpecError("--workers", n, "an integer in [1, 256]")
@@ -400,7 +432,8 @@ def run(
     if in_process:
         path = _run_in_process(spec, dest, compute)
     else:
-        path = _run_cluster(job, text, n, dest, state_dir, lease_seconds, compute)
+        logs = Path(log_dir).absolute() if log_dir else None
+        path = _run_cluster(job, text, n, dest, state_dir, logs, lease_seconds, compute)
     click.echo(str(path))
     click.echo(_summary(path))
     return 0
@@ -412,6 +445,7 @@ def _run_cluster(
     n: int,
     dest: Path,
     state_dir: str | None,
+    log_dir: Path | None,
     lease_seconds: float | None,
     compute: str | None,
 ) -> Path:
@@ -431,6 +465,7 @@ def _run_cluster(
         workers=n,
         work_dir=work,
         state_dir=Path(state_dir) if state_dir else None,
+        log_dir=log_dir,
         lease_seconds=lease_seconds,
         compute=compute,
     )
@@ -458,8 +493,10 @@ def _run_cluster(
     finally:
         if ok:  # nothing of the run is left behind, so no path of it was ever printed
             shutil.rmtree(work, ignore_errors=True)
-        else:
-            click.echo(f"logs kept in {work / 'logs'}", err=True)
+        elif log_dir is None:
+            click.echo(f"logs kept in {cluster.log_dir}", err=True)
+        if log_dir is not None:
+            click.echo(f"logs in {log_dir}", err=True)
     return path
 
 
