@@ -1,7 +1,9 @@
-"""Run every benchmark module (``python -m benchmarks [NAME ...]``).
+"""Run every benchmark module (``python -m benchmarks [NAME ...] [--sizes N,N,...]``).
 
 Each ``benchmarks/bench_<name>.py`` defines ``main() -> None`` that prints its figures,
 always as a ratio to a baseline measured in the same run (never a timed assertion).
+``--sizes`` chooses the job sizes (units) of the service's units/s figure, e.g.
+``--sizes 1e3,1e4,1e5,1e6`` (default 1e3,1e4,1e5: the 1e6 job takes half an hour).
 """
 
 from __future__ import annotations
@@ -28,7 +30,14 @@ def _machine() -> str:
 
 
 def main(argv: list[str]) -> int:
+    import os
+
     here = Path(__file__).parent
+    argv = list(argv)
+    if "--sizes" in argv:
+        i = argv.index("--sizes")
+        os.environ["BPICERT_BENCH_SIZES"] = argv[i + 1]
+        del argv[i : i + 2]
     names = argv or sorted(p.stem[len("bench_") :] for p in here.glob("bench_*.py"))
     print(f"# bpicert benchmarks — {_machine()} — {time.strftime('%Y-%m-%d %H:%M')}")
     for name in names:

@@ -1,35 +1,69 @@
-"""End-to-end service throughput (1 vs 2 workers) and the coordinator's lease rate.
+"""The service at scale, on the embedded cluster of real processes on 127.0.0.1.
 
-Both run on an embedded cluster of real processes on 127.0.0.1 (router, coordinator,
-aggregator, workers), exactly as ``bpicert run`` starts it.
+- **Units/s by job size**: jobs of one-sample LFM units (20-min horizon, ``chunk = 1``)
+  of 10³, 10⁴, 10⁵ (and with ``--sizes``, 10⁶) units on a warm 2-worker cluster, timed
+  from submit to done, with the CPU each daemon spent per unit (from /proc) and the
+  same units computed in process as the one-core baseline. Target: within 25 % of each
+  other and ≥ 500 units/s. During the biggest job, ``status`` and ``cancel`` (of a
+  second job queued behind it) are timed: their round trip and the whole command.
+- **Efficiency**: a CPU-bound 50,000-sample saturated LFM job, ``bpicert run --workers
+  2`` against ``bpicert run --in-process``, end to end and job time (the summary
+  line), alternating after a warm-up of each. Target ≥ 85 % of two cores.
+- **Start-up**: ``bpicert run`` from the command to the first lease and to the first
+  result acknowledged (from the daemons' logs, ``--logs``), a small job, 3 runs.
+- **Lease rate**: 64 threads requesting one-unit leases straight from the coordinator.
 
-- Throughput: a CPU-bound LFM job written here (64 units, 10-20 s for one worker) on a
-  cluster with 1 worker and on one with 2, each after a warm-up job (JIT compilation and
-  imports happen in every worker process and are not part of steady-state throughput),
-  three times each, alternating 1, 2, 1, 2, ..., so that a slow spell of the shared host
-  falls on both sides. Reported: every run's wall time, best samples/s, and the scaling
-  efficiency ``thr(2) / (2 · thr(1))`` from the best runs (target ≥ 90 % on 2 cores) and
-  from the medians.
-- Lease rate: one process issues lease requests for trivial units straight to the
-  coordinator from 16 concurrent threads (target ≥ 1000 leases/s, i.e. one coordinator
-  feeds 1000 workers with 1 s units), with the round-trip latency percentiles.
+``python -m benchmarks service [--sizes 1e3,1e4,1e5,1e6]`` (default 1e3,1e4,1e5; the
+10⁶-unit job takes half an hour on 2 cores). Every figure is measured in this run.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import re
 import statistics
+import subprocess
+import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-CPU_JOB = """
-name = "bench-cpu-{tag}"
+DEFAULT_SIZES = (1_000, 10_000, 100_000)
+
+TINY_JOB = """
+name = "bench-tiny-{tag}"
 seed = {seed}
 fidelity = ["lfm"]
+controller = ["bpi"]
+
+[scenario]
+horizon = "20 min"
+
+[envelope]
+rop = {{ uniform = ["50 ft/h", "300 ft/h"] }}
+
+[regions]
+rop = {cells}
+
+[certify]
+samples_per_cell = {per_cell}
+chunk = 1
+
+[lmi]
+notions = []
+"""
+
+CPU_JOB = """
+name = "bench-cpu"
+seed = 7
+fidelity = ["lfm"]
 controller = ["bpi", "pi"]
+
+[gains]
+saturate = true
 
 [envelope]
 rop = {{ uniform = ["50 ft/h", "300 ft/h"] }}
@@ -41,177 +75,328 @@ delay = 2
 
 [certify]
 samples_per_cell = {n}
-chunk = {chunk}
+chunk = 512
 
 [lmi]
 notions = []
 """
 
-LEASE_JOB = CPU_JOB.replace("rop = 2\ndelay = 2", "rop = 40\ndelay = 40")
+
+def _tiny(units: int, tag: str, seed: int = 11) -> str:
+    cells = 10 if units <= 10_000 else 100
+    return TINY_JOB.format(tag=tag, seed=seed, cells=cells, per_cell=units // cells)
 
 
-def _cluster(workers: int, work: Path):
-    from bpicert.services.cluster import LocalCluster
-
-    return LocalCluster(workers=workers, work_dir=work)
-
-
-def _count_workers(session, keys) -> int:
-    return sum(
-        r.ok is not None for r in session.liveliness().get(keys.worker_token("*"), timeout=1.0)
-    )
-
-
-def _run_job(session, keys, text: str, cluster) -> tuple[float, int]:
-    """Submit and time until the job's final progress event (status polled only as a
-    fallback, once a second, so the measurement adds no load of its own)."""
-    import json
-
-    from bpicert.services import client
-
-    finished = threading.Event()
-
-    def on_event(sample) -> None:
-        if json.loads(sample.payload.to_bytes()).get("state") in client.FINAL_STATES:
-            finished.set()
-
-    sub = session.declare_subscriber(keys.events("*"), on_event)
+def _cpu_seconds(pid: int) -> float:
     try:
-        t0 = time.perf_counter()
-        reply = client.submit(session, keys, text)
-        while not finished.wait(1.0):
-            cluster.check()
-            if client.status(session, keys, reply.job_id)[0].state in client.FINAL_STATES:
-                break
-        elapsed = time.perf_counter() - t0
-    finally:
-        sub.undeclare()
-    (job,) = client.status(session, keys, reply.job_id)
-    if job.state != "done":
-        raise RuntimeError(f"bench job {job.state}: {job.reason}")
-    return elapsed, job.samples_total
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return float("nan")
 
 
-class _WarmCluster:
-    """An embedded cluster with ``workers`` workers, connected, warmed up, kept open."""
+class _Cluster:
+    """An embedded cluster, connected and warmed up (imports and JIT in every worker)."""
 
     def __init__(self, stack: contextlib.ExitStack, workers: int) -> None:
         from bpicert.services import client
+        from bpicert.services.cluster import LocalCluster
         from bpicert.services.config import Settings, open_session
 
         tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpicert-bench-"))
-        self.cluster = stack.enter_context(_cluster(workers, Path(tmp)))
+        self.cluster = stack.enter_context(LocalCluster(workers=workers, work_dir=Path(tmp)))
         settings = Settings(connect=(self.cluster.endpoint,))
         self.session = stack.enter_context(open_session(settings, max_wait=20))
         self.keys = settings.keys
-        for service in ("coordinator", "aggregator"):
-            client.wait_service(
-                self.session, self.keys.service_token(service), check=self.cluster.check
+        client.wait_service(self.session, self.keys.service_token("coordinator"))
+        self.run(_tiny(2_000, "warm", seed=1))
+
+    def submit(self, text: str):
+        from bpicert.services import client
+
+        return client.submit(self.session, self.keys, text)
+
+    def wait(self, job_id: str, during=None):
+        """Wait for the job: its final progress event ends the wait at once (status is
+        polled once a second as the fallback, ``during()`` between polls)."""
+        from bpicert.services import client
+
+        finished = threading.Event()
+
+        def on_event(sample) -> None:
+            if json.loads(sample.payload.to_bytes()).get("state") in client.FINAL_STATES:
+                finished.set()
+
+        sub = self.session.declare_subscriber(self.keys.events(job_id), on_event)
+        try:
+            while True:
+                self.cluster.check()
+                (job,) = client.status(self.session, self.keys, job_id)
+                if job.state in client.FINAL_STATES:
+                    return job
+                if during is not None:
+                    during()
+                finished.wait(1.0)
+        finally:
+            sub.undeclare()
+
+    def run(self, text: str, during=None):
+        t0 = time.perf_counter()
+        reply = self.submit(text)
+        job = self.wait(reply.job_id, during)
+        if job.state != "done":
+            raise RuntimeError(f"bench job {job.state}: {job.reason}")
+        return job, time.perf_counter() - t0
+
+    def cpu(self) -> dict[str, float]:
+        return {name: _cpu_seconds(p.pid) for name, p in self.cluster.procs.items()}
+
+
+def _in_process_rate(units: int) -> float:
+    """One-sample units computed in this process, one core: units/s (JIT warm)."""
+    from bpicert.shared.mc.spec import parse_spec
+    from bpicert.shared.mc.work import compute_unit, plan_units
+
+    spec = parse_spec(_tiny(units, "local"))
+    ids = [u.unit_id for u in plan_units(spec)]
+    compute_unit(spec, ids[0])
+    t0 = time.perf_counter()
+    for uid in ids:
+        compute_unit(spec, uid)
+    return len(ids) / (time.perf_counter() - t0)
+
+
+class _OperatorProbe:
+    """status of the running job and cancel of a queued one, timed, during a big job."""
+
+    def __init__(self, cluster: _Cluster, job_id: str) -> None:
+        self.c = cluster
+        self.job_id = job_id
+        self.status_rtt: list[float] = []
+        self.last = 0.0
+        self.victim = cluster.submit(_tiny(1_000, "victim", seed=5)).job_id
+        self.cancel: dict[str, float] = {}
+
+    def __call__(self) -> None:
+        from bpicert.services import client
+
+        now = time.monotonic()
+        if now - self.last < 2.0:
+            return
+        self.last = now
+        t0 = time.perf_counter()
+        client.status(self.c.session, self.c.keys, self.job_id)
+        self.status_rtt.append(time.perf_counter() - t0)
+        if not self.cancel and len(self.status_rtt) >= 3:
+            self._cancel_and_cli()
+
+    def _cancel_and_cli(self) -> None:
+        from bpicert.services import client
+
+        for attempt in ("first", "again"):
+            t0 = time.perf_counter()
+            reply = client.cancel(self.c.session, self.c.keys, self.victim)
+            self.cancel[f"cancel ({attempt}) round trip"] = time.perf_counter() - t0
+            assert reply.state == "canceled" and reply.changed == (attempt == "first")
+        exe = str(Path(sys.executable).with_name("bpicert"))
+        conn = ["--connect", self.c.cluster.endpoint]
+        for name, args in (("status", [self.job_id]), ("cancel", [self.victim])):
+            t0 = time.perf_counter()
+            res = subprocess.run([exe, name, *args, *conn], capture_output=True, text=True)
+            self.cancel[f"bpicert {name} command"] = time.perf_counter() - t0
+            assert res.returncode == 0, res.stderr
+
+    def report(self) -> str:
+        if not self.status_rtt:
+            return "  (job too short to probe status/cancel under load)"
+        rtt = sorted(self.status_rtt)
+        out = [
+            f"  status round trip under load: median {statistics.median(rtt) * 1e3:.1f} ms, "
+            f"max {rtt[-1] * 1e3:.1f} ms over {len(rtt)} ({'<' if rtt[-1] < 1 else '>='} 1 s)"
+        ]
+        out += [f"  {k}: {v * 1e3:.0f} ms" for k, v in self.cancel.items()]
+        return "\n".join(out)
+
+
+def units_per_second(sizes: tuple[int, ...]) -> None:
+    print(
+        "one-sample LFM units (20-min horizon, chunk = 1), warm 2-worker cluster, "
+        "submit to done:",
+        flush=True,
+    )
+    local = _in_process_rate(min(sizes[0], 2_000))
+    print(f"  in process, one core: {local:7.0f} units/s (the compute alone)", flush=True)
+    rates = {}
+    with contextlib.ExitStack() as stack:
+        c = _Cluster(stack, workers=2)
+        for units in sizes:
+            probe = None
+            if units == max(sizes) and units >= 100_000:
+                reply = c.submit(_tiny(units, f"n{units}"))
+                probe = _OperatorProbe(c, reply.job_id)
+                before, t0 = c.cpu(), time.perf_counter()
+                job = c.wait(reply.job_id, during=probe)
+                elapsed = time.perf_counter() - t0
+            else:
+                before = c.cpu()
+                job, elapsed = c.run(_tiny(units, f"n{units}"))
+            after = c.cpu()
+            rates[units] = job.units_done / elapsed
+            per_unit = {k: (after[k] - before[k]) / job.units_done * 1e6 for k in after}
+            workers = sum(v for k, v in per_unit.items() if k.startswith("worker"))
+            load = os.getloadavg()[0]
+            print(
+                f"  {units:>9,} units: {elapsed:8.1f} s, {rates[units]:6.0f} units/s "
+                f"(cpu per unit: coordinator {per_unit['coordinator']:.0f} us, aggregator "
+                f"{per_unit['aggregator']:.0f} us, router {per_unit['router']:.0f} us, "
+                f"workers {workers:.0f} us; load {load:.1f})",
+                flush=True,
             )
-        t0 = time.monotonic()
-        while _count_workers(self.session, self.keys) < workers and time.monotonic() - t0 < 60:
-            time.sleep(0.2)
-        warm = CPU_JOB.format(tag="warm", seed=1, n=2 * workers, chunk=1)
-        self.run(warm)
-
-    def run(self, text: str) -> tuple[float, int]:
-        return _run_job(self.session, self.keys, text, self.cluster)
-
-
-def _throughput(n: int, chunk: int, repeat: int = 3) -> tuple[dict[int, list[float]], int]:
-    """Wall times of ``repeat`` runs of the same job on a warm 1-worker and a warm
-    2-worker cluster, alternating, so that a slow spell of the shared host hits both.
-    One cluster at a time: an idle cluster beside the measured one slowed a lone
-    worker by 15 % (measured), which flattered the 2-worker side."""
-    times: dict[int, list[float]] = {1: [], 2: []}
-    samples = 0
-    for i in range(repeat):
-        for workers, ts in times.items():
-            with contextlib.ExitStack() as stack:
-                cluster = _WarmCluster(stack, workers)
-                job = CPU_JOB.format(tag=f"main{i}", seed=2, n=n, chunk=chunk)
-                elapsed, samples = cluster.run(job)
-                ts.append(elapsed)
-    return times, samples
+            if probe is not None:
+                print(probe.report(), flush=True)
+    lo, hi = min(rates.values()), max(rates.values())
+    print(
+        f"  spread {hi / lo - 1:.0%} (target within 25 %), slowest {lo:.0f} units/s "
+        f"(target >= 500), {lo / (2 * local):.0%} of two cores of in-process compute",
+        flush=True,
+    )
 
 
-def _lease_rate(n_leases: int = 4000, threads: int = 16) -> tuple[float, float, float]:
-    from bpicert.services import client
+def _bpicert_run(job: Path, out: Path, *args: str) -> tuple[float, float]:
+    """Wall time of ``bpicert run`` and the job time its summary line reports."""
+    exe = str(Path(sys.executable).with_name("bpicert"))
+    t0 = time.perf_counter()
+    res = subprocess.run(
+        [exe, "run", str(job), "--out", str(out), *args], capture_output=True, text=True
+    )
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr[-2000:])
+    m = re.search(r": done, \d+/\d+ units, \d+ samples in ([\d.]+) s$", res.stderr, re.M)
+    return wall, float(m.group(1)) if m else float("nan")
+
+
+def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
+    per_cell = n_samples // 8  # 4 cells x 2 controllers
+    with tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp:
+        job = Path(tmp) / "cpu.toml"
+        job.write_text(CPU_JOB.format(n=per_cell))
+        out = Path(tmp) / "cert"
+        runs: dict[str, list[tuple[float, float]]] = {"in-process": [], "2 workers": []}
+        modes = {"in-process": ["--in-process"], "2 workers": ["--workers", "2"]}
+        for args in modes.values():  # warm-up: the JIT cache, the OS file cache
+            _bpicert_run(job, out, *args)
+        for _ in range(repeat):
+            for name, args in modes.items():
+                runs[name].append(_bpicert_run(job, out, *args))
+    print(
+        f"CPU-bound job: {n_samples:,} saturated LFM samples (4 cells x 2 controllers, "
+        "chunks of 512), bpicert run, best of "
+        f"{repeat} alternating runs after a warm-up of each:",
+        flush=True,
+    )
+    best = {k: (min(w for w, _ in v), min(j for _, j in v)) for k, v in runs.items()}
+    for name, (wall, jt) in best.items():
+        print(f"  {name:>10}: {wall:6.2f} s end to end, job {jt:6.2f} s", flush=True)
+    (w1, j1), (w2, j2) = best["in-process"], best["2 workers"]
+    print(
+        f"  efficiency of 2 workers: {w1 / (2 * w2):.0%} end to end, {j1 / (2 * j2):.0%} of "
+        f"job time (target >= 85 % of two cores; load {os.getloadavg()[0]:.1f})",
+        flush=True,
+    )
+
+
+def startup(repeat: int = 3) -> None:
+    smoke = Path(__file__).resolve().parent.parent / "jobs" / "smoke.toml"
+    leases, results = [], []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp:
+            logs = Path(tmp) / "logs"
+            exe = str(Path(sys.executable).with_name("bpicert"))
+            t0 = time.time()
+            argv = [exe, "run", str(smoke), "--workers", "2", "--out", f"{tmp}/c"]
+            res = subprocess.run([*argv, "--logs", str(logs)], capture_output=True, text=True)
+            if res.returncode != 0:
+                raise RuntimeError(res.stderr[-2000:])
+            leases.append(_first(logs / "coordinator.log", "units-leased") - t0)
+            acked = [_first(p, "results-acked") for p in logs.glob("worker-*.log")]
+            results.append(min(a for a in acked if a == a) - t0)
+    print(
+        f"start-up of bpicert run (smoke job, 2 workers): first lease {min(leases):.2f} s best, "
+        f"{statistics.median(leases):.2f} s median (target <= 1.5 s); first result "
+        f"acknowledged {min(results):.2f} s best",
+        flush=True,
+    )
+
+
+def _first(log: Path, event: str) -> float:
+    for line in log.read_text().splitlines():
+        if f'"{event}"' in line:
+            return float(json.loads(line)["ts"])
+    return float("nan")
+
+
+def lease_rate(n_leases: int = 6400, threads: int = 64) -> None:
     from bpicert.services import messages as m
-    from bpicert.services.config import Settings, open_session
     from bpicert.services.rpc import request
 
-    with (
-        tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp,
-        _cluster(0, Path(tmp)) as cluster,
-    ):
+    with contextlib.ExitStack() as stack:
+        from bpicert.services import client
+        from bpicert.services.cluster import LocalCluster
+        from bpicert.services.config import Settings, open_session
+
+        tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="bpicert-bench-"))
+        cluster = stack.enter_context(LocalCluster(workers=0, work_dir=Path(tmp)))
         settings = Settings(connect=(cluster.endpoint,))
-        with open_session(settings, max_wait=20) as session:
-            keys = settings.keys
-            client.wait_service(session, keys.service_token("coordinator"), check=cluster.check)
-            client.submit(session, keys, LEASE_JOB.format(tag="lease", seed=3, n=4, chunk=1))
-            lat: list[float] = []
-            lock = threading.Lock()
-            per = n_leases // threads
+        session = stack.enter_context(open_session(settings, max_wait=20))
+        keys = settings.keys
+        client.wait_service(session, keys.service_token("coordinator"))
+        client.submit(session, keys, _tiny(100_000, "lease"))
+        lat: list[float] = []
+        lock = threading.Lock()
+        per = n_leases // threads
 
-            def lease_loop(i: int) -> None:
-                msg = m.Lease(worker_id=f"bench-{i}", max_units=1)
-                mine = []
-                for _ in range(per):
-                    t = time.perf_counter()
-                    reply = request(session, keys.lease, msg, m.LeaseReply, timeout=10)
-                    mine.append(time.perf_counter() - t)
-                    assert len(reply.leases) == 1
-                with lock:
-                    lat.extend(mine)
+        def lease_loop(i: int) -> None:
+            msg = m.Lease(worker_id=f"bench-{i}", max_units=1)
+            mine = []
+            for _ in range(per):
+                t = time.perf_counter()
+                reply = request(session, keys.lease, msg, m.LeaseReply, timeout=10)
+                mine.append(time.perf_counter() - t)
+                assert len(reply.leases) == 1
+            with lock:
+                lat.extend(mine)
 
-            # warm-up: first queries after connect
-            lease_loop(-1)
-            lat.clear()
-            pool = [threading.Thread(target=lease_loop, args=(i,)) for i in range(threads)]
-            t0 = time.perf_counter()
-            for t in pool:
-                t.start()
-            for t in pool:
-                t.join()
-            elapsed = time.perf_counter() - t0
+        lease_loop(-1)  # warm-up: first queries after connect
+        lat.clear()
+        pool = [threading.Thread(target=lease_loop, args=(i,)) for i in range(threads)]
+        t0 = time.perf_counter()
+        for t in pool:
+            t.start()
+        for t in pool:
+            t.join()
+        elapsed = time.perf_counter() - t0
     lat.sort()
-    return len(lat) / elapsed, statistics.median(lat) * 1e3, lat[int(0.99 * len(lat))] * 1e3
+    print(
+        f"coordinator lease rate: {len(lat) / elapsed:6.0f} leases/s, {threads} concurrent "
+        f"requesters, round trip p50 {statistics.median(lat) * 1e3:.1f} ms, p99 "
+        f"{lat[int(0.99 * len(lat))] * 1e3:.1f} ms",
+        flush=True,
+    )
+
+
+def _sizes() -> tuple[int, ...]:
+    text = os.environ.get("BPICERT_BENCH_SIZES", "")
+    if not text:
+        return DEFAULT_SIZES
+    return tuple(int(float(s)) for s in text.split(","))
 
 
 def main() -> None:
-    n, chunk = 8192, 1024  # 64 units: 10-20 s for one worker at 4000-8000 LFM samples/s
-    print(
-        f"throughput job: LFM simulation, 4 cells x 2 controllers x {n} samples "
-        f"in units of {chunk}",
-        flush=True,
-    )
-    # best of three runs each: other load on a shared machine only ever slows a run down
-    times, samples = _throughput(n, chunk)
-    best = {}
-    for workers, ts in times.items():
-        best[workers] = samples / min(ts)
-        runs = ", ".join(f"{t:.2f} s" for t in ts)
-        print(
-            f"{workers} worker(s): {samples} samples in {runs} -> best "
-            f"{best[workers]:8.1f} samples/s",
-            flush=True,
-        )
-    eff = best[2] / (2 * best[1])
-    median = statistics.median(times[1]) / (2 * statistics.median(times[2]))
-    load = os.getloadavg()[0]
-    print(
-        f"scaling efficiency 1 -> 2 workers: {eff:6.1%} best, {median:6.1%} median  "
-        f"(target >= 90 %; load average {load:.1f} on {os.cpu_count()} cores: other load "
-        "lowers it)",
-        flush=True,
-    )
-    rate, p50, p99 = _lease_rate()
-    print(
-        f"coordinator lease rate: {rate:8.0f} leases/s, 16 concurrent requesters, "
-        f"round trip p50 {p50:.2f} ms, p99 {p99:.2f} ms  (target >= 1000/s)",
-        flush=True,
-    )
+    startup()
+    efficiency()
+    lease_rate()
+    units_per_second(_sizes())
 
 
 if __name__ == "__main__":
