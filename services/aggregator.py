@@ -17,6 +17,7 @@ result is lost.
 
 from __future__ import annotations
 
+import os
 import queue
 import secrets
 import shutil
@@ -129,6 +130,15 @@ class _Notices:
 @dataclass(frozen=True)
 class AggregatorOptions:
     out: Path
+
+
+def _nice_this_thread() -> None:
+    """Lower this thread's CPU priority (Linux: niceness is per thread): warming up for a
+    merge minutes away must not slow the results arriving now."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):
+        pass
 
 
 def _warm_imports() -> None:
@@ -349,8 +359,10 @@ class Aggregator:
         self.log.info("job-closed", job_id=job_id, state=state)
 
     # -- merging (merge thread) ---------------------------------------------------------
-    def _merge_loop(self) -> None:
+    def _merge_loop(self, ready: threading.Event) -> None:
+        ready.wait()  # not beside the start-up, which needs the GIL and the cores
         try:
+            _nice_this_thread()
             _warm_imports()
         except Exception as exc:  # the first merge will then fail with the reason
             self.log.warning("warm-imports-failed", error=repr(exc)[:300])
@@ -455,7 +467,8 @@ class Aggregator:
 
     def serve(self, stop: threading.Event) -> None:
         notifier = threading.Thread(target=self._notify_loop, args=(stop,), name="notify")
-        merger = threading.Thread(target=self._merge_loop, name="merge")
+        ready = threading.Event()
+        merger = threading.Thread(target=self._merge_loop, args=(ready,), name="merge")
         announced = self._reannounce()
         notifier.start()
         merger.start()
@@ -464,6 +477,7 @@ class Aggregator:
             self.keys.service_token("aggregator", self.ident)
         )
         self.log.info("ready", out=str(self.root), reannounced=announced)
+        ready.set()
         try:
             while not stop.is_set():
                 item = self.inbox.next(timeout=0.1)

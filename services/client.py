@@ -186,16 +186,27 @@ def wait_service(
     timeout: float = 30.0,
     check: Callable[[], None] = lambda: None,
 ) -> None:
-    """Wait until a liveliness token matching ``key`` is present."""
-    t0 = time.monotonic()
-    while True:
-        check()
-        replies = list(session.liveliness().get(key, timeout=1.0))
-        if any(r.ok is not None for r in replies):
-            return
-        if time.monotonic() - t0 > timeout:
-            raise TransportError(f"nothing declared {key} within {timeout:g} s")
-        time.sleep(0.05)
+    """Wait until a liveliness token matching ``key`` is present (told by Zenoh the
+    moment it is declared; ``check`` is called every 0.1 s and may raise)."""
+    import threading
+
+    import zenoh
+
+    present = threading.Event()
+
+    def seen(sample: zenoh.Sample) -> None:  # a Zenoh callback: set a flag, nothing more
+        if sample.kind == zenoh.SampleKind.PUT:
+            present.set()
+
+    sub = session.liveliness().declare_subscriber(key, seen, history=True)
+    try:
+        t0 = time.monotonic()
+        while not present.wait(0.1):
+            check()
+            if time.monotonic() - t0 > timeout:
+                raise TransportError(f"nothing declared {key} within {timeout:g} s")
+    finally:
+        sub.undeclare()
 
 
 def wait_job(

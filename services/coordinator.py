@@ -379,8 +379,8 @@ class Coordinator:
 def run_coordinator(settings: Settings, options: CoordinatorOptions) -> int:
     """Entry point of ``bpicert coordinator``: serve until SIGTERM/SIGINT."""
     log, stop = start_daemon("coordinator")
-    warm = threading.Thread(target=_warm_imports, name="warm-imports", daemon=True)
-    warm.start()
+    # the first submit parses a spec (numpy, pyarrow: 0.3 s): imported while connecting
+    threading.Thread(target=_warm_imports, name="warm-imports", daemon=True).start()
     session = daemon_session(settings, log, stop)
     try:
         Coordinator(settings, options, session, log).serve(stop)
