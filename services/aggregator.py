@@ -305,11 +305,23 @@ class Aggregator:
     # -- coordinator notices (notifier thread) ------------------------------------------
     def _next_notice(self) -> m.Message | None:
         """The next message for the coordinator: waiting completions of one job merged
-        into one ``units-done`` (up to the message limit)."""
+        into one ``units-done`` (up to the message limit), with what they refine."""
         item = self.notices.get(m.MAX_HELD, gather=NOTICE_DELAY)
         if not isinstance(item, tuple):
             return item
-        return m.UnitsDone(job_id=item[0], units=tuple(item[1]))
+        job_id, units = item
+        add, skip = self._refine(job_id, units)
+        return m.UnitsDone(job_id=job_id, units=tuple(units), add=tuple(add), skip=tuple(skip))
+
+    def _refine(self, job_id: str, units: list[str]) -> tuple[list[m.UnitRange], list[str]]:
+        """Units to add to the job, and planned units to skip, now that ``units`` are
+        persisted: the seam for adaptive refinement (docs/service.md §4). A fixed plan
+        asks for neither. Whatever is returned reaches the coordinator in the same
+        message as the completions, which it applies in one transaction, so the job
+        cannot be seen complete in between; it must be a pure function of the persisted
+        results (a restart re-announces them and asks again: adding known units and
+        skipping finished ones are no-ops)."""
+        return [], []
 
     def _notify_loop(self, stop: threading.Event) -> None:
         while True:

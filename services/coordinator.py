@@ -31,6 +31,7 @@ from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quie
 from bpicert.services.ledger import JobRow, Ledger, LedgerError, RangePlan, Requeued
 from bpicert.services.logs import Log
 from bpicert.services.rpc import OPERATOR, Inbox
+from bpicert.services.states import FINAL_JOB_STATES, JobState
 
 if TYPE_CHECKING:
     import zenoh
@@ -217,7 +218,7 @@ class Coordinator:
             self.ledger.fail_job(msg.job_id, why)
             self.log.error("job-failed", job_id=msg.job_id, why=why[:500])
             self._progress(msg.job_id)
-            return m.DoneReply(job_id=msg.job_id, state="failed").to_bytes()
+            return m.DoneReply(job_id=msg.job_id, state=JobState.FAILED).to_bytes()
         self.log.info(
             "units-done",
             job_id=msg.job_id,
@@ -259,7 +260,7 @@ class Coordinator:
             return
         seq = self._event_seq[job_id] = self._event_seq.get(job_id, 0) + 1
         event = _from_row(m.Progress, row, workers=len(self.workers), seq=seq, ts=time.time())
-        if row.state in ("done", "failed", "canceled"):  # no more events for this job
+        if row.state in FINAL_JOB_STATES:  # no more events for this job
             self._last_event.pop(job_id, None)
             self._event_seq.pop(job_id, None)
         try:

@@ -170,6 +170,21 @@ def test_restart_voids_leases_without_counting_failures(tmp_path: Path) -> None:
     lg.close()
 
 
+def test_states_written_in_sql_are_the_enums_values() -> None:
+    """The partial indexes need states as SQL literals: each must be a state's value."""
+    import inspect
+    import re
+
+    import bpicert.services.ledger as ledger_mod
+    from bpicert.services.states import JobState, UnitState
+
+    source = inspect.getsource(ledger_mod)
+    literals = set(re.findall(r"state\s*(?:=|!=)\s*'(\w+)'", source))
+    for group in re.findall(r"state\s+IN\s*\(([^)]*)\)", source):
+        literals |= set(re.findall(r"'(\w+)'", group))
+    assert literals and literals <= {s.value for s in UnitState} | {s.value for s in JobState}
+
+
 def test_journal_is_wal(ledger: Ledger) -> None:
     mode = sqlite3.connect(ledger.path).execute("PRAGMA journal_mode").fetchone()[0]
     assert mode == "wal"
