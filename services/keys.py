@@ -1,7 +1,7 @@
 """Every Zenoh key expression bpicert uses, in one place (ACLs in deploy/ depend on it).
 
 All keys live under ``bpicert/<namespace>/``. Control messages are versioned JSON;
-results are Arrow IPC. Who may touch what (deploy/zenoh ACLs):
+results are Arrow IPC (docs/service.md §2, §3). Who may touch what (deploy/zenoh ACLs):
 
 ====================  ===========  =====================================  ================
 key (after prefix)    kind         payload                                roles
@@ -9,17 +9,18 @@ key (after prefix)    kind         payload                                roles
 coord/submit          queryable    JSON submit {spec text}                operator
 coord/cancel          queryable    JSON {job_id}                          operator
 coord/status          queryable    JSON {job_id?}                         operator
-coord/lease           queryable    JSON {worker_id, max_units}            worker
-coord/renew           queryable    JSON {worker_id, leases}               worker
-coord/done            queryable    JSON {job_id, unit_id, ...}            service (aggregator)
+coord/lease           queryable    JSON {worker_id, max_units, have}      worker
+coord/renew           queryable    JSON {worker_id, lease_ids}            worker
+coord/done            queryable    JSON units-done / job-done / -failed   service (aggregator)
 coord/release         queryable    JSON {lease_id, error?} hand back      worker
-agg/result            queryable    Arrow IPC + JSON header                worker
-events/<job_id>       pub/sub      JSON progress events                   operator (sub)
+agg/result            queryable    Arrow IPC + JSON header of its units   worker
+events/<job_id>       pub/sub      JSON progress events (schema 1)        operator (sub)
 work                  pub/sub      JSON wake-up: units became available   worker (sub)
 workers/<worker_id>   liveliness   —                                      worker (declare)
 alive/<role>/<id>     liveliness   — (coordinator, aggregator presence)   service (declare)
 ====================  ===========  =====================================  ================
 """
+
 
 from __future__ import annotations
 
