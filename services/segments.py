@@ -26,8 +26,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from bpicert.shared.mc.certificate import fsync_path
-
 __all__ = ["SegmentLog", "Record"]
 
 _MAGIC = b"BPR1"
@@ -128,6 +126,17 @@ class SegmentLog:
                 data = fh.read()
             for _, units, payload in _scan(data, with_payload=True):
                 yield units, payload
+
+
+def fsync_path(path: Path) -> None:
+    """fsync a directory (so a file created in it is durable). Here rather than imported
+    from the certificate code, which would pull the numerical stack into the
+    aggregator's start-up."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _scan(data: bytes, *, with_payload: bool) -> Iterator[tuple[int, list[tuple[str, int]], Any]]:

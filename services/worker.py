@@ -552,6 +552,12 @@ class _Importer(threading.Thread):
 
     def run(self) -> None:
         try:
+            # below the start-up of the daemons (this one's session, the coordinator):
+            # the first lease should not wait for two numerical stacks to load
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 5)
+        except (AttributeError, OSError):
+            pass
+        try:
             self.fn = load_compute(self.target)
             import pyarrow  # noqa: F401  (the sender's)
         except BaseException as exc:
