@@ -43,92 +43,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from bpicert.services.ledger_schema import (
+    JOB_COLUMNS,
+    MAX_UNITS,
+    SCHEMA,
+    Completion,
+    Granted,
+    JobRow,
+    LedgerError,
+    RangePlan,
+    Requeued,
+    check_range,
+    sub_range,
+)
 from bpicert.services.states import (
     JOB_TRANSITIONS,
     UNIT_TRANSITIONS,
     JobState,
     UnitState,
 )
-from bpicert.shared.errors import BpicertError
 
 __all__ = ["Ledger", "LedgerError", "RangePlan", "Granted", "Requeued", "JobRow", "Completion"]
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
-    job_id TEXT PRIMARY KEY,
-    seq INTEGER NOT NULL UNIQUE,
-    name TEXT NOT NULL,
-    spec_text TEXT NOT NULL,
-    sha256 TEXT NOT NULL,
-    state TEXT NOT NULL,
-    reason TEXT,
-    certificate TEXT,
-    max_attempts INTEGER NOT NULL,
-    created REAL NOT NULL,
-    finished REAL,
-    n_total INTEGER NOT NULL DEFAULT 0,
-    n_queued INTEGER NOT NULL DEFAULT 0,
-    n_fresh INTEGER NOT NULL DEFAULT 0,
-    n_leased INTEGER NOT NULL DEFAULT 0,
-    n_done INTEGER NOT NULL DEFAULT 0,
-    n_failed INTEGER NOT NULL DEFAULT 0,
-    n_canceled INTEGER NOT NULL DEFAULT 0,
-    n_skipped INTEGER NOT NULL DEFAULT 0,
-    samples_total INTEGER NOT NULL DEFAULT 0,
-    samples_done INTEGER NOT NULL DEFAULT 0,
-    n_ranges INTEGER NOT NULL DEFAULT 0,
-    cursor INTEGER NOT NULL DEFAULT 0,
-    n_rows INTEGER NOT NULL DEFAULT 0
-);
-CREATE INDEX IF NOT EXISTS jobs_ready ON jobs (seq) WHERE state = 'running' AND n_queued > 0;
-CREATE INDEX IF NOT EXISTS jobs_open ON jobs (seq) WHERE state IN ('running', 'merging');
-CREATE TABLE IF NOT EXISTS ranges (
-    job_id TEXT NOT NULL,
-    seq INTEGER NOT NULL,
-    kind TEXT NOT NULL,
-    id_prefix TEXT NOT NULL,
-    id_width INTEGER NOT NULL,
-    first INTEGER NOT NULL,
-    count INTEGER NOT NULL,
-    samples INTEGER NOT NULL,
-    per_unit INTEGER NOT NULL,
-    next INTEGER NOT NULL DEFAULT 0,
-    PRIMARY KEY (job_id, seq)
-) WITHOUT ROWID;
-CREATE INDEX IF NOT EXISTS ranges_id ON ranges (job_id, id_prefix, first);
-CREATE TABLE IF NOT EXISTS units (
-    job_id TEXT NOT NULL,
-    unit_id TEXT NOT NULL,
-    seq INTEGER NOT NULL,
-    n_samples INTEGER NOT NULL,
-    state TEXT NOT NULL,
-    attempts INTEGER NOT NULL DEFAULT 0,
-    failures INTEGER NOT NULL DEFAULT 0,
-    lease_id TEXT,
-    worker_id TEXT,
-    deadline REAL,
-    leased_at REAL,
-    last_error TEXT,
-    PRIMARY KEY (job_id, unit_id)
-) WITHOUT ROWID;
--- only the few rows being waited for are indexed besides the primary key: the queue of
--- re-queued units and the live leases (the leased set is also scanned, in time
--- proportional to the leases outstanding, for a lost worker, a stopped job, a restart)
-CREATE INDEX IF NOT EXISTS units_queued ON units (job_id, seq) WHERE state = 'queued';
-CREATE INDEX IF NOT EXISTS units_lease ON units (lease_id) WHERE state = 'leased';
-CREATE INDEX IF NOT EXISTS units_deadline ON units (deadline) WHERE state = 'leased';
--- one row per ended attempt, appended (a live lease is its unit's row)
-CREATE TABLE IF NOT EXISTS attempts (
-    lease_id TEXT NOT NULL,
-    job_id TEXT NOT NULL,
-    unit_id TEXT NOT NULL,
-    worker_id TEXT NOT NULL,
-    started REAL NOT NULL,
-    ended REAL NOT NULL,
-    outcome TEXT NOT NULL,
-    error TEXT
-);
-"""
 
 Q, L, D = UnitState.QUEUED, UnitState.LEASED, UnitState.DONE
 _SRC = {event: t.sql_source() for event, t in UNIT_TRANSITIONS.items()}
@@ -136,102 +71,6 @@ _JOB_SRC = {event: t.sql_source() for event, t in JOB_TRANSITIONS.items()}
 _ID = re.compile(r"^(.*\D)(\d+)$")
 #: counter column of each unit state (a fresh unit counts as queued, and in n_fresh)
 _COL = {s: f"n_{s.value}" for s in UnitState}
-
-
-class LedgerError(BpicertError):
-    """A transition that does not apply (unknown job, unknown unit...)."""
-
-
-@dataclass(frozen=True)
-class RangePlan:
-    """Units ``first .. first+count-1`` with ids ``f"{id_prefix}{k:0{id_width}d}"``.
-
-    ``samples`` are spread in order, ``per_unit`` to a unit (the last ones may hold
-    fewer; LMI batches hold none): unit ``k`` has
-    ``clamp(samples - (k - first)·per_unit, 0, per_unit)``.
-    """
-
-    kind: str
-    id_prefix: str
-    id_width: int
-    count: int
-    samples: int
-    per_unit: int
-    first: int = 0
-
-    def n_samples(self, k: int) -> int:
-        return max(0, min(self.per_unit, self.samples - (k - self.first) * self.per_unit))
-
-    def unit_id(self, k: int) -> str:
-        return f"{self.id_prefix}{k:0{self.id_width}d}"
-
-    @classmethod
-    def of_group(cls, group: Any) -> RangePlan:
-        """From a :class:`~bpicert.shared.mc.work.UnitGroup`."""
-        return cls(
-            group.kind, group.id_prefix, group.id_width, group.count, group.n_samples,
-            group.per_unit,
-        )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class Granted:
-    lease_id: str
-    job_id: str
-    unit_id: str
-    n_samples: int
-    deadline: float
-
-
-@dataclass(frozen=True)
-class Requeued:
-    job_id: str
-    unit_id: str
-    why: str
-    job_failed: bool
-
-
-@dataclass(frozen=True)
-class Completion:
-    """What :meth:`Ledger.units_done` did: the job's state afterwards, the reported units
-    that changed nothing (already done, skipped, or the job stopped), ids the job does not
-    have, and whether the job now waits for its certificate."""
-
-    state: str
-    ignored: tuple[str, ...] = ()
-    unknown: tuple[str, ...] = ()
-    added: int = 0
-    skipped: int = 0
-
-    @property
-    def complete(self) -> bool:
-        return self.state == JobState.MERGING
-
-
-@dataclass(frozen=True)
-class JobRow:
-    job_id: str
-    name: str
-    state: str
-    reason: str | None
-    certificate: str | None
-    created: float
-    finished: float | None
-    units_total: int
-    units_queued: int
-    units_leased: int
-    units_done: int
-    units_failed: int
-    units_canceled: int
-    units_skipped: int
-    samples_total: int
-    samples_done: int
-
-
-_JOB_COLS = (
-    "job_id, name, state, reason, certificate, created, finished, n_total, n_queued,"
-    " n_leased, n_done, n_failed, n_canceled, n_skipped, samples_total, samples_done"
-)
 
 
 @dataclass
@@ -268,7 +107,7 @@ class Ledger:
         # only a power loss may drop the last transactions, which leases tolerate anyway.
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.execute("PRAGMA cache_size=-65536")  # 64 MiB: the hot B-tree pages stay
-        self.db.executescript(_SCHEMA)
+        self.db.executescript(SCHEMA)
         self._deltas: dict[str, _Delta] = {}
         # lease ids: a random prefix per process and a counter, so that consecutive
         # leases sit side by side in the lease index instead of at random places
@@ -362,7 +201,7 @@ class Ledger:
         added = 0
         seen: dict[str, int] = {}
         for r in ranges:
-            _check_range(r)
+            check_range(r)
             if seen.setdefault(r.id_prefix, r.id_width) != r.id_width:
                 raise LedgerError(f"units: {r.id_prefix!r} with two id widths")
             parts = self._unknown_parts(job_id, r) if check_known else [r]
@@ -382,8 +221,8 @@ class Ledger:
                     d[col] += part.count
                 d["samples_total"] += part.samples
         self.db.execute("UPDATE jobs SET n_ranges=? WHERE job_id=?", (n_ranges, job_id))
-        if n_total + added > _MAX_UNITS:
-            raise LedgerError(f"units: {n_total + added} units, at most {_MAX_UNITS} per job")
+        if n_total + added > MAX_UNITS:
+            raise LedgerError(f"units: {n_total + added} units, at most {MAX_UNITS} per job")
         return added
 
     def _unknown_parts(self, job_id: str, r: RangePlan) -> list[RangePlan]:
@@ -400,10 +239,10 @@ class Ledger:
             if width != r.id_width:
                 raise LedgerError(f"units: {r.id_prefix!r} already has ids {width} digits wide")
             if first > at:
-                parts.append(_sub_range(r, at, min(first, hi)))
+                parts.append(sub_range(r, at, min(first, hi)))
             at = max(at, first + count)
         if at < hi:
-            parts.append(_sub_range(r, at, hi))
+            parts.append(sub_range(r, at, hi))
         return parts
 
     # -- leases --------------------------------------------------------------------------
@@ -781,10 +620,10 @@ class Ledger:
         """One job, or every running/merging job and the ``recent`` latest others, in
         submission order. Reads job rows only (counters), never units."""
         if job_id is not None:
-            return [JobRow(*self._job(job_id, _JOB_COLS))]
+            return [JobRow(*self._job(job_id, JOB_COLUMNS))]
         rows = self.db.execute(
-            f"SELECT seq, {_JOB_COLS} FROM jobs WHERE state IN ('running', 'merging')"
-            f" UNION SELECT * FROM (SELECT seq, {_JOB_COLS} FROM jobs ORDER BY seq DESC LIMIT ?)"
+            f"SELECT seq, {JOB_COLUMNS} FROM jobs WHERE state IN ('running', 'merging')"
+            f" UNION SELECT * FROM (SELECT seq, {JOB_COLUMNS} FROM jobs ORDER BY seq DESC LIMIT ?)"
             " ORDER BY seq",
             (recent,),
         ).fetchall()
@@ -982,22 +821,3 @@ class Ledger:
             " n_leased=0, n_fresh=0, cursor=n_ranges WHERE job_id=?",
             (job_id,),
         )
-
-
-#: the most units one job may have (its ranges can be planned bigger; refused at submit)
-_MAX_UNITS = 1 << 26
-
-
-def _check_range(r: RangePlan) -> None:
-    if not r.id_prefix or r.id_prefix[-1].isdigit():
-        raise LedgerError(f"units: id prefix {r.id_prefix!r} must not end in a digit")
-    if r.id_width < 1 or r.count < 0 or r.first < 0 or r.per_unit < 0:
-        raise LedgerError(f"units: bad range {r}")
-    if not 0 <= r.samples <= r.count * r.per_unit:
-        raise LedgerError(f"units: {r.samples} samples do not fit {r.count} x {r.per_unit}")
-
-
-def _sub_range(r: RangePlan, lo: int, hi: int) -> RangePlan:
-    """Units ``lo .. hi-1`` of ``r``, with the samples they hold in ``r``."""
-    samples = max(0, min(r.samples - (lo - r.first) * r.per_unit, (hi - lo) * r.per_unit))
-    return RangePlan(r.kind, r.id_prefix, r.id_width, hi - lo, samples, r.per_unit, lo)

@@ -176,9 +176,10 @@ def test_states_written_in_sql_are_the_enums_values() -> None:
     import re
 
     import bpicert.services.ledger as ledger_mod
+    import bpicert.services.ledger_schema as schema_mod
     from bpicert.services.states import JobState, UnitState
 
-    source = inspect.getsource(ledger_mod)
+    source = inspect.getsource(ledger_mod) + inspect.getsource(schema_mod)
     literals = set(re.findall(r"state\s*(?:=|!=)\s*'(\w+)'", source))
     for group in re.findall(r"state\s+IN\s*\(([^)]*)\)", source):
         literals |= set(re.findall(r"'(\w+)'", group))
