@@ -225,7 +225,9 @@ class Aggregator:
             job_id = part.job_id
             with self.lock:
                 closed = job_id in self.closed_jobs or (self.root / job_id).exists()
-                seen = self.seen.setdefault(job_id, set())
+                seen = (
+                    self.seen.get(job_id, set()) if closed else self.seen.setdefault(job_id, set())
+                )
                 fresh = [u for u in part.units if not closed and u.unit_id not in seen]
                 for u in part.units:
                     if closed or u.unit_id in seen:

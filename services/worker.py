@@ -146,7 +146,7 @@ class Worker:
         self.outbox: deque[_Result] = deque()
         self.sending = False
         self.lease_seconds = 30.0
-        self.spec_texts: dict[str, str] = {}
+        self.spec_texts: OrderedDict[str, str] = OrderedDict()  # the last 64 jobs' specs
         self.specs: OrderedDict[str, Any] = OrderedDict()
         self.per_unit = 0.0  # seconds per unit, smoothed (0 before the first one)
         self.done = 0
@@ -207,6 +207,10 @@ class Worker:
                 with self.cond:
                     self.lease_seconds = reply.lease_seconds
                     self.spec_texts.update(reply.specs)
+                    for g in reply.leases:
+                        self.spec_texts.move_to_end(g.job_id)
+                    while len(self.spec_texts) > 64:
+                        self.spec_texts.popitem(last=False)
                     for g in reply.leases:
                         self.held[g.lease_id] = g
                         self.ahead.append(g)
