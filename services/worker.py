@@ -7,7 +7,9 @@ around it:
 
 - the **leaser** keeps a queue of leased units ahead of the computation: at least the
   next unit, and about ``batch_seconds`` of work when units are short (several per
-  request, up to ``max_units``), so the lease round trip overlaps the computation;
+  request, up to ``max_units``), so the lease round trip overlaps the computation
+  (units longer than ``ahead_max_s`` are leased one at a time: beside them the round
+  trip is nothing, and one held ahead would idle at a job's end);
 - the **sender** delivers results while the next unit is computed: everything computed
   while its previous message was in flight goes in the next one (one Arrow IPC stream
   per job, the JSON header as attachment), and a unit's lease is let go only when the
@@ -76,6 +78,10 @@ class WorkerOptions:
     #: round trip is hidden, little enough that a job's last units are not hoarded by one
     #: worker while others idle
     batch_seconds: float = 0.2
+    #: units longer than this are not leased ahead: a lease round trip (milliseconds) is
+    #: nothing beside them, and a long unit held ahead would sit idle at a job's end while
+    #: another worker has nothing to do
+    ahead_max_s: float = 2.0
     #: results waiting for delivery before the computation waits for the sender
     max_outbox: int = 2048
     #: how long a computed result may wait for others to travel with it
@@ -157,6 +163,7 @@ class Worker:
         self.sender_done = threading.Event()
         self.finished = threading.Event()
         self.computing_done = False
+        self.busy = False  # the main thread is computing a unit
 
     # -- leases ahead (leaser thread) -----------------------------------------------------
     def _want(self) -> int:
@@ -164,6 +171,8 @@ class Worker:
         for once half of it is used, so that tiny units come in a few large leases."""
         if self.per_unit <= 0:
             target = 1
+        elif self.per_unit >= self.options.ahead_max_s:
+            target = 0 if self.busy else 1
         else:
             ahead = self.options.batch_seconds / self.per_unit
             target = int(min(max(ahead, 1), self.options.max_units))
@@ -446,11 +455,15 @@ class Worker:
                         self.held.pop(g.lease_id, None)
                         self.revoked.discard(g.lease_id)
                         continue
+                    self.busy = True
                     if self._want() > 0:
                         self.lease_cv.notify()  # time to top up
                     return g
                 if self.leasing_done.is_set():
                     return None
+                if self.busy:
+                    self.busy = False
+                    self.lease_cv.notify()  # long units: lease now, not ahead
                 self.unit_cv.wait(0.5)
 
     def _compute_one(self, g: m.Grant) -> None:
