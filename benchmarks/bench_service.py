@@ -262,18 +262,26 @@ def units_per_second(sizes: tuple[int, ...]) -> None:
     )
 
 
-def _bpicert_run(job: Path, out: Path, *args: str) -> tuple[float, float]:
-    """Wall time of ``bpicert run`` and the job time its summary line reports."""
+def _children_cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _bpicert_run(job: Path, out: Path, *args: str) -> tuple[float, float, float]:
+    """Wall time of ``bpicert run``, the job time its summary line reports, and the CPU
+    time of the command and every process it started (they are all waited for)."""
     exe = str(Path(sys.executable).with_name("bpicert"))
-    t0 = time.perf_counter()
+    cpu0, t0 = _children_cpu(), time.perf_counter()
     res = subprocess.run(
         [exe, "run", str(job), "--out", str(out), *args], capture_output=True, text=True
     )
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
     if res.returncode != 0:
         raise RuntimeError(res.stderr[-2000:])
     m = re.search(r": done, \d+/\d+ units, \d+ samples in ([\d.]+) s$", res.stderr, re.M)
-    return wall, float(m.group(1)) if m else float("nan")
+    return wall, float(m.group(1)) if m else float("nan"), cpu
 
 
 def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
@@ -282,7 +290,7 @@ def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
         job = Path(tmp) / "cpu.toml"
         job.write_text(CPU_JOB.format(n=per_cell))
         out = Path(tmp) / "cert"
-        runs: dict[str, list[tuple[float, float]]] = {"in-process": [], "2 workers": []}
+        runs: dict[str, list[tuple[float, float, float]]] = {"in-process": [], "2 workers": []}
         modes = {"in-process": ["--in-process"], "2 workers": ["--workers", "2"]}
         for args in modes.values():  # warm-up: the JIT cache, the OS file cache
             _bpicert_run(job, out, *args)
@@ -295,13 +303,18 @@ def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
         f"{repeat} alternating runs after a warm-up of each:",
         flush=True,
     )
-    best = {k: (min(w for w, _ in v), min(j for _, j in v)) for k, v in runs.items()}
-    for name, (wall, jt) in best.items():
-        print(f"  {name:>10}: {wall:6.2f} s end to end, job {jt:6.2f} s", flush=True)
-    (w1, j1), (w2, j2) = best["in-process"], best["2 workers"]
+    best = {k: tuple(min(r[i] for r in v) for i in range(3)) for k, v in runs.items()}
+    for name, (wall, jt, cpu) in best.items():
+        print(
+            f"  {name:>10}: {wall:6.2f} s end to end, job {jt:6.2f} s, {cpu:6.2f} s of CPU "
+            "(all its processes)",
+            flush=True,
+        )
+    (w1, j1, c1), (w2, j2, c2) = best["in-process"], best["2 workers"]
     print(
         f"  efficiency of 2 workers: {w1 / (2 * w2):.0%} end to end, {j1 / (2 * j2):.0%} of "
-        f"job time (target >= 85 % of two cores; load {os.getloadavg()[0]:.1f})",
+        f"job time (target >= 85 % of two cores); the cluster's CPU is {c2 / c1:.2f}x the "
+        f"in-process run's (independent of other load; load {os.getloadavg()[0]:.1f})",
         flush=True,
     )
 
