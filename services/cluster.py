@@ -87,6 +87,8 @@ class LocalCluster:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: list[IO[bytes]] = []
         self.stopping = False
+        #: set when the job is done: the cluster may then stop all at once
+        self.idle = False
 
     @property
     def endpoint(self) -> str:
@@ -122,6 +124,9 @@ class LocalCluster:
                 raise ComponentDied("router could not start: " + tail)
 
     def _spawn_all(self) -> None:
+        """The router and the coordinator first, the others once the router listens:
+        on two cores, five interpreters starting at once would hold up the two that
+        the first lease waits for."""
         common = ["--namespace", self.namespace]
         self._spawn("router", ["router", "--listen", self.endpoint])
         conn = ["--connect", self.endpoint, *common]
@@ -131,6 +136,9 @@ class LocalCluster:
         if self.max_attempts is not None:
             coord += ["--max-attempts", str(self.max_attempts)]
         self._spawn("coordinator", coord)
+        _wait_port(self.port, 15.0, self.procs["router"])
+        if self.procs["router"].poll() is not None:
+            return  # the port was taken: start() tries another
         self._spawn("aggregator", ["aggregator", *conn, "--out", str(self.out_root)])
         for i in range(self.workers):
             extra = ["--compute", self.compute] if self.compute else []
@@ -159,11 +167,16 @@ class LocalCluster:
             if rc is not None:
                 raise ComponentDied(f"{name} exited with code {rc}: {self.tail(name, 3)}")
 
-    def stop(self, timeout: float = 10.0) -> dict[str, int | None]:
-        """SIGTERM in reverse dependency order (workers first), SIGKILL what is left."""
+    def stop(self, timeout: float = 10.0, *, idle: bool = False) -> dict[str, int | None]:
+        """SIGTERM in reverse dependency order (workers first), SIGKILL what is left.
+
+        ``idle``: nothing is in flight (the job is done), so every daemon is stopped at
+        once."""
         self.stopping = True
         workers = [n for n in self.procs if n.startswith("worker-")]
         groups = [workers] + [[n] for n in ("aggregator", "coordinator", "router")]
+        if idle:
+            groups = [[*workers, "aggregator", "coordinator", "router"]]
         for group in groups:
             group = [n for n in group if n in self.procs]
             for name in group:
@@ -191,7 +204,7 @@ class LocalCluster:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.stop()
+        self.stop(idle=self.idle and exc[0] is None)
 
 
 def move_certificate(src: Path, dest: Path) -> Path:

@@ -21,7 +21,7 @@ def run_router(settings: Settings) -> int:
         raise TransportError(f"router cannot listen on {list(settings.listen)}: {exc}") from exc
     try:
         log.info("ready", listen=list(settings.listen), zid=str(session.zid()))
-        while not stop.wait(0.5):
+        while not stop.wait(0.1):  # a stopping cluster waits for its router last
             pass
     finally:
         session.close()

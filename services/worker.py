@@ -264,10 +264,13 @@ class Worker:
             except (Unavailable, Rejected) as exc:
                 self.log.warning("renew-failed", error=str(exc)[:200])
                 continue
-            if reply.revoked:
-                with self.cond:
-                    self.revoked.update(reply.revoked)
-                self.log.warning("lease-revoked", lease_ids=list(reply.revoked))
+            with self.cond:
+                # a lease whose result was acknowledged meanwhile is not ours any more:
+                # its unit is done, which is why it was "revoked"
+                revoked = [lid for lid in reply.revoked if lid in self.held]
+                self.revoked.update(revoked)
+            if revoked:
+                self.log.warning("lease-revoked", lease_ids=revoked)
 
     def _release(self, g: m.Grant, error: str | None) -> None:
         with self.cond:
@@ -556,29 +559,57 @@ def _single_threaded_numerics() -> None:
         os.environ.setdefault(var, "1")
 
 
+#: one sample per controller of the default LFM (saturated), 20 minutes: computed once at
+#: start-up so that the compiled kernels are loaded before the first unit arrives
+_WARM_UP = """
+name = "warm-up"
+seed = 1
+fidelity = ["lfm"]
+controller = ["bpi", "pi"]
+[scenario]
+horizon = "20 min"
+[envelope]
+rop = { uniform = ["50 ft/h", "300 ft/h"] }
+[certify]
+samples_per_cell = 1
+chunk = 1
+[lmi]
+notions = []
+"""
+
+
+def _warm_up_spec() -> Any:
+    from bpicert.shared.mc.spec import parse_spec
+
+    return parse_spec(_WARM_UP, source="worker warm-up")
+
+
 class _Importer(threading.Thread):
     """Imports the compute target while the session opens: a fresh worker's numerical
     stack takes longer to import than reaching the router and the first lease."""
 
-    def __init__(self, target: str) -> None:
+    def __init__(self, target: str, log: Log) -> None:
         super().__init__(name="import", daemon=True)
         self.target = target
+        self.log = log
         self.fn: Callable[[Any, str], Any] | None = None
         self.error: BaseException | None = None
         self.start()
 
     def run(self) -> None:
         try:
-            # below the start-up of the daemons (this one's session, the coordinator):
-            # the first lease should not wait for two numerical stacks to load
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 5)
-        except (AttributeError, OSError):
-            pass
-        try:
             self.fn = load_compute(self.target)
             import pyarrow  # noqa: F401  (the sender's)
         except BaseException as exc:
             self.error = exc
+            return
+        if self.target == DEFAULT_COMPUTE:
+            try:  # load the simulators' compiled kernels now, not in the first unit
+                spec = _warm_up_spec()
+                for unit in ("sim/c000/lfm/bpi/k00", "sim/c000/lfm/pi/k00"):
+                    self.fn(spec, unit)
+            except Exception as exc:  # a warm-up only: the first unit will fail if it must
+                self.log.warning("warm-up-failed", error=f"{type(exc).__name__}: {exc}"[:300])
 
     def result(self) -> Callable[[Any, str], Any]:
         """The compute function, once imported (raises the import's error)."""
@@ -597,7 +628,7 @@ def _one_process(settings_json: dict[str, Any], options_json: dict[str, Any]) ->
     log, stop = start_daemon("worker")
     settings = Settings.from_json(settings_json)
     options = WorkerOptions(**options_json)
-    importer = _Importer(options.compute)
+    importer = _Importer(options.compute, log)
     with daemon_session(settings, log, stop) as session:
         if importer.failed():  # a wrong target fails before the worker declares itself
             importer.result()

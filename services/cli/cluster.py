@@ -486,6 +486,7 @@ def _run_cluster(
                     err=True,
                 )
                 final = follow_job(session, settings.keys, reply.job_id, check=cluster.check)
+                cluster.idle = final.state == "done"
         if final.state != "done" or final.certificate is None:
             raise TransportError(f"job {final.job_id} {final.state}: {final.reason}")
         path = move_certificate(Path(final.certificate), dest)
