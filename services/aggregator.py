@@ -42,51 +42,11 @@ if TYPE_CHECKING:
 
 __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 
-#: decoded results held in memory for their job's merge, over all jobs
-MAX_HELD_BYTES = 1 << 30
 #: result messages persisted (and fsynced) together, and their bytes
 BATCH_MESSAGES = 64
 BATCH_BYTES = 128 << 20
 #: how long a completion may wait for others before it goes to the coordinator
 NOTICE_DELAY = 0.02
-
-
-class _Held:
-    """Decoded result tables kept for their job's merge, within a byte budget; a job
-    that went over it is merged from its log instead (not locked: the aggregator calls
-    it under its own lock)."""
-
-    def __init__(self, budget: int) -> None:
-        self.budget = budget
-        self.bytes = 0
-        self.jobs: dict[str, list[tuple[list[tuple[str, int]], Any, int]]] = {}
-        self.spilled: set[str] = set()
-
-    def put(self, job_id: str, units: list[tuple[str, int]], table: Any, size: int) -> None:
-        """Keep a decoded table of ``size`` bytes (the IPC bytes it views)."""
-        if job_id in self.spilled:
-            return
-        if self.bytes + size > self.budget:
-            self._free(job_id)
-            self.spilled.add(job_id)
-            return
-        self.jobs.setdefault(job_id, []).append((units, table, size))
-        self.bytes += size
-
-    def _free(self, job_id: str) -> None:
-        for _, _, size in self.jobs.pop(job_id, []):
-            self.bytes -= size
-
-    def drop(self, job_id: str) -> None:
-        self._free(job_id)
-        self.spilled.discard(job_id)
-
-    def take(self, job_id: str) -> list[tuple[list[tuple[str, int]], Any]] | None:
-        """The job's records, or None when they must be read from its log."""
-        spilled = job_id in self.spilled
-        records = [(units, table) for units, table, _ in self.jobs.get(job_id, [])]
-        self.drop(job_id)
-        return None if spilled else records
 
 
 class _Notices:
@@ -175,7 +135,6 @@ class Aggregator:
         self.seen: dict[str, set[str]] = {}  # units persisted per job: the first one wins
         self.closed_jobs: set[str] = set()  # done/failed/canceled: further results dropped
         self.merging: set[str] = set()
-        self.held = _Held(MAX_HELD_BYTES)
         self.stats = {"messages": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
 
@@ -217,11 +176,11 @@ class Aggregator:
                 raise m.MessageError(
                     f"parts[{i}].units", f"{rows} rows listed, the table has {table.num_rows}"
                 )
-            decoded.append((part, chunk, table))
+            decoded.append((part, chunk))
         new: dict[str, list[str]] = {}
         touched: set[str] = set()
         duplicates = 0
-        for part, chunk, table in decoded:
+        for part, chunk in decoded:
             job_id = part.job_id
             with self.lock:
                 closed = job_id in self.closed_jobs or (self.root / job_id).exists()
@@ -247,7 +206,6 @@ class Aggregator:
                     log = self.logs[job_id] = SegmentLog(self.partial / job_id)
                 log.append(units, chunk)
                 seen.update(u.unit_id for u in fresh)
-                self.held.put(job_id, units, table, len(chunk))
             touched.add(job_id)
             new.setdefault(job_id, []).extend(u.unit_id for u in fresh)
         persisted = sum(len(v) for v in new.values())
@@ -368,7 +326,6 @@ class Aggregator:
             if log is not None:
                 log.close()
             self.seen.pop(job_id, None)
-            self.held.drop(job_id)
         shutil.rmtree(self.partial / job_id, ignore_errors=True)
         self.log.info("job-closed", job_id=job_id, state=state)
 
@@ -397,18 +354,19 @@ class Aggregator:
             self.notices.put(m.JobDone(job_id=job_id, certificate=str(path)))
 
     def _records(self, job_id: str) -> list[tuple[list[tuple[str, int]], Any]]:
-        """The job's results as (units, table) in arrival order: held ones, or its log."""
+        """The job's results as (units, table) in arrival order, read from its log.
+
+        Nothing is kept in memory while a job runs (a million units would be gigabytes
+        of Arrow objects); the log is mapped, so its tables are views of the page cache.
+        """
         with self.lock:
-            held = self.held.take(job_id)
             log = self.logs.get(job_id)
             if log is not None:
                 log.sync()
-        if held is not None:
-            return held
-        out = []
-        for units, payload in SegmentLog(self.partial / job_id).records():
-            out.append((units, m.decode_table(payload)))
-        return out
+        return [
+            (units, m.decode_table(payload))
+            for units, payload in SegmentLog(self.partial / job_id).records()
+        ]
 
     def _merge(self, job_id: str, spec_text: str) -> Path:
         from bpicert.shared.mc.certificate import write_certificate
@@ -476,7 +434,6 @@ class Aggregator:
             with self.lock:
                 self.logs[job_id] = log
                 self.seen[job_id] = seen
-                self.held.spilled.add(job_id)  # merged from the log, not from memory
         return n
 
     def serve(self, stop: threading.Event) -> None:

@@ -58,12 +58,13 @@ class SegmentLog:
         segments = self._segments()
         for i, path in enumerate(segments):
             good = 0
-            with open(path, "rb") as fh:
-                data = fh.read()
+            data = _mapped(path)
             for end, units, _ in _scan(data, with_payload=False):
                 headers.append(units)
                 good = end
-            if good < len(data):
+            size = len(data)
+            del data
+            if good < size:
                 if i != len(segments) - 1:
                     raise OSError(f"{path}: damaged record at byte {good} (not the tail)")
                 with open(path, "r+b") as fh:  # a torn, never acknowledged append
@@ -122,10 +123,8 @@ class SegmentLog:
         if self._fh is not None:
             self._fh.flush()
         for path in self._segments():
-            with open(path, "rb") as fh:
-                data = fh.read()
-            for _, units, payload in _scan(data, with_payload=True):
-                yield units, payload
+            for _, units, payload in _scan(_mapped(path), with_payload=True):
+                yield units, payload  # a view of the mapped file: no copy in memory
 
 
 def fsync_path(path: Path) -> None:
@@ -139,10 +138,23 @@ def fsync_path(path: Path) -> None:
         os.close(fd)
 
 
-def _scan(data: bytes, *, with_payload: bool) -> Iterator[tuple[int, list[tuple[str, int]], Any]]:
+def _mapped(path: Path) -> memoryview:
+    """The file, mapped read-only (an empty file as an empty view). The map lives as long
+    as views of it do."""
+    import mmap
+
+    with open(path, "rb") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            return memoryview(b"")
+        return memoryview(mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ))
+
+
+def _scan(
+    data: memoryview, *, with_payload: bool
+) -> Iterator[tuple[int, list[tuple[str, int]], Any]]:
     """Intact records of one segment: (end offset, units, payload); stops at the first
     record that is short, has a bad magic or checksum, or a header that is not JSON."""
-    view = memoryview(data)
+    view = data
     at = 0
     while at + _HEAD.size <= len(data):
         magic, hlen, plen, crc = _HEAD.unpack_from(data, at)
