@@ -8,7 +8,9 @@
   second job queued behind it) are timed: their round trip and the whole command.
 - **Efficiency**: a CPU-bound 50,000-sample saturated LFM job, ``bpicert run --workers
   2`` against ``bpicert run --in-process``, end to end and job time (the summary
-  line), alternating after a warm-up of each. Target ≥ 85 % of two cores.
+  line), alternating after a warm-up of each, with the CPU time of all their processes;
+  and the job alone on a warm cluster against this process computing it, which is what
+  the service costs per unit without the one-off start-up. Target ≥ 85 % of two cores.
 - **Start-up**: ``bpicert run`` from the command to the first lease and to the first
   result acknowledged (from the daemons' logs, ``--logs``), a small job, 3 runs.
 - **Lease rate**: 64 threads requesting one-unit leases straight from the coordinator.
@@ -319,6 +321,47 @@ def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
     )
 
 
+def efficiency_warm(n_samples: int = 50_000, repeat: int = 2) -> None:
+    """The same job's time on a warm 2-worker cluster (daemons up, kernels loaded;
+    submit to done) against this process computing it (kernels loaded; every unit,
+    the merge and the certificate): what the service costs per unit, without the
+    one-off start-up of five processes (the start-up figure has that)."""
+    from bpicert.shared.mc.pipeline import (
+        compute_unit,
+        merge_units,
+        parse_spec,
+        plan_units,
+        write_certificate,
+    )
+
+    text = CPU_JOB.format(n=n_samples // 8)
+    spec = parse_spec(text)
+    units = [u.unit_id for u in plan_units(spec)]
+    compute_unit(spec, units[0])  # the kernels, as the warm workers have them
+
+    def local() -> float:
+        with tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp:
+            t0 = time.perf_counter()
+            cert = merge_units(spec, {u: compute_unit(spec, u) for u in units})
+            write_certificate(cert, Path(tmp) / "c", job_id="local")
+            return time.perf_counter() - t0
+
+    times: dict[str, list[float]] = {"in process": [], "2 workers": []}
+    with contextlib.ExitStack() as stack:
+        c = _Cluster(stack, workers=2)
+        c.run(text)  # this job's kernels and imports in every worker
+        for _ in range(repeat):
+            times["in process"].append(local())
+            times["2 workers"].append(c.run(text)[1])
+    t1, t2 = min(times["in process"]), min(times["2 workers"])
+    print(
+        f"  warm, the job alone: in process {t1:.2f} s, 2 workers {t2:.2f} s (submit to "
+        f"done) -> {t1 / (2 * t2):.0%} of two cores (target >= 85 %; load "
+        f"{os.getloadavg()[0]:.1f})",
+        flush=True,
+    )
+
+
 def startup(repeat: int = 3) -> None:
     smoke = Path(__file__).resolve().parent.parent / "jobs" / "smoke.toml"
     leases, results = [], []
@@ -408,6 +451,7 @@ def _sizes() -> tuple[int, ...]:
 def main() -> None:
     startup()
     efficiency()
+    efficiency_warm()
     lease_rate()
     units_per_second(_sizes())
 

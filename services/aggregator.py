@@ -229,6 +229,12 @@ class Aggregator:
         for _name, query in batch:
             try:
                 ack, new, jobs = self._accept(query)
+            except OSError as exc:
+                # the disk refused an append: what this process holds in memory and what
+                # is on disk may now differ, so stop; the restart cuts any torn record
+                # and re-announces what is intact, the workers re-send the rest
+                self.log.error("log-write-failed", error=repr(exc)[:500])
+                raise SystemExit(f"aggregator: cannot persist results: {exc}") from None
             except (m.MessageError, BpicertError) as exc:
                 self.log.warning("rejected", kind="result", error=str(exc)[:500])
                 self.inbox.reply_error(query, exc)
@@ -463,7 +469,10 @@ class Aggregator:
             merger.join(timeout=60)
             with self.lock:
                 for log in self.logs.values():
-                    log.close()
+                    try:
+                        log.close()
+                    except OSError as exc:  # the restart will find what is intact
+                        self.log.error("log-close-failed", error=repr(exc)[:300])
             self.log.info("stopped", **self.stats)
 
 
