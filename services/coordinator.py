@@ -150,7 +150,7 @@ class Coordinator:
     # -- workers -------------------------------------------------------------------------
     def _lease(self, data: bytes, query: Any) -> bytes:
         msg = m.decode(data, m.Lease)
-        grants = self.ledger.lease(msg.worker_id, msg.max_units)
+        grants = self.ledger.lease(msg.worker_id, msg.max_units, share=len(self.workers))
         have = set(msg.have)
         specs = {g.job_id: "" for g in grants if g.job_id not in have}
         for job_id in specs:

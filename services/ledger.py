@@ -247,14 +247,20 @@ class Ledger:
 
     # -- leases --------------------------------------------------------------------------
     def lease(
-        self, worker_id: str, max_units: int = 1, *, now: float | None = None
+        self, worker_id: str, max_units: int = 1, *, share: int = 1, now: float | None = None
     ) -> list[Granted]:
         """Hand out up to ``max_units`` queued units (oldest job first; within a job,
-        re-queued units before fresh ones) to one worker."""
-        now = time.time() if now is None else now
-        return list(self._run(self._lease, worker_id, max(1, int(max_units)), now))
+        re-queued units before fresh ones) to one worker.
 
-    def _lease(self, worker_id: str, want: int, now: float) -> list[Granted]:
+        With ``share`` workers asking, one request takes at most a ``2·share``-th of a
+        job's queued units (at least one): a worker whose idea of a unit's length is
+        stale (tiny units last job, long ones now) cannot take a job all for itself.
+        """
+        now = time.time() if now is None else now
+        want, share = max(1, int(max_units)), max(1, int(share))
+        return list(self._run(self._lease, worker_id, want, share, now))
+
+    def _lease(self, worker_id: str, want: int, share: int, now: float) -> list[Granted]:
         db = self.db
         deadline = now + self.lease_seconds
         grants: list[Granted] = []
@@ -269,12 +275,15 @@ class Ledger:
                 break
             job_id, after, requeued, fresh, cursor, n_ranges, n_rows = job
             delta = self._delta(job_id)
+            take = want  # how far this job may fill the grants
+            if share > 1:
+                take = min(want, len(grants) + max(1, -(-(requeued + fresh) // (2 * share))))
 
             if requeued:
                 rows = db.execute(
                     "SELECT unit_id, n_samples FROM units WHERE job_id=? AND state='queued'"
                     " ORDER BY seq LIMIT ?",
-                    (job_id, want - len(grants)),
+                    (job_id, take - len(grants)),
                 ).fetchall()
                 for unit_id, n in rows:
                     lease_id = self._lease_id()
@@ -285,14 +294,14 @@ class Ledger:
                     )  # fmt: skip
                     grants.append(Granted(lease_id, job_id, unit_id, int(n), deadline))
                     delta.move(Q, L)
-            while len(grants) < want and fresh > 0 and cursor < n_ranges:
+            while len(grants) < take and fresh > 0 and cursor < n_ranges:
                 r = db.execute(
                     "SELECT kind, id_prefix, id_width, first, count, samples, per_unit, next"
                     " FROM ranges WHERE job_id=? AND seq=?",
                     (job_id, cursor),
                 ).fetchone()
                 plan, nxt = RangePlan(r[0], r[1], r[2], r[4], r[5], r[6], r[3]), r[7]
-                while len(grants) < want and nxt < plan.count:
+                while len(grants) < take and nxt < plan.count:
                     k = plan.first + nxt
                     nxt += 1
                     unit_id, n = plan.unit_id(k), plan.n_samples(k)

@@ -154,7 +154,10 @@ class Worker:
         self.lease_seconds = 30.0
         self.spec_texts: OrderedDict[str, str] = OrderedDict()  # the last 64 jobs' specs
         self.specs: OrderedDict[str, Any] = OrderedDict()
-        self.per_unit = 0.0  # seconds per unit, smoothed (0 before the first one)
+        # seconds per unit, smoothed, of the job being computed (per job: one job's units
+        # may last 1 ms and the next one's 100 ms; 0 before a job's first unit)
+        self.per_unit_of: OrderedDict[str, float] = OrderedDict()
+        self.current_job = ""
         self.done = 0
         self.idle_polls = 0
         self.wakes = 0
@@ -169,12 +172,13 @@ class Worker:
     def _want(self) -> int:
         """Units to ask for now: enough ahead for ``batch_seconds`` (at least one), asked
         for once half of it is used, so that tiny units come in a few large leases."""
-        if self.per_unit <= 0:
+        per_unit = self.per_unit_of.get(self.current_job, 0.0)
+        if per_unit <= 0:
             target = 1
-        elif self.per_unit >= self.options.ahead_max_s:
+        elif per_unit >= self.options.ahead_max_s:
             target = 0 if self.busy else 1
         else:
-            ahead = self.options.batch_seconds / self.per_unit
+            ahead = self.options.batch_seconds / per_unit
             target = int(min(max(ahead, 1), self.options.max_units))
         have = len(self.ahead)
         return target - have if have <= target // 2 else 0
@@ -459,6 +463,7 @@ class Worker:
                         self.revoked.discard(g.lease_id)
                         continue
                     self.busy = True
+                    self.current_job = g.job_id
                     if self._want() > 0:
                         self.lease_cv.notify()  # time to top up
                     return g
@@ -486,7 +491,11 @@ class Worker:
             self._release(g, text)
             return
         seconds = time.monotonic() - t0
-        self.per_unit = seconds if self.per_unit <= 0 else 0.8 * self.per_unit + 0.2 * seconds
+        with self.cond:
+            last = self.per_unit_of.pop(g.job_id, 0.0)
+            self.per_unit_of[g.job_id] = seconds if last <= 0 else 0.8 * last + 0.2 * seconds
+            while len(self.per_unit_of) > 64:
+                self.per_unit_of.popitem(last=False)
         self.log.info(
             "unit-computed",
             job_id=g.job_id,

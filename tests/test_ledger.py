@@ -46,6 +46,16 @@ def test_lease_hands_out_each_unit_once_in_plan_order(ledger: Ledger) -> None:
     assert (row.units_total, row.units_leased, row.samples_total) == (5, 5, 50)
 
 
+def test_with_several_workers_one_request_takes_a_share(ledger: Ledger) -> None:
+    """2 workers: one request takes at most a quarter of the job's queued units, so a
+    worker asking for far too many (its estimate from another job) leaves the rest."""
+    _submit(ledger, n=100)
+    assert len(ledger.lease("w1", 256, share=2, now=T0)) == 25
+    assert len(ledger.lease("w2", 256, share=2, now=T0)) == 19  # a quarter of 75, rounded up
+    assert len(ledger.lease("w1", 256, share=1, now=T0)) == 56  # alone: everything left
+    assert ledger.lease("w2", 256, share=2, now=T0) == []
+
+
 def test_oldest_job_first(ledger: Ledger) -> None:
     _submit(ledger, "a-00000000-000001", 1)
     ledger.submit(
