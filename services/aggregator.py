@@ -1,14 +1,18 @@
 """The aggregator daemon: persist unit results, acknowledge, and write certificates.
 
-A result is persisted under ``ROOT/.partial/<job-id>/<unit-id>.arrow`` (temp file, fsync,
-rename, fsync of the directory) *before* it is acknowledged, so an acknowledged result
-survives a crash. The first result per (job, unit) wins; later ones — a worker that was
-stopped past its lease, a retry after a lost ack — are counted and dropped. After
-persisting, a notifier thread reports ``unit-done`` to the coordinator (retrying while
-it is away); when the coordinator answers that the job is complete, the merge thread
-merges every unit with the pipeline, writes the certificate atomically to
-``ROOT/<job-id>/`` and reports ``job-done``. On restart everything under ``.partial`` is
-re-announced (idempotent on the coordinator's side), so no persisted result is lost.
+Results arrive in messages of one or more units (a worker batches what it computed
+while its previous message was in flight). The serving thread takes every message
+waiting, appends their results to their jobs' segment logs
+(:mod:`~bpicert.services.segments`), fsyncs each touched log once and only then
+acknowledges them all: an acknowledged result survives a crash, and a thousand results
+cost one fsync. The first result per (job, unit) wins; later ones — a worker stopped
+past its lease, a retry after a lost acknowledgement — are counted and dropped. A
+notifier thread reports the persisted units to the coordinator in batches
+(``units-done``, retried while it is away); when the coordinator answers that a job is
+complete, the merge thread merges every unit with the pipeline, writes the certificate
+atomically to ``ROOT/<job-id>/`` and reports ``job-done``. On restart every job's log is
+checked and re-announced (idempotent on the coordinator's side), so no persisted
+result is lost.
 """
 
 from __future__ import annotations
@@ -19,50 +23,69 @@ import secrets
 import shutil
 import threading
 import time
+from collections import deque
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-from urllib.parse import quote, unquote
 
 from bpicert.services import messages as m
 from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox, Rejected, Unavailable, payload_bytes, request_retry
-from bpicert.shared.mc.certificate import fsync_path
+from bpicert.services.segments import SegmentLog
+from bpicert.services.states import FINAL_JOB_STATES
+from bpicert.shared.errors import BpicertError
 
 if TYPE_CHECKING:
     import zenoh
 
 __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 
+#: result messages persisted (and fsynced) together, and their bytes
+BATCH_MESSAGES = 64
+BATCH_BYTES = 128 << 20
+#: how long a completion may wait for others before it goes to the coordinator
+NOTICE_DELAY = 0.02
 
-#: decoded results held in memory for their job's merge, over all jobs
-MAX_HELD_BYTES = 1 << 30
 
+class _Notices:
+    """What the notifier tells the coordinator, in order; consecutive completions of one
+    job come out as one list."""
 
-class _Held:
-    """Decoded results kept for their job's merge, within a byte budget (not locked:
-    the aggregator calls it under its own lock)."""
+    def __init__(self) -> None:
+        self.items: deque[tuple[str, list[str]] | m.Message | None] = deque()
+        self.cond = threading.Condition()
 
-    def __init__(self, budget: int) -> None:
-        self.budget = budget
-        self.bytes = 0
-        self.jobs: dict[str, dict[str, tuple[Any, int]]] = {}
+    def put(self, item: tuple[str, list[str]] | m.Message | None) -> None:
+        with self.cond:
+            self.items.append(item)
+            self.cond.notify()
 
-    def put(self, job_id: str, unit_id: str, table: Any, size: int) -> None:
-        if self.bytes + size <= self.budget:
-            self.jobs.setdefault(job_id, {})[unit_id] = (table, size)
-            self.bytes += size
-
-    def drop(self, job_id: str, unit_id: str) -> None:
-        _, size = self.jobs.get(job_id, {}).pop(unit_id, (None, 0))
-        self.bytes -= size
-
-    def take(self, job_id: str) -> dict[str, Any]:
-        held = self.jobs.pop(job_id, {})
-        self.bytes -= sum(size for _, size in held.values())
-        return {unit_id: table for unit_id, (table, _) in held.items()}
+    def get(self, limit: int, gather: float = 0.0) -> tuple[str, list[str]] | m.Message | None:
+        """The next item; completions wait up to ``gather`` s for more to join them."""
+        with self.cond:
+            while not self.items:
+                self.cond.wait()
+            if isinstance(self.items[0], tuple):
+                deadline = time.monotonic() + gather
+                while len(self.items) < 64 and (left := deadline - time.monotonic()) > 0:
+                    self.cond.wait(left)
+            item = self.items.popleft()
+            if not isinstance(item, tuple):
+                return item
+            job_id, units = item[0], list(item[1])
+            while self.items and len(units) < limit:
+                nxt = self.items[0]
+                if not isinstance(nxt, tuple) or nxt[0] != job_id:
+                    break
+                self.items.popleft()
+                units.extend(nxt[1])
+            if len(units) > limit:
+                self.items.appendleft((job_id, units[limit:]))
+                units = units[:limit]
+            return job_id, units
 
 
 @dataclass(frozen=True)
@@ -70,19 +93,13 @@ class AggregatorOptions:
     out: Path
 
 
-def _unit_file(job_dir: Path, unit_id: str) -> Path:
-    """One flat file per unit: the path-like unit id, percent-encoded (reversible)."""
-    return job_dir / f"{quote(unit_id, safe='')}.arrow"
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{secrets.token_hex(4)}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_path(path.parent)
+def _nice_this_thread() -> None:
+    """Lower this thread's CPU priority (Linux: niceness is per thread): warming up for a
+    merge minutes away must not slow the results arriving now."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):
+        pass
 
 
 def _warm_imports() -> None:
@@ -111,21 +128,23 @@ class Aggregator:
         self.session = session
         self.log = log
         self.inbox = Inbox(session, log)
-        self.notices: queue.Queue[m.Message | None] = queue.Queue()
+        self.notices = _Notices()
         self.merges: queue.Queue[tuple[str, str] | None] = queue.Queue()
+        self.lock = threading.Lock()
+        # guarded by the lock: the serving thread appends, the others close and merge
+        self.logs: dict[str, SegmentLog] = {}
+        self.seen: dict[str, set[str]] = {}  # units persisted per job: the first one wins
         self.closed_jobs: set[str] = set()  # done/failed/canceled: further results dropped
         self.merging: set[str] = set()
-        # decoded results kept for the merge (zero-copy views of the received bytes), so
-        # completing a job does not read back and decode what was just written; bounded,
-        # and after a restart the merge reads the files instead
-        self.held = _Held(MAX_HELD_BYTES)
-        self.lock = threading.Lock()
-        self.stats = {"received": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
+        self.stats = {"messages": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
 
     # -- results (serving thread) -------------------------------------------------------
-    def _result(self, data: bytes, query: Any) -> bytes:
-        self.stats["received"] += 1
+    def _accept(self, query: Any) -> tuple[m.ResultAck, dict[str, list[str]], set[str]]:
+        """Validate one result message and append its new results to their logs (not yet
+        durable). Returns the acknowledgement, the new units per job and the jobs touched.
+        A bad message raises :class:`MessageError` and changes nothing."""
+        self.stats["messages"] += 1
         try:
             header = m.decode(
                 payload_bytes(query.attachment, m.MAX_HEADER_BYTES),
@@ -135,47 +154,145 @@ class Aggregator:
         except m.MessageError as exc:
             self.stats["rejected"] += 1
             raise m.MessageError(f"header.{exc.field}", exc.what) from exc
-        log = self.log.bind(
-            job_id=header.job_id,
-            unit_id=header.unit_id,
-            lease_id=header.lease_id,
-            worker_id=header.worker_id,
-        )
-        job_dir = self.partial / header.job_id
-        path = _unit_file(job_dir, header.unit_id)
-        with self.lock:
-            closed = header.job_id in self.closed_jobs
-        if closed or path.exists() or (self.root / header.job_id).exists():
-            self.stats["duplicates"] += 1
-            log.info("result-duplicate", duplicates=self.stats["duplicates"])
-            return m.Ack(duplicate=True).to_bytes()
-        try:
-            table = m.decode_table(data)
-        except m.MessageError:
+        data = payload_bytes(query.payload, m.MAX_RESULT_BYTES)
+        if sum(p.size for p in header.parts) != len(data):
             self.stats["rejected"] += 1
-            raise
-        job_dir.mkdir(exist_ok=True)
-        _write_atomic(path, data)
-        self.stats["persisted"] += 1
+            raise m.MessageError("header.parts", f"sizes do not add up to {len(data)} bytes")
+        if sum(len(p.units) for p in header.parts) > m.MAX_UNITS_PER_MESSAGE:
+            self.stats["rejected"] += 1
+            raise m.MessageError("header.parts", f"more than {m.MAX_UNITS_PER_MESSAGE} units")
+        decoded = []
+        at = 0
+        for i, part in enumerate(header.parts):
+            chunk = memoryview(data)[at : at + part.size]
+            at += part.size
+            try:
+                table = m.decode_table(chunk)
+            except m.MessageError as exc:
+                self.stats["rejected"] += 1
+                raise m.MessageError(f"parts[{i}].{exc.field}", exc.what) from exc
+            rows = sum(u.rows for u in part.units)
+            if rows != table.num_rows:
+                self.stats["rejected"] += 1
+                raise m.MessageError(
+                    f"parts[{i}].units", f"{rows} rows listed, the table has {table.num_rows}"
+                )
+            decoded.append((part, chunk))
+        new: dict[str, list[str]] = {}
+        touched: set[str] = set()
+        duplicates = 0
+        for part, chunk in decoded:
+            job_id = part.job_id
+            with self.lock:
+                closed = job_id in self.closed_jobs or (self.root / job_id).exists()
+                seen = (
+                    self.seen.get(job_id, set()) if closed else self.seen.setdefault(job_id, set())
+                )
+                fresh = [u for u in part.units if not closed and u.unit_id not in seen]
+                for u in part.units:
+                    if closed or u.unit_id in seen:
+                        duplicates += 1
+                        self.log.info(
+                            "result-duplicate",
+                            job_id=job_id,
+                            unit_id=u.unit_id,
+                            lease_id=u.lease_id,
+                            worker_id=header.worker_id,
+                        )
+                if not fresh:
+                    continue
+                units = [(u.unit_id, u.rows) for u in part.units]
+                log = self.logs.get(job_id)
+                if log is None:
+                    log = self.logs[job_id] = SegmentLog(self.partial / job_id)
+                log.append(units, chunk)
+                seen.update(u.unit_id for u in fresh)
+            touched.add(job_id)
+            new.setdefault(job_id, []).extend(u.unit_id for u in fresh)
+        persisted = sum(len(v) for v in new.values())
+        self.stats["persisted"] += persisted
+        self.stats["duplicates"] += duplicates
+        return m.ResultAck(persisted=persisted, duplicates=duplicates), new, touched
+
+    def _serve_batch(self, first: tuple[str, Any]) -> None:
+        """Persist every result message waiting (with ``first``), one fsync per job log,
+        then acknowledge them and queue their completions."""
+        batch = [first]
+        size = len(first[1].payload or b"")
+        while len(batch) < BATCH_MESSAGES and size < BATCH_BYTES:
+            item = self.inbox.next_nowait()
+            if item is None:
+                break
+            batch.append(item)
+            size += len(item[1].payload or b"")
+        accepted: list[tuple[Any, m.ResultAck, dict[str, list[str]]]] = []
+        touched: set[str] = set()
+        for _name, query in batch:
+            try:
+                ack, new, jobs = self._accept(query)
+            except OSError as exc:
+                # the disk refused an append: what this process holds in memory and what
+                # is on disk may now differ, so stop; the restart cuts any torn record
+                # and re-announces what is intact, the workers re-send the rest
+                self.log.error("log-write-failed", error=repr(exc)[:500])
+                raise SystemExit(f"aggregator: cannot persist results: {exc}") from None
+            except (m.MessageError, BpicertError) as exc:
+                self.log.warning("rejected", kind="result", error=str(exc)[:500])
+                self.inbox.reply_error(query, exc)
+                continue
+            except Exception as exc:  # a bug must cost one reply, not the daemon
+                self.log.error("handler-crash", kind="result", error=repr(exc)[:500])
+                self.inbox.reply_error(query, f"internal error: {exc!r}"[:500])
+                continue
+            accepted.append((query, ack, new))
+            touched |= jobs
+        t0 = time.perf_counter()
         with self.lock:
-            if header.job_id not in self.closed_jobs:
-                self.held.put(header.job_id, header.unit_id, table, len(data))
-        log.info("result-persisted", rows=table.num_rows, bytes=len(data))
-        self.notices.put(
-            m.UnitDone(
-                job_id=header.job_id,
-                unit_id=header.unit_id,
-                rows=table.num_rows,
-                lease_id=header.lease_id,
-                worker_id=header.worker_id,
+            for job_id in touched:
+                log = self.logs.get(job_id)
+                if log is not None:
+                    log.sync()
+        synced = time.perf_counter() - t0
+        n = 0
+        for query, ack, new in accepted:
+            self.inbox.reply(query, ack.to_bytes())
+            for job_id, units in new.items():
+                if units:
+                    self.notices.put((job_id, units))
+                    n += len(units)
+        if accepted:
+            self.log.info(
+                "results-persisted",
+                messages=len(accepted),
+                units=n,
+                jobs=sorted(touched),
+                fsync_ms=round(synced * 1e3, 2),
             )
-        )
-        return m.Ack(duplicate=False).to_bytes()
 
     # -- coordinator notices (notifier thread) ------------------------------------------
+    def _next_notice(self) -> m.Message | None:
+        """The next message for the coordinator: waiting completions of one job merged
+        into one ``units-done`` (up to the message limit), with what they refine."""
+        item = self.notices.get(m.MAX_HELD, gather=NOTICE_DELAY)
+        if not isinstance(item, tuple):
+            return item
+        job_id, units = item
+        add, skip = self._refine(job_id, units)
+        return m.UnitsDone(job_id=job_id, units=tuple(units), add=tuple(add), skip=tuple(skip))
+
+    def _refine(self, job_id: str, units: list[str]) -> tuple[list[m.UnitRange], list[str]]:
+        """Units to add to the job, and planned units to skip, now that ``units`` are
+        persisted: the seam for adaptive refinement (docs/service.md §4). A fixed plan
+        asks for neither. Whatever is returned reaches the coordinator in the same
+        message as the completions, which it applies in one transaction, so the job
+        cannot be seen complete in between; it must be a pure function of the persisted
+        results (a restart re-announces them and asks again: adding known units and
+        skipping finished ones are no-ops)."""
+        return [], []
+
     def _notify_loop(self, stop: threading.Event) -> None:
         while True:
-            msg = self.notices.get()
+            msg = self._next_notice()
             if msg is None:
                 return
             job_id = msg.job_id  # type: ignore[attr-defined]
@@ -193,19 +310,14 @@ class Aggregator:
                 return  # stopping; the restart re-announces from disk
             except Rejected as exc:
                 self.log.error("done-rejected", job_id=job_id, error=str(exc)[:300])
-                unknown = str(exc).startswith(("job_id: unknown job", "unit_id: job"))
-                if isinstance(msg, m.UnitDone) and unknown:
-                    # the coordinator does not know this job/unit: it can never count,
-                    # so it must not sit in .partial forever
-                    _unit_file(self.partial / job_id, msg.unit_id).unlink(missing_ok=True)
-                    with self.lock:
-                        self.held.drop(job_id, msg.unit_id)
+                if str(exc).startswith("job_id: unknown job"):
+                    # the coordinator does not know this job: it can never count, so its
+                    # results must not sit in .partial forever
+                    self._close_job(job_id, "unknown")
                 continue
-            if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in (
-                "done",
-                "failed",
-                "canceled",
-            ):
+            if reply.unknown:
+                self.log.error("units-unknown", job_id=job_id, units=list(reply.unknown[:20]))
+            if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in FINAL_JOB_STATES:
                 self._close_job(job_id, reply.state)
             elif reply.complete and reply.spec is not None:
                 with self.lock:
@@ -214,20 +326,21 @@ class Aggregator:
                 if start:
                     self.merges.put((job_id, reply.spec))
 
-    def _release_held(self, job_id: str) -> dict[str, Any]:
-        with self.lock:
-            return self.held.take(job_id)
-
     def _close_job(self, job_id: str, state: str) -> None:
         with self.lock:
             self.closed_jobs.add(job_id)
-        self._release_held(job_id)
+            log = self.logs.pop(job_id, None)
+            if log is not None:
+                log.close()
+            self.seen.pop(job_id, None)
         shutil.rmtree(self.partial / job_id, ignore_errors=True)
         self.log.info("job-closed", job_id=job_id, state=state)
 
     # -- merging (merge thread) ---------------------------------------------------------
-    def _merge_loop(self) -> None:
+    def _merge_loop(self, ready: threading.Event) -> None:
+        ready.wait()  # not beside the start-up, which needs the GIL and the cores
         try:
+            _nice_this_thread()
             _warm_imports()
         except Exception as exc:  # the first merge will then fail with the reason
             self.log.warning("warm-imports-failed", error=repr(exc)[:300])
@@ -247,32 +360,35 @@ class Aggregator:
                 continue
             self.notices.put(m.JobDone(job_id=job_id, certificate=str(path)))
 
-    def _merge(self, job_id: str, spec_text: str) -> Path:
-        import pyarrow as pa
+    def _records(self, job_id: str) -> list[tuple[list[tuple[str, int]], Any]]:
+        """The job's results as (units, table) in arrival order, read from its log.
 
-        from bpicert.shared.mc.pipeline import (
-            merge_units,
-            parse_spec,
-            plan_units,
-            write_certificate,
-        )
+        Nothing is kept in memory while a job runs (a million units would be gigabytes
+        of Arrow objects); the log is mapped, so its tables are views of the page cache.
+        """
+        with self.lock:
+            log = self.logs.get(job_id)
+            if log is not None:
+                log.sync()
+        return [
+            (units, m.decode_table(payload))
+            for units, payload in SegmentLog(self.partial / job_id).records()
+        ]
+
+    def _merge(self, job_id: str, spec_text: str) -> Path:
+        from bpicert.shared.mc.certificate import write_certificate
+        from bpicert.shared.mc.merge import merge_units
+        from bpicert.shared.mc.spec import parse_spec
 
         final = self.root / job_id
         if final.exists():
             return final
         t0 = time.perf_counter()
         spec = parse_spec(spec_text, source=f"job {job_id}")
-        wanted = [u.unit_id for u in plan_units(spec)]
-        held = self._release_held(job_id)
-        results: dict[str, pa.Table] = {}
-        for unit_id in wanted:
-            if unit_id in held:
-                results[unit_id] = held[unit_id]
-            else:
-                data = _unit_file(self.partial / job_id, unit_id).read_bytes()
-                results[unit_id] = m.decode_table(data)
+        results = _UnitTables(self._records(job_id))
         t1 = time.perf_counter()
-        cert = merge_units(spec, results)
+        # streamed: the samples go from the mapped log to Parquet one cell at a time
+        cert = merge_units(spec, results, stream=True)
         t2 = time.perf_counter()
         path = Path(write_certificate(cert, final, job_id=job_id))
         t3 = time.perf_counter()
@@ -281,6 +397,7 @@ class Aggregator:
             job_id=job_id,
             path=str(path),
             units=len(results),
+            samples=cert.samples.num_rows,
             read_s=round(t1 - t0, 3),
             merge_s=round(t2 - t1, 3),
             write_s=round(t3 - t2, 3),
@@ -292,33 +409,48 @@ class Aggregator:
         n = 0
         for job_dir in sorted(p for p in self.partial.iterdir() if p.is_dir()):
             job_id = job_dir.name
-            for stale in job_dir.glob(".*.tmp-*"):
-                stale.unlink(missing_ok=True)
+            if not m.JOB_ID_RE.match(job_id):
+                continue
             if (self.root / job_id).exists():
                 self.notices.put(m.JobDone(job_id=job_id, certificate=str(self.root / job_id)))
                 n += 1
                 continue
-            for f in sorted(job_dir.glob("*.arrow")):
-                self.notices.put(m.UnitDone(job_id=job_id, unit_id=unquote(f.stem)))
-                n += 1
+            log = SegmentLog(job_dir)
+            try:
+                records = log.open()
+            except OSError as exc:
+                self.log.error("log-damaged", job_id=job_id, error=str(exc)[:300])
+                continue
+            seen: set[str] = set()
+            for units in records:
+                fresh = [u for u, _ in units if u not in seen]
+                seen.update(fresh)
+                if fresh:
+                    self.notices.put((job_id, fresh))
+                    n += len(fresh)
+            with self.lock:
+                self.logs[job_id] = log
+                self.seen[job_id] = seen
         return n
 
     def serve(self, stop: threading.Event) -> None:
         notifier = threading.Thread(target=self._notify_loop, args=(stop,), name="notify")
-        merger = threading.Thread(target=self._merge_loop, name="merge")
+        ready = threading.Event()
+        merger = threading.Thread(target=self._merge_loop, args=(ready,), name="merge")
+        announced = self._reannounce()
         notifier.start()
         merger.start()
-        self.inbox.serve("result", self.keys.result, self._result, limit=m.MAX_RESULT_BYTES)
+        self.inbox.serve("result", self.keys.result, lambda d, q: b"", limit=m.MAX_RESULT_BYTES)
         token = self.session.liveliness().declare_token(
             self.keys.service_token("aggregator", self.ident)
         )
-        announced = self._reannounce()
         self.log.info("ready", out=str(self.root), reannounced=announced)
+        ready.set()
         try:
             while not stop.is_set():
                 item = self.inbox.next(timeout=0.1)
                 if item is not None:
-                    self.inbox.answer(*item)
+                    self._serve_batch(item)
         finally:
             self.inbox.close()
             undeclare_quietly(token)
@@ -326,7 +458,42 @@ class Aggregator:
             self.merges.put(None)
             notifier.join(timeout=10)
             merger.join(timeout=60)
+            with self.lock:
+                for log in self.logs.values():
+                    try:
+                        log.close()
+                    except OSError as exc:  # the restart will find what is intact
+                        self.log.error("log-close-failed", error=repr(exc)[:300])
             self.log.info("stopped", **self.stats)
+
+
+class _UnitTables(Mapping[str, Any]):
+    """unit id → its rows, over the records of a job's log (arrival order, a unit
+    possibly in several records: the first one wins, results are deterministic).
+
+    Holds one small index entry per unit; a table is a slice of its record's table
+    (a view of the mapped log) made when asked for, so the merge may read the results
+    twice (aggregates, then the streamed samples) without copying them.
+    """
+
+    def __init__(self, records: list[tuple[list[tuple[str, int]], Any]]) -> None:
+        self._tables = [table for _, table in records]
+        self._at: dict[str, tuple[int, int, int]] = {}
+        for i, (units, _) in enumerate(records):
+            offset = 0
+            for unit_id, rows in units:
+                self._at.setdefault(unit_id, (i, offset, rows))
+                offset += rows
+
+    def __getitem__(self, unit_id: str) -> Any:
+        i, offset, rows = self._at[unit_id]
+        return self._tables[i].slice(offset, rows)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._at)
+
+    def __len__(self) -> int:
+        return len(self._at)
 
 
 def run_aggregator(settings: Settings, options: AggregatorOptions) -> int:

@@ -68,6 +68,7 @@ class LocalCluster:
         workers: int,
         work_dir: Path,
         state_dir: Path | None = None,
+        log_dir: Path | None = None,
         namespace: str = "default",
         lease_seconds: float | None = None,
         max_attempts: int | None = None,
@@ -77,7 +78,7 @@ class LocalCluster:
         self.work_dir = work_dir
         self.state_dir = state_dir or work_dir / "state"
         self.out_root = work_dir / "out"
-        self.log_dir = work_dir / "logs"
+        self.log_dir = log_dir or work_dir / "logs"
         self.namespace = namespace
         self.lease_seconds = lease_seconds
         self.max_attempts = max_attempts
@@ -86,6 +87,8 @@ class LocalCluster:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: list[IO[bytes]] = []
         self.stopping = False
+        #: set when the job is done: the cluster may then stop all at once
+        self.idle = False
 
     @property
     def endpoint(self) -> str:
@@ -106,16 +109,26 @@ class LocalCluster:
         )
 
     def start(self) -> None:
-        common = ["--namespace", self.namespace]
+        """Start every daemon at once: the others retry until the router listens, so
+        start-up costs the slowest daemon's, not the sum (a port taken between choosing
+        and binding it restarts them all on another)."""
         for attempt in range(5):
             self.port = free_port()
-            self._spawn("router", ["router", "--listen", self.endpoint])
+            self._spawn_all()
             _wait_port(self.port, 15.0, self.procs["router"])
             if self.procs["router"].poll() is None:
-                break
-            del self.procs["router"]  # the port was taken in between: another one
+                return
+            tail = self.tail("router")
+            self._kill_all()
             if attempt == 4:
-                raise ComponentDied("router could not start: " + self.tail("router"))
+                raise ComponentDied("router could not start: " + tail)
+
+    def _spawn_all(self) -> None:
+        """The router and the coordinator first, the others once the router listens:
+        on two cores, five interpreters starting at once would hold up the two that
+        the first lease waits for."""
+        common = ["--namespace", self.namespace]
+        self._spawn("router", ["router", "--listen", self.endpoint])
         conn = ["--connect", self.endpoint, *common]
         coord = ["coordinator", *conn, "--state", str(self.state_dir)]
         if self.lease_seconds is not None:
@@ -123,10 +136,20 @@ class LocalCluster:
         if self.max_attempts is not None:
             coord += ["--max-attempts", str(self.max_attempts)]
         self._spawn("coordinator", coord)
+        _wait_port(self.port, 15.0, self.procs["router"])
+        if self.procs["router"].poll() is not None:
+            return  # the port was taken: start() tries another
         self._spawn("aggregator", ["aggregator", *conn, "--out", str(self.out_root)])
         for i in range(self.workers):
             extra = ["--compute", self.compute] if self.compute else []
             self._spawn(f"worker-{i}", ["worker", *conn, *extra])
+
+    def _kill_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait(5)
+        self.procs.clear()
 
     def tail(self, name: str, lines: int = 5) -> str:
         try:
@@ -144,11 +167,16 @@ class LocalCluster:
             if rc is not None:
                 raise ComponentDied(f"{name} exited with code {rc}: {self.tail(name, 3)}")
 
-    def stop(self, timeout: float = 10.0) -> dict[str, int | None]:
-        """SIGTERM in reverse dependency order (workers first), SIGKILL what is left."""
+    def stop(self, timeout: float = 10.0, *, idle: bool = False) -> dict[str, int | None]:
+        """SIGTERM in reverse dependency order (workers first), SIGKILL what is left.
+
+        ``idle``: nothing is in flight (the job is done), so every daemon is stopped at
+        once."""
         self.stopping = True
         workers = [n for n in self.procs if n.startswith("worker-")]
         groups = [workers] + [[n] for n in ("aggregator", "coordinator", "router")]
+        if idle:
+            groups = [[*workers, "aggregator", "coordinator", "router"]]
         for group in groups:
             group = [n for n in group if n in self.procs]
             for name in group:
@@ -176,7 +204,7 @@ class LocalCluster:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.stop()
+        self.stop(idle=self.idle and exc[0] is None)
 
 
 def move_certificate(src: Path, dest: Path) -> Path:

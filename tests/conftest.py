@@ -131,6 +131,25 @@ class Procs:
             time.sleep(0.1)
         raise AssertionError(f"{name}: no {event!r} within {timeout} s: {self.tail(name)}")
 
+    def leases(self, name: str = "coordinator") -> list[dict]:
+        """Every lease the coordinator granted, one dict per unit (its log has one line
+        per lease request): job_id, unit_id, lease_id, worker_id."""
+        return [
+            {"job_id": j, "unit_id": u, "lease_id": lid, "worker_id": e["worker_id"]}
+            for e in self.events(name)
+            if e.get("event") == "units-leased"
+            for j, u, lid in e["units"]
+        ]
+
+    def acked(self, name: str) -> list[dict]:
+        """Every result a worker had acknowledged: unit_id, lease_id."""
+        return [
+            {"unit_id": u, "lease_id": lid}
+            for e in self.events(name)
+            if e.get("event") == "results-acked"
+            for u, lid in e["units"]
+        ]
+
     def tail(self, name: str, n: int = 15) -> str:
         try:
             lines = (self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()
@@ -267,6 +286,33 @@ def cluster(procs: Procs, port: int) -> Iterator[ServiceCluster]:
         yield c
     finally:
         c.close()
+
+
+def assert_identical_certificates(a: Path, b: Path) -> None:
+    """Same files; job.toml byte for byte; every Parquet table equal in schema, metadata
+    and values, except the job id in the metadata and the LMI solve-time columns."""
+    import pyarrow.parquet as pq
+
+    from bpicert.shared.mc.pipeline import TIMING_COLUMNS
+
+    a, b = Path(a), Path(b)
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+    assert (a / "job.toml").read_bytes() == (b / "job.toml").read_bytes()
+    for f in sorted(a.glob("*.parquet")):
+        ta, tb = pq.read_table(f), pq.read_table(b / f.name)
+        meta_a, meta_b = dict(ta.schema.metadata), dict(tb.schema.metadata)
+        assert meta_a.pop(b"bpicert.job_id") != meta_b.pop(b"bpicert.job_id")
+        assert meta_a == meta_b, f.name
+        drop = [c for c in TIMING_COLUMNS if c in ta.column_names]
+        ta = ta.drop_columns(drop).replace_schema_metadata(None)
+        tb = tb.drop_columns(drop).replace_schema_metadata(None)
+        assert ta.equals(tb), f.name
+
+
+@pytest.fixture(scope="session")
+def identical_certificates():
+    """:func:`assert_identical_certificates`, for the test modules."""
+    return assert_identical_certificates
 
 
 @pytest.fixture(scope="session")

@@ -53,14 +53,27 @@ def _settings(connect: tuple[str, ...], config_file: str | None, namespace: str)
 
 @contextmanager
 def _operator_session(
-    connect: tuple[str, ...], config_file: str | None, namespace: str
-) -> Iterator[tuple[Any, Any]]:
-    """A short-lived session for one operator command (10 s to reach a router), and keys."""
+    connect: tuple[str, ...], config_file: str | None, namespace: str, timeout: float = 10.0
+) -> Iterator[tuple[Any, Any, str]]:
+    """A short-lived session for one operator command (``timeout`` s to reach a router),
+    its keys, and the router it goes through (for error messages)."""
     from bpicert.services.config import open_session
 
+    _positive("--timeout", timeout)
     settings = _settings(connect, config_file, namespace)
-    with open_session(settings, max_wait=10.0) as session:
-        yield session, settings.keys
+    router = ", ".join(settings.connect) or f"the routers of {settings.config_file}"
+    with open_session(settings, max_wait=timeout) as session:
+        yield session, settings.keys, router
+
+
+def _timeout_option(fn: Callable[..., Any]) -> Callable[..., Any]:
+    return click.option(
+        "--timeout",
+        default=10.0,
+        show_default=True,
+        type=float,
+        help="Seconds to wait for a router, and then for the coordinator's answer.",
+    )(fn)
 
 
 def _positive(name: str, value: float) -> None:
@@ -176,10 +189,10 @@ def coordinator(
 )
 @click.option(
     "--max-units",
-    default=16,
+    default=256,
     show_default=True,
     type=int,
-    help="Most units leased at once (when units are short).",
+    help="Most units held leased ahead (when units are short).",
 )
 def worker(
     connect: tuple[str, ...],
@@ -195,8 +208,8 @@ def worker(
 
     if not 1 <= concurrency <= 1024:
         raise SpecError("--concurrency", concurrency, "an integer in [1, 1024]")
-    if not 1 <= max_units <= 256:
-        raise SpecError("--max-units", max_units, "an integer in [1, 256]")
+    if not 1 <= max_units <= 1024:
+        raise SpecError("--max-units", max_units, "an integer in [1, 1024]")
     opts = WorkerOptions(
         concurrency=concurrency, compute=compute or DEFAULT_COMPUTE, max_units=max_units
     )
@@ -224,30 +237,42 @@ def aggregator(connect: tuple[str, ...], config_file: str | None, namespace: str
 
 
 def _read_spec(path: str) -> tuple[Any, str]:
+    """The spec and its text, refused (one line, exit 2) if unreadable, over the size of a
+    submit message, invalid, or bigger than a job may be — before anything starts."""
+    from bpicert.services.limits import check_job, check_spec_size
     from bpicert.shared.errors import SpecError
-    from bpicert.shared.mc.pipeline import parse_spec
 
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError("JOB", path, f"a readable UTF-8 TOML file ({exc})") from exc
-    return parse_spec(text, source=path), text
+    check_spec_size(text, path)
+    from bpicert.shared.mc.spec import parse_spec
+
+    spec = parse_spec(text, source=path)
+    check_job(spec)
+    return spec, text
 
 
 @click.command("submit")
 @_zenoh_options
 @click.argument("job", type=click.Path(dir_okay=False))
 @click.option("--wait", is_flag=True, help="Show progress until the job ends; print the path.")
+@_timeout_option
 def submit(
-    connect: tuple[str, ...], config_file: str | None, namespace: str, job: str, wait: bool
+    connect: tuple[str, ...],
+    config_file: str | None,
+    namespace: str,
+    job: str,
+    wait: bool,
+    timeout: float,
 ) -> int:
     """Submit JOB.toml to a running coordinator and print the job id."""
     from bpicert.services import client
 
-    _read_spec(job)  # client-side validation, same errors as the coordinator's
-    text = Path(job).read_text(encoding="utf-8")
-    with _operator_session(connect, config_file, namespace) as (session, keys):
-        reply = client.submit(session, keys, text, source=job)
+    _, text = _read_spec(job)  # client-side validation, same errors as the coordinator's
+    with _operator_session(connect, config_file, namespace, timeout) as (session, keys, router):
+        reply = client.submit(session, keys, text, source=job, router=router, timeout=timeout)
         click.echo(reply.job_id)
         if not wait:
             return 0
@@ -265,12 +290,14 @@ def submit(
 @_zenoh_options
 @click.argument("job_id", required=False)
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@_timeout_option
 def status(
     connect: tuple[str, ...],
     config_file: str | None,
     namespace: str,
     job_id: str | None,
     as_json: bool,
+    timeout: float,
 ) -> int:
     """Show the status of one job, or of all jobs."""
     import json
@@ -280,34 +307,44 @@ def status(
 
     if job_id is not None:
         m.job_id("JOB_ID", job_id)
-    with _operator_session(connect, config_file, namespace) as (session, keys):
-        jobs = client.status(session, keys, job_id)
+    with _operator_session(connect, config_file, namespace, timeout) as (session, keys, router):
+        reply = client.status_reply(session, keys, job_id, router=router, timeout=timeout)
+    jobs = reply.jobs
     if as_json:
         click.echo(json.dumps([j.to_obj() for j in jobs], indent=1))
         return 0
     for j in jobs:
         extra = j.certificate if j.state == "done" else (j.reason or "")
+        busy = f"{j.units_queued} queued, {j.units_leased} leased"
+        if j.units_skipped:
+            busy += f", {j.units_skipped} skipped"
         click.echo(
-            f"{j.job_id}  {j.state:<8}  {j.units_done}/{j.units_total} units  "
-            f"{j.samples_done}/{j.samples_total} samples  {extra}"
+            f"{j.job_id}  {j.state:<8}  {j.units_done}/{j.units_total} units ({busy})  "
+            f"{j.samples_done}/{j.samples_total} samples  {extra}".rstrip()
         )
     if not jobs:
         click.echo("no jobs")
+    click.echo(f"{reply.workers} worker(s) connected", err=True)
     return 0
 
 
 @click.command("cancel")
 @_zenoh_options
 @click.argument("job_id")
-def cancel(connect: tuple[str, ...], config_file: str | None, namespace: str, job_id: str) -> int:
-    """Cancel a job: no more units are handed out."""
+@_timeout_option
+def cancel(
+    connect: tuple[str, ...], config_file: str | None, namespace: str, job_id: str, timeout: float
+) -> int:
+    """Cancel a job: no more units are handed out (a job already ended keeps its state)."""
     from bpicert.services import client
     from bpicert.services import messages as m
 
     m.job_id("JOB_ID", job_id)
-    with _operator_session(connect, config_file, namespace) as (session, keys):
-        state = client.cancel(session, keys, job_id)
-    click.echo(f"{job_id} {state}")
+    with _operator_session(connect, config_file, namespace, timeout) as (session, keys, router):
+        reply = client.cancel(session, keys, job_id, router=router, timeout=timeout)
+    click.echo(f"{job_id} {reply.state}")
+    if not reply.changed:
+        click.echo(f"note: {job_id} had already ended ({reply.state}); nothing changed", err=True)
     return 0
 
 
@@ -337,6 +374,11 @@ def _summary(cert_dir: Path) -> str:
 @click.argument("job", type=click.Path(dir_okay=False))
 @click.option("--workers", default=None, type=int, help="Worker processes [default: cores].")
 @click.option(
+    "--in-process",
+    is_flag=True,
+    help="Compute every unit in this process, no cluster (the same certificate).",
+)
+@click.option(
     "--out",
     default=None,
     type=click.Path(file_okay=False),
@@ -349,29 +391,35 @@ def _summary(cert_dir: Path) -> str:
     type=click.Path(file_okay=False),
     help="Keep the coordinator's ledger here [default: a temp dir].",
 )
+@click.option(
+    "--logs",
+    "log_dir",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Keep the daemons' logs here [default: kept only if the job fails].",
+)
 @click.option("--lease-seconds", default=None, type=float, hidden=True)
 @click.option("--compute", default=None, hidden=True)
 def run(
     job: str,
     workers: int | None,
+    in_process: bool,
     out: str | None,
     state_dir: str | None,
+    log_dir: str | None,
     lease_seconds: float | None,
     compute: str | None,
 ) -> int:
     """Run JOB.toml on an embedded local cluster and write its certificate."""
-    import secrets
-    import shutil
     import signal
-    import tempfile
 
-    from bpicert.services import client
-    from bpicert.services.cluster import LocalCluster, move_certificate
-    from bpicert.services.config import Settings, open_session
-    from bpicert.services.progress import follow_job
-    from bpicert.shared.errors import SpecError, TransportError
+    from bpicert.shared.errors import SpecError
 
     spec, text = _read_spec(job)
+    if in_process and (workers is not None or state_dir or log_dir or lease_seconds is not None):
+        raise SpecError(
+            "--in-process", "with --workers/--state/--logs", "either one or the other"
+        )
     n = workers if workers is not None else (os.cpu_count() or 1)
     if not 1 <= n <= 256:
         raise SpecError("--workers", n, "an integer in [1, 256]")
@@ -385,50 +433,141 @@ def run(
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists() and not (dest / "job.toml").is_file():
         raise SpecError("--out", str(dest), "a new path or an existing certificate to replace")
-    # beside the destination, so the finished certificate is moved by a rename
-    work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent))
 
     def on_term(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
+    if in_process:
+        path = _run_in_process(spec, dest, compute)
+    else:
+        logs = Path(log_dir).absolute() if log_dir else None
+        path = _run_cluster(job, text, n, dest, state_dir, logs, lease_seconds, compute)
+    click.echo(str(path))
+    click.echo(_summary(path))
+    return 0
+
+
+def _run_cluster(
+    job: str,
+    text: str,
+    n: int,
+    dest: Path,
+    state_dir: str | None,
+    log_dir: Path | None,
+    lease_seconds: float | None,
+    compute: str | None,
+) -> Path:
+    import secrets
+    import shutil
+    import tempfile
+
+    from bpicert.services import client
+    from bpicert.services.cluster import LocalCluster, move_certificate
+    from bpicert.services.config import Settings, open_session
+    from bpicert.services.progress import follow_job
+    from bpicert.shared.errors import TransportError
+
+    # beside the destination, so the finished certificate is moved by a rename
+    work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent))
     cluster = LocalCluster(
         workers=n,
         work_dir=work,
         state_dir=Path(state_dir) if state_dir else None,
+        log_dir=log_dir,
         lease_seconds=lease_seconds,
         compute=compute,
     )
     ok = False
     try:
         with cluster:
-            click.echo(
-                f"cluster: router {cluster.endpoint}, {n} worker(s); logs in {cluster.log_dir}",
-                err=True,
-            )
+            click.echo(f"cluster: router {cluster.endpoint}, {n} worker(s)", err=True)
             settings = Settings(connect=(cluster.endpoint,))
             with open_session(settings, max_wait=15.0) as session:
                 client.wait_service(
                     session, settings.keys.service_token("coordinator"), check=cluster.check
                 )
-                client.wait_service(
-                    session, settings.keys.service_token("aggregator"), check=cluster.check
+                reply = client.submit(
+                    session, settings.keys, text, source=job, router=cluster.endpoint
                 )
-                reply = client.submit(session, settings.keys, text, source=job)
                 click.echo(
                     f"job {reply.job_id}: {reply.n_units} units, {reply.n_samples} samples",
                     err=True,
                 )
                 final = follow_job(session, settings.keys, reply.job_id, check=cluster.check)
+                cluster.idle = final.state == "done"
         if final.state != "done" or final.certificate is None:
             raise TransportError(f"job {final.job_id} {final.state}: {final.reason}")
         path = move_certificate(Path(final.certificate), dest)
         ok = True
     finally:
-        if ok:
+        if ok:  # nothing of the run is left behind, so no path of it was ever printed
             shutil.rmtree(work, ignore_errors=True)
-        else:
-            click.echo(f"logs kept in {work / 'logs'}", err=True)
-    click.echo(str(path))
-    click.echo(_summary(path))
-    return 0
+        elif log_dir is None:
+            click.echo(f"logs kept in {cluster.log_dir}", err=True)
+        if log_dir is not None:
+            click.echo(f"logs in {log_dir}", err=True)
+    return path
+
+
+def _run_in_process(spec: Any, dest: Path, compute: str | None) -> Path:
+    """The job in this process: the pipeline's run_local, the same certificate and the
+    same progress and summary lines as on a cluster."""
+    import secrets
+    import shutil
+    import tempfile
+    import time
+    from dataclasses import replace
+
+    from bpicert.services import messages as m
+    from bpicert.services.cluster import move_certificate
+    from bpicert.services.progress import ProgressDisplay
+    from bpicert.services.worker import load_compute
+    from bpicert.shared.mc import work as work_mod
+    from bpicert.shared.mc.pipeline import run_local, write_certificate
+
+    fn = load_compute(compute) if compute else work_mod.compute_unit
+    job_id = m.make_job_id(spec.name, spec.sha256, secrets.token_hex(3))
+    if spec.refine.levels:  # the plan grows with the results: the probes are what is known
+        probes = work_mod.first_units(spec)
+        total, samples_total = len(probes), sum(u.n_samples for u in probes)
+    else:
+        groups = work_mod.plan_groups(spec)
+        total, samples_total = sum(g.count for g in groups), sum(g.n_samples for g in groups)
+    click.echo(f"in process: job {job_id}: {total} units, {samples_total} samples", err=True)
+    display = ProgressDisplay(job_id)
+    status = m.JobStatus(
+        job_id=job_id, name=spec.name, state="running", units_total=total,
+        units_queued=total, samples_total=samples_total, created=time.time(),
+    )  # fmt: skip
+    samples = 0
+
+    def progress(unit: Any, done: int, known: int) -> None:
+        nonlocal status, samples
+        samples += unit.n_samples
+        known = max(known, total)
+        status = replace(
+            status, units_total=known, units_done=done, units_queued=known - done,
+            samples_done=samples, samples_total=max(status.samples_total, samples),
+        )  # fmt: skip
+        display.update(status, 1)
+
+    try:
+        cert = run_local(spec, progress=progress, stream=True, compute=fn)
+        status = replace(status, state="merging")
+        display.update(status, 1)
+        work = Path(
+            tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent)
+        )
+        try:
+            written = Path(write_certificate(cert, work / job_id, job_id=job_id))
+            path = move_certificate(written, dest)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        status = replace(status, state="done", certificate=str(path))
+    except BaseException:
+        status = replace(status, state="failed")
+        raise
+    finally:
+        display.close(status)
+    return path

@@ -49,6 +49,7 @@ def run_local(
     *,
     progress: Callable[[Unit, int, int], Any] | None = None,
     stream: bool = False,
+    compute: Callable[[JobSpec, str], pa.Table] = compute_unit,
 ) -> Certificate:
     """Compute the job in this process and merge.
 
@@ -57,12 +58,14 @@ def run_local(
     simulated only once the previous one is in, so nothing is simulated past a decision,
     then every leaf's LMI problems. ``progress(unit, done, total)`` is called after each
     unit (``total``: the units known so far). ``stream`` as in :func:`merge_units`.
+    ``compute(spec, unit_id)`` computes one unit (:func:`compute_unit`, or a stand-in
+    with its contract).
     """
     results: dict[str, pa.Table] = {}
     known = 0
 
     def run(unit: Unit) -> pa.Table:
-        table = compute_unit(spec, unit.unit_id)
+        table = compute(spec, unit.unit_id)
         results[unit.unit_id] = table
         if progress is not None:
             progress(unit, len(results), known)
