@@ -45,8 +45,11 @@ __all__ = ["JobSpec", "Criteria", "Certify", "LmiConfig", "Refine", "parse_spec"
 
 FIDELITIES = ("lfm", "hfm")
 CONTROLLERS = ("bpi", "pi")
-#: relative cost of one output step per fidelity (the HFM resolves the drilling cycle)
-FIDELITY_COST = {"lfm": 1.0, "hfm": 20.0}
+#: relative cost of one output step: the LFM, and the HFM by drilling-cycle scheme (it
+#: resolves every cycle; ``rotate`` integrates the free toolface rotation as well).
+#: Measured: 64 smoke-job samples at the default 10 s cycle, HFM time over LFM time
+#: (81× and 281× on 2 cores); used for the work limit and the units' relative cost.
+STEP_COST = {"lfm": 1.0, "release": 80.0, "rotate": 280.0}
 
 #: nominal values (the paper's Table 3, :mod:`bpicert.shared.paper`), internal units
 NOMINAL: Mapping[str, float] = MappingProxyType(
@@ -255,8 +258,12 @@ class JobSpec:
         """Total relative work: samples × output steps × fidelity cost, summed. With
         refinement the most it can be: every cell that could exist sampled in full."""
         steps = self.horizon / self.dt_out
-        per = sum(FIDELITY_COST[f] for f in self.fidelity) * len(self.controller)
+        per = sum(self.step_cost(f) for f in self.fidelity) * len(self.controller)
         return self.max_samples_per_map() * steps * per
+
+    def step_cost(self, fidelity: str) -> float:
+        """Relative cost of one output step of one trajectory at ``fidelity``."""
+        return STEP_COST["lfm" if fidelity == "lfm" else self.hfm.neutral]
 
     def max_samples_per_map(self) -> float:
         """Samples of one map, at most: every cell that could exist sampled in full."""

@@ -36,7 +36,7 @@ from bpicert.shared.mc.lmicells import LmiProblem, cell_problem, is_delay_notion
 from bpicert.shared.mc.refine import MapTree
 from bpicert.shared.mc.sampling import cell_draws, memo, parameter_columns, to_batch, tree_of
 from bpicert.shared.mc.schema import LMI_COLUMNS, METRIC_COLUMNS, sim_status_array
-from bpicert.shared.mc.spec import FIDELITY_COST, JobSpec
+from bpicert.shared.mc.spec import JobSpec
 
 __all__ = [
     "Unit",
@@ -164,7 +164,7 @@ def _sim_group(spec: JobSpec, cell: Cell, fid: str, ctrl: str) -> UnitGroup:
         count=-(-n // chunk),
         items=n,
         per_unit=chunk,
-        cost_per_item=spec.horizon / spec.dt_out * FIDELITY_COST[fid],
+        cost_per_item=spec.horizon / spec.dt_out * spec.step_cost(fid),
         cell=cell.index,
         fidelity=fid,
         controller=ctrl,
@@ -269,7 +269,7 @@ def sim_unit(spec: JobSpec, cell: Cell, fid: str, ctrl: str, start: int, stop: i
         unit_id=uid,
         kind="sim",
         n_samples=stop - start,
-        cost=(stop - start) * spec.horizon / spec.dt_out * FIDELITY_COST[fid],
+        cost=(stop - start) * spec.horizon / spec.dt_out * spec.step_cost(fid),
         cell=cell.index,
         fidelity=fid,
         controller=ctrl,
