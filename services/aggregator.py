@@ -492,8 +492,26 @@ class _UnitTables(Mapping[str, Any]):
     def __iter__(self) -> Iterator[str]:
         return iter(self._at)
 
+    def __contains__(self, unit_id: object) -> bool:
+        return unit_id in self._at  # without slicing a table (Mapping's default does)
+
     def __len__(self) -> int:
         return len(self._at)
+
+    def concat(self, unit_ids: list[str]) -> Any:
+        """The units' rows in this order as one table: units that follow each other in
+        one record are one slice (the merge's way through a million one-row units)."""
+        import pyarrow as pa
+
+        pieces: list[list[int]] = []
+        for unit_id in unit_ids:
+            i, offset, rows = self._at[unit_id]
+            last = pieces[-1] if pieces else None
+            if last is not None and last[0] == i and last[1] + last[2] == offset:
+                last[2] += rows
+            else:
+                pieces.append([i, offset, rows])
+        return pa.concat_tables([self._tables[i].slice(o, n) for i, o, n in pieces])
 
 
 def run_aggregator(settings: Settings, options: AggregatorOptions) -> int:

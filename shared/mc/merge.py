@@ -22,9 +22,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from itertools import groupby
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from bpicert.shared.errors import SchemaError, SpecError
 from bpicert.shared.mc.certificate import Certificate
@@ -126,6 +128,12 @@ def _bad_units(missing: list[str], extra: list[str]) -> SpecError:
     return SpecError("units", "; ".join(parts), "exactly the units of the job's plan")
 
 
+#: units checked and fed at once: from a mapping that concatenates (views of stored
+#: tables), and from any other (tables it may have read from disk, held meanwhile)
+_BULK_PIECE = 65_536
+_PIECE = 32
+
+
 class _Replay:
     """Drive every tree with the results; collect aggregates and check the unit set."""
 
@@ -143,50 +151,97 @@ class _Replay:
     def _drive(self, f: _Fed) -> None:
         tree = f.tree
         while not tree.done:
-            wanted = [
-                sim_unit(self.spec, c, f.fid, f.ctrl, a, b) for c, a, b in tree.take(eager=True)
-            ]
-            self.handed.update(u.unit_id for u in wanted)
-            absent = []
-            for u in wanted:
-                table = self.results.get(u.unit_id)
-                if table is None:
-                    absent.append(u)
-                    continue
-                passed = self._check(u, table)
-                gid = tree.feed(u.cell_id, u.start, u.stop, passed)
-                if gid is None:
-                    continue  # simulated past the cell's decision: not part of it
-                f.units.append(u)
-                f.first_gid.append(int(gid[0]))
-                bad = np.flatnonzero(~passed)
-                if bad.size:
-                    f.fail_gid.append(gid[bad])
-                    f.fail_sev.append(table.column("limit_ratio").to_numpy()[bad])
-                    err = (
-                        table.column("max_abs_err_rad").to_numpy()[bad]
-                        if "max_abs_err_rad" in table.column_names
-                        else np.zeros(bad.size)
-                    )
-                    f.fail_err.append(err)
+            absent: list[Unit] = []
+            # take() lists a cell's ranges together: each run of one cell is checked and
+            # fed at once, so a cell of a million one-sample units costs a few µs a unit
+            for _, run in groupby(tree.take(eager=True), key=lambda t: id(t[0])):
+                units = [sim_unit(self.spec, c, f.fid, f.ctrl, a, b) for c, a, b in run]
+                self.handed.update(u.unit_id for u in units)
+                # a mapping that concatenates (many units per stored table) is asked
+                # for a presence and then the run's rows; any other is read once per
+                # unit, a piece at a time (it may be reading from disk)
+                bulk = hasattr(self.results, "concat")
+                piece = _BULK_PIECE if bulk else _PIECE
+                for i in range(0, len(units), piece):
+                    present, tables = [], []
+                    for u in units[i : i + piece]:
+                        table = True if bulk and u.unit_id in self.results else None
+                        if not bulk:
+                            table = self.results.get(u.unit_id)
+                        if table is None:
+                            absent.append(u)
+                        else:
+                            present.append(u)
+                            tables.append(table)
+                    if present:
+                        self._feed(f, present, None if bulk else tables)
             still = [u.unit_id for u in absent if not tree.nodes[u.cell_id].decision]
             if still:
                 self.missing += still
                 return
 
-    def _check(self, u: Unit, table: pa.Table) -> np.ndarray:
-        if table.num_rows != u.n_samples:
-            raise SchemaError(f"unit {u.unit_id}: {table.num_rows} rows, expected {u.n_samples}")
-        if self.schema is None:
-            self.schema, self.first_sim = table.schema, u.unit_id
-        elif not table.schema.equals(self.schema):
-            raise SchemaError(f"unit {u.unit_id}: columns differ from {self.first_sim}")
-        for name, want in (("cell_id", u.cell_id), ("fidelity", u.fidelity),
-                           ("controller", u.controller)):  # fmt: skip
-            col = table.column(name)
-            if len(col) and (col[0].as_py() != want or col[len(col) - 1].as_py() != want):
-                raise SchemaError(f"unit {u.unit_id}: its rows are not {name} {want}")
-        return table.column("passed").to_numpy(zero_copy_only=False).astype(bool)
+    def _feed(self, f: _Fed, units: list[Unit], tables: list[pa.Table] | None) -> None:
+        """Check the results of consecutive units of one cell (``tables``: theirs, or
+        None to ask the mapping) and feed them to the tree."""
+        whole = self._rows(units, tables)
+        u0 = units[0]
+        passed = whole.column("passed").to_numpy(zero_copy_only=False).astype(bool)
+        counted, first = f.tree.feed_run(u0.cell_id, [(u.start, u.stop) for u in units], passed)
+        gid = first
+        for u, c in zip(units, counted, strict=True):
+            if c:  # else simulated past the cell's decision: not part of it
+                f.units.append(u)
+                f.first_gid.append(gid)
+                gid += u.n_samples
+        rows = np.repeat(np.asarray(counted, bool), [u.n_samples for u in units])
+        bad = np.flatnonzero(rows & ~passed)
+        if bad.size:
+            # counted rows are numbered consecutively from `first`
+            f.fail_gid.append(first + np.cumsum(rows)[bad] - 1)
+            f.fail_sev.append(whole.column("limit_ratio").to_numpy()[bad])
+            f.fail_err.append(
+                whole.column("max_abs_err_rad").to_numpy()[bad]
+                if "max_abs_err_rad" in whole.column_names
+                else np.zeros(bad.size)
+            )
+
+    def _rows(self, units: list[Unit], tables: list[pa.Table] | None) -> pa.Table:
+        """The units' rows concatenated, checked: each unit holds its own positions of
+        its cell's sequence (the ``sample`` column), of one map, with the job's columns.
+        The checks run on the whole run; a unit at fault is then looked for and named."""
+        ids = [u.unit_id for u in units]
+        try:
+            whole = _concat(self.results, ids, None) if tables is None else pa.concat_tables(tables)
+        except pa.ArrowInvalid:  # columns differ between the units
+            whole = None
+        if whole is not None and self.schema is None:
+            self.schema, self.first_sim = whole.schema, ids[0]
+        want = {"cell_id": units[0].cell_id, "fidelity": units[0].fidelity,
+                "controller": units[0].controller}  # fmt: skip
+        positions = np.concatenate([np.arange(u.start, u.stop) for u in units])
+        if (
+            whole is not None
+            and whole.schema.equals(self.schema)
+            and whole.num_rows == len(positions)
+            and np.array_equal(whole.column("sample").to_numpy(), positions)
+            and all(pc.all(pc.equal(whole.column(k), v)).as_py() for k, v in want.items())
+        ):
+            return whole
+        for k, u in enumerate(units):  # something is wrong: name the first unit at fault
+            table = self.results[u.unit_id] if tables is None else tables[k]
+            if table.num_rows != u.n_samples:
+                n = table.num_rows
+                raise SchemaError(f"unit {u.unit_id}: {n} rows, expected {u.n_samples}")
+            if self.schema is None:
+                self.schema, self.first_sim = table.schema, u.unit_id
+            elif not table.schema.equals(self.schema):
+                raise SchemaError(f"unit {u.unit_id}: columns differ from {self.first_sim}")
+            for name, v in want.items():
+                if not pc.all(pc.equal(table.column(name), v)).as_py():
+                    raise SchemaError(f"unit {u.unit_id}: its rows are not {name} {v}")
+            if not np.array_equal(table.column("sample").to_numpy(), np.arange(u.start, u.stop)):
+                raise SchemaError(f"unit {u.unit_id}: its rows are not samples {u.start}–{u.stop}")
+        raise SchemaError(f"units {ids[0]} … {ids[-1]}: their rows do not concatenate")
 
 
 def merge_units(
@@ -406,6 +461,19 @@ def _sample_batches(rep: _Replay, results, schema: pa.Schema) -> Iterator[pa.Rec
         yield from pa.Table.from_batches(held, schema).combine_chunks().to_batches()
 
 
+def _concat(results, unit_ids: list[str], schema: pa.Schema) -> pa.Table:
+    """The units' rows, in order, as one table. A results mapping that holds many units
+    per stored table may offer ``concat(unit_ids)`` to do it in pieces of many units
+    (the service's aggregator does: a million one-row tables would take minutes to
+    concatenate)."""
+    if not unit_ids:
+        return _empty_samples().cast(schema)
+    concat = getattr(results, "concat", None)
+    if concat is not None:
+        return concat(unit_ids)
+    return pa.concat_tables([results[u] for u in unit_ids])
+
+
 def _tree_batches(rep: _Replay, results, schema: pa.Schema) -> Iterator[pa.RecordBatch]:
     """Per tree, its leaves depth first, each leaf's samples by position in its sequence."""
     for f in rep.fed:
@@ -413,17 +481,21 @@ def _tree_batches(rep: _Replay, results, schema: pa.Schema) -> Iterator[pa.Recor
         root = f.tree.root
         if root.leaf and sum(u.n_samples for u in f.units) == root.held:
             # the grid cell is its own leaf: its units, in order, are its samples
-            for u in f.units:
-                yield from results[u.unit_id].to_batches(SAMPLE_ROW_GROUP)
+            ids = [u.unit_id for u in f.units]
+            piece = _BULK_PIECE if hasattr(results, "concat") else _PIECE
+            for i in range(0, len(ids), piece):
+                yield from _concat(results, ids[i : i + piece], schema).to_batches(
+                    SAMPLE_ROW_GROUP
+                )
             continue
         where = [f.locate(leaf.gid) for leaf in leaves]
         used = np.unique(np.concatenate([u for u, _ in where])) if where else np.zeros(0, int)
-        tables = [results[f.units[int(i)].unit_id] for i in used]
+        used_units = [f.units[int(i)] for i in used]
         # rows of the used units, concatenated: row j of unit used[i] is at base[i] + j
-        base = np.cumsum([0] + [t.num_rows for t in tables])[:-1]
+        base = np.cumsum([0] + [u.n_samples for u in used_units])[:-1]
         slot = np.full(len(f.units), -1, np.int64)
         slot[used] = np.arange(len(used))
-        whole = pa.concat_tables(tables) if tables else _empty_samples().cast(schema)
+        whole = _concat(results, [u.unit_id for u in used_units], schema)
         take = np.concatenate([base[slot[u]] + r for u, r in where]).astype(np.int64)
         rows = whole.take(pa.array(take))
         # each row under its leaf, at its position in the leaf's sequence

@@ -33,7 +33,7 @@ replays it from the results) and a service can all drive the same code.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -183,7 +183,8 @@ class Node:
     children: list[Node] = field(default_factory=list)
     need: int = 0
     handed: int = 0
-    pending: dict[int, tuple[int, NDArray[np.int64]]] = field(default_factory=dict)
+    #: fed ranges past the known prefix: start → (stop, gid, any failure)
+    pending: dict[int, tuple[int, NDArray[np.int64], bool]] = field(default_factory=dict)
 
     @property
     def gid(self) -> NDArray[np.int64]:
@@ -249,34 +250,61 @@ class MapTree:
         Raises ``KeyError`` for a cell the tree has not created and ``ValueError`` for a
         range that is not one of the cell's unit ranges, or that was fed already.
         """
+        counted, first = self.feed_run(cell_id, [(start, stop)], passed)
+        return np.arange(first, first + stop - start, dtype=np.int64) if counted[0] else None
+
+    def feed_run(
+        self, cell_id: str, ranges: Sequence[tuple[int, int]], passed: B
+    ) -> tuple[list[bool], int]:
+        """:meth:`feed` of several ranges of one cell, in order; ``passed`` holds their
+        results concatenated (shape ``(sum of the ranges' lengths,)``).
+
+        The same decisions and gids as one :meth:`feed` per range, with the array work
+        done once per run (a cell of a million one-sample units). Returns which ranges
+        counted (the others were simulated past the cell's decision) and the gid of the
+        first counted sample: the counted samples are numbered consecutively from it.
+        """
         node = self.nodes[cell_id]
         passed = np.asarray(passed, bool)
-        if range_at(self.spec, node.cell.level, node.inherited, start) != (start, stop) or len(
-            passed
-        ) != (stop - start):
-            raise ValueError(f"{cell_id} [{start}, {stop}): not a unit range of the cell")
-        if node.decision is not None:
-            return None
-        if start < node.known or start in node.pending:
-            raise ValueError(f"{cell_id} [{start}, {stop}): fed already")
-        end = self.n_fed + len(passed)
-        if end > len(self._buf):
-            buf = np.zeros(max(end, 2 * len(self._buf), 64), bool)
+        sizes = [b - a for a, b in ranges]
+        level, inherited = node.cell.level, node.inherited
+        if sum(sizes) != len(passed) or any(
+            range_at(self.spec, level, inherited, a) != (a, b) for a, b in ranges
+        ):
+            raise ValueError(f"{cell_id} {list(ranges)[:3]}: not unit ranges of the cell")
+        first = self.n_fed
+        if not ranges:
+            return [], first
+        offsets = np.cumsum([0, *sizes])
+        failed_in = np.add.reduceat(~passed, offsets[:-1]).astype(bool).tolist()
+        if self.n_fed + len(passed) > len(self._buf):
+            buf = np.zeros(max(self.n_fed + len(passed), 2 * len(self._buf), 64), bool)
             buf[: self.n_fed] = self._buf[: self.n_fed]
             self._buf = buf
-        self._buf[self.n_fed : end] = passed
-        gid = np.arange(self.n_fed, end, dtype=np.int64)
-        self.n_fed = end
-        node.pending[start] = (stop, gid)
-        failed = False
-        while node.known in node.pending:
-            stop_, g = node.pending.pop(node.known)
-            node.parts.append(g)
-            node.known = stop_
-            failed = failed or not self._buf[g].all()
-        # a failure can end a refined cell early; a grid cell always waits for all N
-        self._step(node, force=failed and bool(self.spec.refine.levels))
-        return gid
+        refined = bool(self.spec.refine.levels)
+        counted = []
+        for i, (start, stop) in enumerate(ranges):
+            if node.decision is not None:
+                counted.append(False)
+                continue
+            if start < node.known or start in node.pending:
+                raise ValueError(f"{cell_id} [{start}, {stop}): fed already")
+            end = self.n_fed + stop - start
+            self._buf[self.n_fed : end] = passed[offsets[i] : offsets[i + 1]]
+            node.pending[start] = (stop, np.arange(self.n_fed, end, dtype=np.int64), failed_in[i])
+            self.n_fed = end
+            counted.append(True)
+            failed = False
+            while node.known in node.pending:
+                stop_, g, bad = node.pending.pop(node.known)
+                node.parts.append(g)
+                node.known = stop_
+                failed = failed or bad
+            # a failure can end a refined cell early; a grid cell always waits for all N
+            force = failed and refined
+            if force or node.known >= node.need:
+                self._step(node, force=force)
+        return counted, first
 
     def _step(self, node: Node, *, force: bool = False) -> None:
         """Decide ``node`` if its known prefix allows it, and its new children too."""
