@@ -84,6 +84,8 @@ class _Delta:
         self.counts[_COL[UnitState(after)]] += 1
         if fresh:
             self.counts["n_fresh"] -= 1
+        if before == L and after == Q:  # a re-queue, in the same UPDATE as the move
+            self.counts["n_requeued"] += 1
         if after == D:
             self.counts["samples_done"] += n_samples
 
@@ -108,6 +110,9 @@ class Ledger:
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.execute("PRAGMA cache_size=-65536")  # 64 MiB: the hot B-tree pages stay
         self.db.executescript(SCHEMA)
+        if "n_requeued" not in {r[1] for r in self.db.execute("PRAGMA table_info(jobs)")}:
+            # a ledger written before the counter: its jobs' earlier re-queues read as 0
+            self.db.execute("ALTER TABLE jobs ADD COLUMN n_requeued INTEGER NOT NULL DEFAULT 0")
         self._deltas: dict[str, _Delta] = {}
         # lease ids: a random prefix per process and a counter, so that consecutive
         # leases sit side by side in the lease index instead of at random places
@@ -637,6 +642,22 @@ class Ledger:
             (recent,),
         ).fetchall()
         return [JobRow(*r[1:]) for r in rows]
+
+    def holdings(self, job_id: str, per_worker: int = 8) -> dict[str, tuple[int, list[str]]]:
+        """What each worker holds of the job: worker id → (units leased, the first
+        ``per_worker`` of them by lease time). Reads the live leases only (the partial
+        lease index), in time proportional to the leases outstanding, never to the job."""
+        rows = self.db.execute(
+            "SELECT worker_id, unit_id, n FROM (SELECT worker_id, unit_id,"
+            " ROW_NUMBER() OVER (PARTITION BY worker_id ORDER BY leased_at, unit_id) AS k,"
+            " COUNT(*) OVER (PARTITION BY worker_id) AS n FROM units INDEXED BY units_deadline"
+            " WHERE state='leased' AND job_id=?) WHERE k<=? ORDER BY worker_id, k",
+            (job_id, per_worker),
+        ).fetchall()
+        out: dict[str, tuple[int, list[str]]] = {}
+        for worker_id, unit_id, n in rows:
+            out.setdefault(worker_id, (int(n), []))[1].append(unit_id)
+        return out
 
     def unit(self, job_id: str, unit_id: str) -> dict[str, Any]:
         """A unit's row; a unit never leased reads as queued (or canceled in a stopped job)

@@ -49,6 +49,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     n_failed INTEGER NOT NULL DEFAULT 0,
     n_canceled INTEGER NOT NULL DEFAULT 0,
     n_skipped INTEGER NOT NULL DEFAULT 0,
+    n_requeued INTEGER NOT NULL DEFAULT 0,
     samples_total INTEGER NOT NULL DEFAULT 0,
     samples_done INTEGER NOT NULL DEFAULT 0,
     n_ranges INTEGER NOT NULL DEFAULT 0,
@@ -194,11 +195,15 @@ class JobRow:
     units_skipped: int
     samples_total: int
     samples_done: int
+    #: leases that ended with the unit back in the queue (expired, worker lost, raised,
+    #: handed back, coordinator restart): every leased → queued move, counted with it
+    requeued: int = 0
 
 
 JOB_COLUMNS = (
     "job_id, name, state, reason, certificate, created, finished, n_total, n_queued,"
-    " n_leased, n_done, n_failed, n_canceled, n_skipped, samples_total, samples_done"
+    " n_leased, n_done, n_failed, n_canceled, n_skipped, samples_total, samples_done,"
+    " n_requeued"
 )
 
 

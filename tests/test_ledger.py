@@ -149,6 +149,73 @@ def test_hand_back_is_not_a_failure(ledger: Ledger) -> None:
     assert (u["state"], u["failures"], u["attempts"]) == ("queued", 0, 5)
 
 
+def test_requeued_counts_every_lease_that_came_back_and_nothing_else(tmp_path: Path) -> None:
+    """One re-queue per lease that ended with its unit back in the queue — expired, worker
+    lost, raised below the limit, handed back, voided by a restart — counted from the
+    returns of each transition; a unit that fails for good, a result, a cancel do not."""
+    path = tmp_path / "l.sqlite3"
+    lg = Ledger(path, lease_seconds=10, max_attempts=2)
+    job = _submit(lg, n=6)
+    a, b, c, d, e, f = lg.lease("w1", 6, now=T0)
+    assert lg.release("w1", a.lease_id, now=T0) is not None  # handed back: 1
+    assert not lg.release("w1", b.lease_id, error="boom", now=T0).job_failed  # raised: 2
+    lg.unit_done(job, c.unit_id, now=T0)  # done: not a re-queue
+    assert len(lg.worker_lost("w1", now=T0 + 1, count=False)) == 3  # d, e, f: 5
+    assert lg.jobs(job)[0].requeued == 5
+    assert lg.charge(job, d.unit_id, "worker w1 lost", now=T0 + 2) is not None  # no move
+    assert len(lg.lease("w2", 6, now=T0 + 2)) == 5
+    # u0 back (6); u1's second failure fails it and the job, whose other leases are canceled
+    assert [(r.unit_id, r.job_failed) for r in lg.expire(now=T0 + 13)] == [
+        ("u0", False),
+        ("u1", True),
+    ]
+    (row,) = lg.jobs(job)
+    assert (row.state, row.requeued, row.units_failed) == ("failed", 6, 1), row
+    job2 = _submit(lg, "b-00000000-000000", n=2)
+    lg.lease("w3", 2, now=T0 + 20)
+    lg.close()
+    lg = Ledger(path, lease_seconds=10, max_attempts=2)
+    assert lg.recover(now=T0 + 21) == 2
+    assert lg.jobs(job2)[0].requeued == 2
+    lg.cancel(job2, now=T0 + 22)
+    assert [r.requeued for r in lg.jobs()] == [6, 2]
+    lg.close()
+
+
+def test_a_ledger_from_before_the_requeue_counter_is_upgraded(tmp_path: Path) -> None:
+    """The column is added to an existing ledger; its jobs start counting from 0."""
+    path = tmp_path / "l.sqlite3"
+    lg = Ledger(path, lease_seconds=10)
+    job = _submit(lg, n=2)
+    (g, _) = lg.lease("w1", 2, now=T0)
+    lg.close()
+    db = sqlite3.connect(path)
+    db.execute("ALTER TABLE jobs DROP COLUMN n_requeued")
+    db.commit()
+    db.close()
+    lg = Ledger(path, lease_seconds=10)
+    assert lg.jobs(job)[0].requeued == 0
+    lg.release("w1", g.lease_id, now=T0 + 1)
+    assert lg.jobs(job)[0].requeued == 1
+    lg.close()
+
+
+def test_holdings_are_capped_per_worker_and_say_how_many(ledger: Ledger) -> None:
+    job = _submit(ledger, n=12)
+    ledger.lease("w1", 10, now=T0)
+    ledger.lease("w2", 1, now=T0 + 1)
+    other = _submit(ledger, "b-00000000-000000", n=1)
+    ledger.lease("w1", 1, now=T0 + 2)  # u11 of the first job, before the other job's unit
+    ledger.lease("w1", 1, now=T0 + 3)
+    assert ledger.holdings(job, per_worker=3) == {
+        "w1": (11, ["u0", "u1", "u2"]),
+        "w2": (1, ["u10"]),
+    }
+    assert ledger.holdings(other) == {"w1": (1, ["u0"])}
+    ledger.worker_lost("w1", now=T0 + 4)
+    assert ledger.holdings(job) == {"w2": (1, ["u10"])}
+
+
 def test_restart_voids_leases_without_counting_failures(tmp_path: Path) -> None:
     path = tmp_path / "l.sqlite3"
     lg = Ledger(path, lease_seconds=10, max_attempts=1)
@@ -397,6 +464,9 @@ def _costs(lg: Ledger, job: str) -> dict[str, tuple[int, int, int]]:
         lg.expire(now=T0 + 1)
     out["expire (none due)"] = m.cost
     with m:
+        lg.holdings(job)
+    out["holdings (4 leased)"] = m.cost
+    with m:
         lg.worker_lost("w1", now=T0 + 1, count=False)
     out["worker_lost"] = m.cost
     with m:
@@ -452,6 +522,7 @@ class LedgerMachine(RuleBasedStateMachine):
         self.lost: list[tuple[str, str]] = []
         self.done: dict[str, set[str]] = {}
         self.added = 0
+        self.requeued: dict[str, int] = {}
         self.snapshot = self._states()
 
     def teardown(self) -> None:
@@ -479,6 +550,13 @@ class LedgerMachine(RuleBasedStateMachine):
         self.jobs.append(job)
         self.units[job] = [r.unit_id(k) for r in ranges for k in range(r.count)]
         self.done[job] = set()
+        self.requeued[job] = 0
+
+    def _back(self, items: list) -> None:
+        """Count what a transition says it put back in the queue (not what it failed)."""
+        for r in items:
+            if r is not None and not r.job_failed:
+                self.requeued[r.job_id] += 1
 
     @rule(worker=st.sampled_from(["w0", "w1", "w2"]), n=st.integers(1, 4))
     def lease(self, worker: str, n: int) -> None:
@@ -497,16 +575,20 @@ class LedgerMachine(RuleBasedStateMachine):
         pick = self._grant(data)
         if pick is not None:
             worker, g = pick
-            self.lg.release(worker, g.lease_id, error="boom" if error else None, now=self.now)
+            self._back(
+                [self.lg.release(worker, g.lease_id, error="boom" if error else None, now=self.now)]
+            )
 
     @rule(seconds=st.sampled_from([1.0, 11.0]))
     def time_passes(self, seconds: float) -> None:
         self.now += seconds
-        self.lg.expire(now=self.now)
+        self._back(self.lg.expire(now=self.now))
 
     @rule(worker=st.sampled_from(["w0", "w1", "w2"]), count=st.booleans())
     def worker_lost(self, worker: str, count: bool) -> None:
-        for r in self.lg.worker_lost(worker, now=self.now, count=count):
+        lost = self.lg.worker_lost(worker, now=self.now, count=count)
+        self._back(lost)
+        for r in lost:
             if not count:
                 self.lost.append((r.job_id, r.unit_id))
 
@@ -556,9 +638,12 @@ class LedgerMachine(RuleBasedStateMachine):
 
     @rule()
     def restart(self) -> None:
+        leased = {job: self.lg.jobs(job)[0].units_leased for job in self.jobs}
         self.lg.close()
         self.lg = Ledger(self.path, lease_seconds=10, max_attempts=self.MAX_ATTEMPTS)
-        self.lg.recover(now=self.now)
+        assert self.lg.recover(now=self.now) == sum(leased.values())
+        for job, n in leased.items():  # a restart puts every live lease back
+            self.requeued[job] += n
 
     # -- invariants
     @invariant()
@@ -579,6 +664,7 @@ class LedgerMachine(RuleBasedStateMachine):
             (row,) = self.lg.jobs(job)
             assert row.units_total == len(self.units[job])
             assert row.units_done == len(self.done[job])
+            assert row.requeued == self.requeued[job], job
 
     @invariant()
     def failures_within_the_limit_and_nothing_leased_unless_running(self) -> None:
