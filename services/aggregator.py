@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bpicert.services import messages as m
+from bpicert.services.cell_tally import CellTally
 from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
 from bpicert.services.logs import Log
@@ -138,6 +139,7 @@ class Aggregator:
         self.merging: set[str] = set()
         self.stats = {"messages": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
+        self.cells = CellTally(self.ident)
 
     # -- results (serving thread) -------------------------------------------------------
     def _accept(self, query: Any) -> tuple[m.ResultAck, dict[str, list[str]], set[str]]:
@@ -177,11 +179,11 @@ class Aggregator:
                 raise m.MessageError(
                     f"parts[{i}].units", f"{rows} rows listed, the table has {table.num_rows}"
                 )
-            decoded.append((part, chunk))
+            decoded.append((part, chunk, table))
         new: dict[str, list[str]] = {}
         touched: set[str] = set()
         duplicates = 0
-        for part, chunk in decoded:
+        for part, chunk, table in decoded:
             job_id = part.job_id
             with self.lock:
                 closed = job_id in self.closed_jobs or (self.root / job_id).exists()
@@ -207,12 +209,45 @@ class Aggregator:
                     log = self.logs[job_id] = SegmentLog(self.partial / job_id)
                 log.append(units, chunk)
                 seen.update(u.unit_id for u in fresh)
+            self._count_cells(job_id, units, table, {u.unit_id for u in fresh})
             touched.add(job_id)
             new.setdefault(job_id, []).extend(u.unit_id for u in fresh)
         persisted = sum(len(v) for v in new.values())
         self.stats["persisted"] += persisted
         self.stats["duplicates"] += duplicates
         return m.ResultAck(persisted=persisted, duplicates=duplicates), new, touched
+
+    # -- per-cell progress (serving thread) ---------------------------------------------
+    def _count_cells(
+        self, job_id: str, units: list[tuple[str, int]], table: Any, fresh: set[str]
+    ) -> None:
+        """Tally the fresh results' samples and failures per cell (docs/service.md §3.4)."""
+        if "passed" in table.column_names:
+            passed = table.column("passed").to_numpy(zero_copy_only=False)
+            self.cells.add(job_id, units, passed, fresh)
+
+    def _recount_cells(self, job_id: str) -> None:
+        """After a restart: the persisted results' counts, first result per unit (once)."""
+        seen: set[str] = set()
+        for units, payload in SegmentLog(self.partial / job_id).records():
+            fresh = {u for u, _ in units if u not in seen}
+            seen |= fresh
+            if fresh:
+                self._count_cells(job_id, units, m.decode_table(payload), fresh)
+
+    def _publish_cells(self) -> None:
+        """Publish the per-cell events that are due (advisory: congestion control DROP)."""
+        import zenoh
+
+        for event in self.cells.due(time.monotonic(), time.time()):
+            try:
+                self.session.put(
+                    self.keys.cell_events(event.job_id),
+                    event.to_bytes(),
+                    congestion_control=zenoh.CongestionControl.DROP,
+                )
+            except Exception as exc:  # progress is advisory; the certificate is the truth
+                self.log.warning("event-failed", job_id=event.job_id, error=repr(exc)[:300])
 
     def _serve_batch(self, first: tuple[str, Any]) -> None:
         """Persist every result message waiting (with ``first``), one fsync per job log,
@@ -333,6 +368,7 @@ class Aggregator:
             if log is not None:
                 log.close()
             self.seen.pop(job_id, None)
+        self.cells.drop(job_id)
         shutil.rmtree(self.partial / job_id, ignore_errors=True)
         self.log.info("job-closed", job_id=job_id, state=state)
 
@@ -431,6 +467,7 @@ class Aggregator:
             with self.lock:
                 self.logs[job_id] = log
                 self.seen[job_id] = seen
+            self._recount_cells(job_id)
         return n
 
     def serve(self, stop: threading.Event) -> None:
@@ -451,6 +488,7 @@ class Aggregator:
                 item = self.inbox.next(timeout=0.1)
                 if item is not None:
                     self._serve_batch(item)
+                self._publish_cells()
         finally:
             self.inbox.close()
             undeclare_quietly(token)

@@ -18,9 +18,11 @@ a million-unit job is being served.
 from __future__ import annotations
 
 import dataclasses
+import math
 import secrets
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -60,6 +62,12 @@ HOUSEKEEPING_S = 0.25
 #: between lease requests and come back at once on it (the payload is not read)
 WAKE = b'{"v": 2, "type": "work"}'
 
+#: a job's spec rides in its first progress event and then at most this often, so a
+#: dashboard that starts mid-job can draw the cell map within that time
+SPEC_EVERY_S = 10.0
+#: an error as listed in a progress event (the ledger and the log keep it whole)
+EVENT_ERROR_CHARS = 2000
+
 
 def _from_row(cls: type[M], row: JobRow, **extra: Any) -> M:
     """A job's status or progress message: their fields are named as the ledger's columns."""
@@ -96,6 +104,10 @@ class Coordinator:
         self._last_event: dict[str, float] = {}
         self._event_seq: dict[str, int] = {}
         self._pending_events: set[str] = set()
+        # per open job: its last failed attempts (unit, error, final) and when its spec
+        # was last published; both dropped with the job's final event
+        self._failed: dict[str, deque[tuple[str, str, bool]]] = {}
+        self._spec_sent: dict[str, float] = {}
         # worker id -> (when to count the failures, its re-queued units)
         self._suspects: dict[str, tuple[float, list[tuple[str, str]]]] = {}
         self.workers: set[str] = set()
@@ -259,10 +271,19 @@ class Coordinator:
         except LedgerError:
             return
         seq = self._event_seq[job_id] = self._event_seq.get(job_id, 0) + 1
-        event = _from_row(m.Progress, row, workers=len(self.workers), seq=seq, ts=time.time())
+        event = _from_row(
+            m.Progress,
+            row,
+            workers=len(self.workers),
+            seq=seq,
+            ts=time.time(),
+            **self._event_details(row, now),
+        )
         if row.state in FINAL_JOB_STATES:  # no more events for this job
             self._last_event.pop(job_id, None)
             self._event_seq.pop(job_id, None)
+            self._failed.pop(job_id, None)
+            self._spec_sent.pop(job_id, None)
         try:
             self.session.put(
                 self.keys.events(job_id),
@@ -271,6 +292,42 @@ class Coordinator:
             )
         except Exception as exc:  # progress is advisory; status is the truth
             self.log.warning("event-failed", job_id=job_id, error=repr(exc))
+
+    def _event_details(self, row: JobRow, now: float) -> dict[str, Any]:
+        """Schema 2's fields of a progress event, each bounded whatever the job's size:
+        the busiest :data:`~bpicert.services.messages.MAX_HOLDERS` workers' holdings
+        (read from the live leases), the last failed attempts (kept here as they
+        happen) and, now and then, the spec."""
+        job_id = row.job_id
+        held = self.ledger.holdings(job_id, m.MAX_HELD_LISTED) if row.units_leased else {}
+        busiest = sorted(held.items(), key=lambda kv: (-kv[1][0], kv[0]))[: m.MAX_HOLDERS]
+        failed = []
+        for unit_id, error, final in self._failed.get(job_id, ()):
+            unit = self.ledger.unit(job_id, unit_id)
+            failed.append(
+                m.FailedAttempt(
+                    unit_id=unit_id,
+                    error=error[:EVENT_ERROR_CHARS],
+                    attempts=int(unit["attempts"]),
+                    failures=int(unit["failures"]),
+                    final=final,
+                )
+            )
+        spec = None
+        if (
+            row.state not in FINAL_JOB_STATES
+            and now - self._spec_sent.get(job_id, -math.inf) >= SPEC_EVERY_S
+        ):
+            spec = self.ledger.spec(job_id)
+            self._spec_sent[job_id] = now
+        return {
+            "holdings": tuple(
+                m.Holding(worker_id=w, units=n, listed=tuple(units)) for w, (n, units) in busiest
+            ),
+            "holders_more": max(0, len(held) - m.MAX_HOLDERS),
+            "failed_units": tuple(failed),
+            "spec": spec,
+        }
 
     def _wake_workers(self) -> None:
         import zenoh
@@ -284,6 +341,10 @@ class Coordinator:
         if any(not it.job_failed for it in items):
             self._wake_workers()
         for it in items:
+            if it.why != "released":  # a hand-back is no failure
+                self._failed.setdefault(it.job_id, deque(maxlen=m.MAX_FAILED_LISTED)).append(
+                    (it.unit_id, it.why, it.job_failed)
+                )
             if it.job_failed:
                 self.log.error(
                     "job-failed", job_id=it.job_id, unit_id=it.unit_id, why=it.why, **fields

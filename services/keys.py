@@ -14,7 +14,8 @@ coord/renew           queryable    JSON {worker_id, lease_ids}            worker
 coord/done            queryable    JSON units-done / job-done / -failed   service (aggregator)
 coord/release         queryable    JSON {lease_id, error?} hand back      worker
 agg/result            queryable    Arrow IPC + JSON header of its units   worker
-events/<job_id>       pub/sub      JSON progress events (schema 1)        operator (sub)
+events/<job_id>       pub/sub      JSON progress events (schema 2)        operator (sub)
+events/<job_id>/cells pub/sub      JSON per-cell progress (aggregator)    operator (sub)
 work                  pub/sub      JSON wake-up: units became available   worker (sub)
 workers/<worker_id>   liveliness   —                                      worker (declare)
 alive/<role>/<id>     liveliness   — (coordinator, aggregator presence)   service (declare)
@@ -84,6 +85,9 @@ class Keys:
 
     def events(self, job_id: str = "*") -> str:
         return f"{self.prefix}/events/{job_id}"
+
+    def cell_events(self, job_id: str = "*") -> str:
+        return f"{self.prefix}/events/{job_id}/cells"
 
     def worker_token(self, worker_id: str = "*") -> str:
         return f"{self.prefix}/workers/{worker_id}"

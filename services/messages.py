@@ -55,6 +55,10 @@ __all__ = [
     "ResultHeader",
     "ResultAck",
     "Progress",
+    "Holding",
+    "FailedAttempt",
+    "CellCount",
+    "CellsProgress",
     "decode",
     "decode_any",
     "decode_reply",
@@ -67,8 +71,16 @@ __all__ = [
 
 #: the wire protocol: 2 batches leases, results and completions (docs/service.md §3)
 VERSION = 2
-#: the progress event's own schema, stable for dashboards (docs/service.md §3)
-PROGRESS_SCHEMA = 1
+#: the progress event's own schema, stable for dashboards (docs/service.md §3.3): 2 adds
+#: re-queues, holdings, failed units and the spec; a schema-1 event still decodes
+PROGRESS_SCHEMA = 2
+#: the aggregator's per-cell event (docs/service.md §3.4)
+CELLS_SCHEMA = 1
+#: bounds of what one progress event lists (a job may have a million units)
+MAX_HOLDERS = 64  # workers listed in ``holdings``
+MAX_HELD_LISTED = 8  # units listed per worker
+MAX_FAILED_LISTED = 8  # failed attempts listed
+MAX_CELLS_PER_EVENT = 2048
 MAX_CONTROL_BYTES = 1 << 20  # 1 MiB: any JSON control message
 MAX_SPEC_BYTES = 256 << 10  # a job spec's TOML text
 MAX_RESULT_BYTES = 64 << 20  # one result message's Arrow IPC payload
@@ -463,13 +475,41 @@ class ResultAck(Message):
 
 
 @dataclass(frozen=True)
+class Holding(Message):
+    """What one worker holds of a job: ``units`` leased, the first few of them listed."""
+
+    TYPE: ClassVar[str] = "holding"
+    worker_id: str = _f(worker_id)
+    units: int = _f(count, 0)
+    listed: tuple[str, ...] = _f(_list(unit_id, MAX_HELD_LISTED), ())
+
+
+@dataclass(frozen=True)
+class FailedAttempt(Message):
+    """An attempt that ended badly (raised, lease expired, worker lost); ``final`` when it
+    failed the unit for good (and so the job)."""
+
+    TYPE: ClassVar[str] = "failed-attempt"
+    unit_id: str = _f(unit_id)
+    error: str = _f(_str(MAX_ERROR_CHARS))
+    attempts: int = _f(count, 0)
+    failures: int = _f(count, 0)
+    final: bool = _f(_bool, False)
+
+
+@dataclass(frozen=True)
 class Progress(Message):
-    """A job's progress event on ``events/<job_id>`` (docs/service.md §3, schema 1).
+    """A job's progress event on ``events/<job_id>`` (docs/service.md §3.3, schema 2).
 
     Published on every state change and at most every 0.25 s while units complete.
     ``seq`` numbers one coordinator's events for a job (a gap means events were
     dropped, which they may be: status is the truth); ``ts`` is the coordinator's wall
     clock (s since the epoch); ``workers`` the workers connected to the coordinator.
+    Schema 2 adds ``requeued`` (the job row's counter), ``holdings`` (at most
+    :data:`MAX_HOLDERS` workers, :data:`MAX_HELD_LISTED` units each; ``holders_more``
+    workers not listed), ``failed_units`` (the last :data:`MAX_FAILED_LISTED` failed
+    attempts since the coordinator started) and ``spec`` (the job's TOML, in some
+    events only). A schema-1 event decodes with those ``None``.
     """
 
     TYPE: ClassVar[str] = "progress"
@@ -489,7 +529,60 @@ class Progress(Message):
     workers: int = _f(count, 0)
     seq: int = _f(count, 0)
     ts: float = _f(_float(0, 1e12), 0.0)
-    schema: int = _f(_int(PROGRESS_SCHEMA, PROGRESS_SCHEMA), PROGRESS_SCHEMA)
+    schema: int = _f(_int(1, PROGRESS_SCHEMA), PROGRESS_SCHEMA)
+    requeued: int | None = _f(_opt(count), None)
+    holdings: tuple[Holding, ...] | None = _f(_opt(_list(_record(Holding), MAX_HOLDERS)), None)
+    holders_more: int = _f(count, 0)
+    failed_units: tuple[FailedAttempt, ...] | None = _f(
+        _opt(_list(_record(FailedAttempt), MAX_FAILED_LISTED)), None
+    )
+    spec: str | None = _f(_opt(_str(MAX_SPEC_BYTES)), None)
+
+    def __post_init__(self) -> None:
+        if self.schema < 2 and (
+            self.requeued is not None
+            or self.holdings is not None
+            or self.failed_units is not None
+            or self.spec is not None
+            or self.holders_more
+        ):
+            _fail("schema", "1 has no requeued, holdings, failed_units nor spec (schema 2 has)")
+
+
+@dataclass(frozen=True)
+class CellCount(Message):
+    """Samples persisted and failures in one cell × fidelity × controller. ``cell`` is
+    the root cell's flat index, ``cell_id`` the cell's path (``c003.2`` once refined)."""
+
+    TYPE: ClassVar[str] = "cell-count"
+    cell: int = _f(_int(0, 1 << 31))
+    cell_id: str = _f(_str(128, re.compile(r"^c[0-9]{3,}(\.[0-9]+)*$"), "a cell id (c003.2)"))
+    fidelity: str = _f(_str(16, re.compile(r"^[a-z][a-z0-9_]*$"), "a fidelity"))
+    controller: str = _f(_str(32, re.compile(r"^[A-Za-z][A-Za-z0-9_.-]*$"), "a controller"))
+    n: int = _f(count, 0)
+    failures: int = _f(count, 0)
+
+    def __post_init__(self) -> None:
+        if self.failures > self.n:
+            _fail("failures", f"{self.failures} failures in {self.n} samples")
+
+
+@dataclass(frozen=True)
+class CellsProgress(Message):
+    """The aggregator's per-cell progress on ``events/<job_id>/cells`` (docs/service.md
+    §3.4): cumulative counts of the cells whose results were persisted since its last
+    event, then a few others in turn (so a dashboard that starts late fills its map);
+    at most every 0.5 s per job. ``aggregator`` and ``seq`` number one aggregator
+    process's events for the job."""
+
+    TYPE: ClassVar[str] = "cells"
+    job_id: str = _f(job_id)
+    cells: tuple[CellCount, ...] = _f(_list(_record(CellCount), MAX_CELLS_PER_EVENT), ())
+    cells_known: int = _f(count, 0)
+    aggregator: str = _f(_str(16, re.compile(r"^[0-9a-f]{1,16}$"), "an aggregator id"), "0")
+    seq: int = _f(count, 0)
+    ts: float = _f(_float(0, 1e12), 0.0)
+    schema: int = _f(_int(1, CELLS_SCHEMA), CELLS_SCHEMA)
 
 
 def _from_obj(cls: type[T], obj: Any, prefix: str = "") -> T:

@@ -51,42 +51,133 @@ def _job(**kw: Any) -> m.JobStatus:
         units_done=0,
         samples_total=100,
         samples_done=0,
-        leased=0,
+        units_leased=0,
         created=1.0,
+    )
+    kw.setdefault(
+        "units_queued", base["units_total"] - kw.get("units_done", 0) - kw.get("units_leased", 0)
     )
     return m.JobStatus(**{**base, **kw})
 
 
-def test_todays_progress_event_is_read_and_unknown_fields_are_ignored() -> None:
+JOB = "j-0123abcd-0a0b0c"
+
+
+def test_a_schema_1_event_as_the_merged_coordinator_published_it_is_read() -> None:
+    """Written out by hand as schema 1 was published (``workers`` an int: workers
+    connected, which the dashboard once misread as holdings), not made by today's class."""
+    ev = {
+        "v": 2, "type": "progress", "job_id": JOB, "state": "running", "name": "j",
+        "reason": None, "units_total": 9, "units_queued": 4, "units_leased": 2,
+        "units_done": 3, "units_failed": 0, "units_canceled": 0, "units_skipped": 0,
+        "samples_total": 90, "samples_done": 30, "workers": 2, "seq": 7, "ts": 1.0e9,
+        "schema": 1,
+    }  # fmt: skip
+    u = progress_update(json.dumps(ev).encode())
+    assert (u.units_done, u.units_total, u.samples_done, u.leased, u.units_queued) == (
+        3, 9, 30, 2, 4,
+    )  # fmt: skip
+    # what schema 1 does not say stays unknown: the page falls back to the bound
+    assert (u.requeued, u.holdings, u.failed_units, u.spec) == (None, None, None, None)
+    with pytest.raises(m.MessageError, match="^schema: 1 has no requeued"):
+        progress_update(json.dumps({**ev, "requeued": 1}).encode())
+    with pytest.raises(m.MessageError, match="units_done"):
+        progress_update(json.dumps({**ev, "units_done": -1}).encode())
+    with pytest.raises(m.MessageError, match="^v: "):
+        progress_update(json.dumps({**ev, "v": 1}).encode())
+
+
+def test_a_schema_2_event_carries_requeues_holdings_failed_units_and_the_spec() -> None:
     ev = m.Progress(
-        job_id="j-0123abcd-0a0b0c",
+        job_id=JOB,
         state="running",
-        units_done=3,
         units_total=9,
-        samples_done=30,
-        samples_total=90,
+        units_leased=12,
+        requeued=5,
+        holdings=(
+            m.Holding(worker_id="w-a", units=11, listed=("sim/c000/lfm/pi/k00",)),
+            m.Holding(worker_id="w-b", units=1, listed=("sim/c001/lfm/pi/k01",)),
+        ),
+        holders_more=3,
+        failed_units=(
+            m.FailedAttempt(
+                unit_id="sim/c001/lfm/bpi/k01",
+                error="RuntimeError: boom",
+                attempts=2,
+                failures=2,
+                final=True,
+            ),
+        ),  # fmt: skip
+        spec="name = 'x'",
     )
     u = progress_update(ev.to_bytes())
-    assert (u.units_done, u.units_total, u.samples_done, u.leased) == (3, 9, 30, None)
-    # a newer coordinator publishing more must not break the dashboard
-    obj = {**ev.to_obj(), "some_future_field": [1, 2], "units_leased": 2, "requeued": 1}
-    u = progress_update(json.dumps(obj).encode())
-    assert (u.leased, u.requeued) == (2, 1)
-    with pytest.raises(m.MessageError, match="units_done"):
-        progress_update(json.dumps({**obj, "units_done": -1}).encode())
-    with pytest.raises(m.MessageError, match="^v: "):
-        progress_update(json.dumps({**obj, "v": 2}).encode())
+    assert u.requeued == 5 and u.holders_more == 3 and u.spec == "name = 'x'"
+    assert u.holdings == {
+        "w-a": (11, ("sim/c000/lfm/pi/k00",)),
+        "w-b": (1, ("sim/c001/lfm/pi/k01",)),
+    }
+    (f,) = u.failed_units
+    assert (f.unit_id, f.error, f.attempts, f.failures, f.final) == (
+        "sim/c001/lfm/bpi/k01", "RuntimeError: boom", 2, 2, True,
+    )  # fmt: skip
+    # a newer schema keeps these fields' meaning: its additions are ignored, not fatal
+    newer = {**ev.to_obj(), "schema": 3, "some_future_field": [1, 2]}
+    assert progress_update(json.dumps(newer).encode()).requeued == 5
+    # each listed bound is enforced
+    obj = ev.to_obj()
+    held = obj["holdings"][0]
+    for bad, field in [
+        ({**held, "listed": ["sim/k"] * (m.MAX_HELD_LISTED + 1)}, "listed"),
+        ({**held, "worker_id": "../x"}, "worker_id"),
+    ]:
+        with pytest.raises(m.MessageError, match=f"holdings\\[0\\]\\.{field}"):
+            progress_update(json.dumps({**obj, "holdings": [bad]}).encode())
+    with pytest.raises(m.MessageError, match="^holdings: more than 64"):
+        progress_update(json.dumps({**obj, "holdings": [held] * 65}).encode())
+    with pytest.raises(m.MessageError, match="^failed_units: more than 8"):
+        progress_update(json.dumps({**obj, "failed_units": obj["failed_units"] * 9}).encode())
+
+
+def test_cells_events_merge_cell_by_cell_and_a_restarted_aggregator_replaces_them() -> None:
+    from bpicert.services.web.feed import cells_update
+
+    def event(agg: str, *cells: tuple[str, str, int, int]) -> bytes:
+        return m.CellsProgress(
+            job_id=JOB,
+            aggregator=agg,
+            cells=tuple(
+                m.CellCount(
+                    cell=int(cid[1:4]), cell_id=cid, fidelity="lfm", controller=c, n=n, failures=k
+                )
+                for cid, c, n, k in cells
+            ),  # fmt: skip
+        ).to_bytes()
+
+    view = ClusterView(clock=Clock())
+    view.apply_cells(*cells_update(event("a1", ("c000", "bpi", 4, 0), ("c001", "bpi", 4, 1))))
+    view.apply_cells(*cells_update(event("a1", ("c001", "bpi", 8, 1))))
+    got = {k: (c.n, c.failures) for k, c in view.jobs[JOB].cells.items()}
+    assert got == {("c000", "lfm", "bpi"): (4, 0), ("c001", "lfm", "bpi"): (8, 1)}
+    view.apply_cells(*cells_update(event("b2", ("c000", "bpi", 6, 0))))
+    assert {k: c.n for k, c in view.jobs[JOB].cells.items()} == {("c000", "lfm", "bpi"): 6}
+    bad = json.loads(event("a1", ("c000", "bpi", 4, 0)))
+    bad["cells"][0]["failures"] = 5
+    with pytest.raises(m.MessageError, match="failures: 5 failures in 4 samples"):
+        cells_update(json.dumps(bad).encode())
+    bad["cells"][0].update(failures=0, cell_id="../c1")
+    with pytest.raises(m.MessageError, match=r"cells\[0\]\.cell_id"):
+        cells_update(json.dumps(bad).encode())
 
 
 def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
     clock = Clock()
     view = ClusterView(clock=clock)
     view.worker_seen("w1")
-    view.apply(status_update(_job(leased=3, units_done=2, samples_done=20)), from_status=True)
+    view.apply(status_update(_job(units_leased=3, units_done=2, samples_done=20)), from_status=True)
     clock.t += 1
     view.worker_gone("w1")
     # two leases ended without a result (3 -> 0 leased, one result came in): ≥ 2 re-queued
-    view.apply(status_update(_job(leased=0, units_done=3, samples_done=30)), from_status=True)
+    view.apply(status_update(_job(units_leased=0, units_done=3, samples_done=30)), from_status=True)
     (j,) = view.snapshot()["jobs"]
     assert j["requeued_at_least"] == 2
     assert j["counts"] == {"queued": 7, "leased": 0, "done": 3, "failed": 0}
@@ -95,12 +186,12 @@ def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
     )
     # new leases hide returns, never invent them: 0 -> 2 leased, 1 result
     clock.t += 1
-    view.apply(status_update(_job(leased=2, units_done=4, samples_done=40)), from_status=True)
+    view.apply(status_update(_job(units_leased=2, units_done=4, samples_done=40)), from_status=True)
     assert view.snapshot()["jobs"][0]["requeued_at_least"] == 2
     assert view.snapshot()["jobs"][0]["samples_per_s"] == pytest.approx(10.0)
     clock.t += 1
     view.apply(
-        status_update(_job(state="done", leased=0, units_done=10, samples_done=100)),
+        status_update(_job(state="done", units_leased=0, units_done=10, samples_done=100)),
         from_status=True,
     )
     j = view.snapshot()["jobs"][0]

@@ -3,13 +3,15 @@
 Everything the dashboard reads from the wire is read here, so a new coordinator event
 schema (docs/service.md) is followed by changing this module alone (docs/report.md §5):
 
-- ``events/**`` — the coordinator's progress events (pub/sub). Decoded leniently: the
-  fields of today's :class:`~bpicert.services.messages.Progress` are validated as the
-  coordinator's own decoder would, further fields are read when they are known (the
-  ones docs/report.md §5 asks for) and ignored otherwise, so a coordinator that
+- ``events/<job_id>`` — the coordinator's progress events (pub/sub, docs/service.md
+  §3.3): counts, re-queues, holdings, failed attempts, now and then the spec. Schemas
+  1 and 2 are read; the fields known here are validated as the coordinator's own
+  decoder would and anything further (a newer schema) is ignored, so a coordinator that
   publishes more never breaks the dashboard.
+- ``events/<job_id>/cells`` — the aggregator's per-cell samples and failures (§3.4),
+  merged cell by cell into the view (each event carries some cells, cumulatively).
 - ``coord/status`` — polled every ``poll`` seconds (events are advisory and dropped under
-  congestion; status is the truth, and the only source of the leased count today).
+  congestion; status is the truth).
 - liveliness ``workers/*`` and ``alive/*/*`` — workers and services present, with
   history, so the ones already up when the dashboard starts are seen too.
 
@@ -33,7 +35,7 @@ from bpicert.services import messages as m
 from bpicert.services.config import Settings
 from bpicert.services.web.view import CellProgress, ClusterView, FailedUnit, JobUpdate
 
-__all__ = ["Feed", "progress_update", "status_update"]
+__all__ = ["Feed", "cells_update", "progress_update", "status_update"]
 
 #: a progress event larger than this is dropped unread (per-cell lists included)
 MAX_EVENT_BYTES = m.MAX_CONTROL_BYTES
@@ -50,108 +52,86 @@ def status_update(s: m.JobStatus) -> JobUpdate:
         units_done=s.units_done,
         samples_total=s.samples_total,
         samples_done=s.samples_done,
-        leased=s.leased,
+        leased=s.units_leased,
+        units_queued=s.units_queued,
+        units_failed=s.units_failed,
         created=s.created,
         certificate=s.certificate,
     )
 
 
-def _int(obj: dict[str, Any], name: str) -> int | None:
-    v = obj.get(name)
-    return v if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 1 << 53 else None
-
-
-def _holdings(v: Any) -> dict[str, tuple[str, ...]] | None:
-    if not isinstance(v, dict) or len(v) > 10_000:
-        return None
-    out = {}
-    for w, units in v.items():
-        m.worker_id("workers key", w)
-        if not isinstance(units, list) or len(units) > 1024:
-            return None
-        out[w] = tuple(m.unit_id("workers[]", u) for u in units)
-    return out
-
-
-def _failed(v: Any) -> tuple[FailedUnit, ...] | None:
-    if not isinstance(v, list) or len(v) > 1024:
-        return None
-    out = []
-    for f in v:
-        if not isinstance(f, dict):
-            return None
-        err = f.get("error")
-        out.append(
-            FailedUnit(
-                unit_id=m.unit_id("failed_units[].unit_id", f.get("unit_id")),
-                error=str(err)[: m.MAX_ERROR_CHARS] if err is not None else "",
-                attempts=_int(f, "attempts"),
-                failures=_int(f, "failures"),
-                final=f.get("final") if isinstance(f.get("final"), bool) else None,
-            )
-        )
-    return tuple(out)
-
-
-def _cells(v: Any) -> tuple[CellProgress, ...] | None:
-    if not isinstance(v, list) or len(v) > 200_000:
-        return None
-    out = []
-    for c in v:
-        if not isinstance(c, dict):
-            return None
-        cell, n, k = _int(c, "cell"), _int(c, "n"), _int(c, "failures")
-        fid, ctrl = c.get("fidelity"), c.get("controller")
-        if cell is None or n is None or k is None or k > n:
-            return None
-        if not isinstance(fid, str) or not isinstance(ctrl, str):
-            return None
-        out.append(CellProgress(cell, fid[:16], ctrl[:16], n, k))
-    return tuple(out)
-
-
-def progress_update(data: bytes) -> JobUpdate:
-    """A progress event as the view's record.
-
-    Raises
-    ------
-    MessageError
-        When the event is not a version-1 progress event or a known field is malformed.
-    """
+def _load(data: bytes, kind: type[m.Message]) -> dict[str, Any]:
+    """The JSON object of an event of ``kind``, its envelope checked."""
     if len(data) > MAX_EVENT_BYTES:
         raise m.MessageError("message", f"{len(data)} bytes exceeds {MAX_EVENT_BYTES}")
     try:
         obj = json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise m.MessageError("message", f"not JSON ({str(exc)[:80]})") from None
-    if not isinstance(obj, dict) or obj.get("type") != m.Progress.TYPE:
-        raise m.MessageError("type", "not a progress event")
+    if not isinstance(obj, dict) or obj.get("type") != kind.TYPE:
+        raise m.MessageError("type", f"not a {kind.TYPE} event")
     if obj.get("v") != m.VERSION:
         raise m.MessageError("v", f"version {obj.get('v')!r}, this dashboard reads {m.VERSION}")
-    known = {f for f in m.Progress.__dataclass_fields__}
-    base = m.decode(
-        json.dumps({k: v for k, v in obj.items() if k in known or k in ("v", "type")}).encode(),
-        m.Progress,
-    )
-    spec = obj.get("spec")
+    return obj
+
+
+def _decode_known(obj: dict[str, Any], kind: type[m.Message], newest: int) -> Any:
+    """Validate the fields this dashboard knows as the publisher's own decoder would; a
+    newer schema keeps their names and meaning (docs/service.md §3.3), so its further
+    fields are ignored and it is read as the newest schema known here."""
+    known = set(kind.__dataclass_fields__) | {"v", "type"}
+    pruned = {k: v for k, v in obj.items() if k in known}
+    schema = pruned.get("schema")
+    if isinstance(schema, int) and not isinstance(schema, bool) and schema > newest:
+        pruned["schema"] = newest
+    return m.decode(json.dumps(pruned).encode(), kind)
+
+
+def progress_update(data: bytes) -> JobUpdate:
+    """A coordinator's progress event (schema 1 or 2; newer read as 2) as the view's record.
+
+    Raises
+    ------
+    MessageError
+        When the event is not a progress event of this wire version or a known field is
+        malformed.
+    """
+    ev: m.Progress = _decode_known(_load(data, m.Progress), m.Progress, m.PROGRESS_SCHEMA)
     return JobUpdate(
-        job_id=base.job_id,
-        state=base.state,
-        units_total=base.units_total,
-        units_done=base.units_done,
-        samples_total=base.samples_total,
-        samples_done=base.samples_done,
-        reason=base.reason,
-        name=obj["name"][:256] if isinstance(obj.get("name"), str) else None,
-        leased=_int(obj, "units_leased"),
-        units_queued=_int(obj, "units_queued"),
-        units_failed=_int(obj, "units_failed"),
-        requeued=_int(obj, "requeued"),
-        holdings=_holdings(obj["workers"]) if "workers" in obj else None,
-        failed_units=_failed(obj["failed_units"]) if "failed_units" in obj else None,
-        cells=_cells(obj["cells"]) if "cells" in obj else None,
-        spec=spec if isinstance(spec, str) and len(spec) <= m.MAX_SPEC_BYTES else None,
+        job_id=ev.job_id,
+        state=ev.state,
+        units_total=ev.units_total,
+        units_done=ev.units_done,
+        samples_total=ev.samples_total,
+        samples_done=ev.samples_done,
+        reason=ev.reason,
+        name=ev.name or None,
+        leased=ev.units_leased,
+        units_queued=ev.units_queued,
+        units_failed=ev.units_failed,
+        requeued=ev.requeued,
+        holdings=None
+        if ev.holdings is None
+        else {h.worker_id: (h.units, h.listed) for h in ev.holdings},
+        holders_more=ev.holders_more,
+        failed_units=None
+        if ev.failed_units is None
+        else tuple(
+            FailedUnit(f.unit_id, f.error, f.attempts, f.failures, f.final) for f in ev.failed_units
+        ),
+        spec=ev.spec,
     )
+
+
+def cells_update(data: bytes) -> tuple[str, str, tuple[CellProgress, ...]]:
+    """An aggregator's per-cell event: (job id, aggregator id, the cells it carries)."""
+    ev: m.CellsProgress = _decode_known(
+        _load(data, m.CellsProgress), m.CellsProgress, m.CELLS_SCHEMA
+    )
+    cells = tuple(
+        CellProgress(c.cell, c.fidelity, c.controller, c.n, c.failures, c.cell_id) for c in ev.cells
+    )
+    return ev.job_id, ev.aggregator, cells
 
 
 class Feed:
@@ -182,12 +162,16 @@ class Feed:
         except RuntimeError:
             pass  # loop closed: the dashboard is shutting down
 
-    def _event(self, data: bytes) -> None:
+    def _event(self, key: str, data: bytes) -> None:
+        kind = m.CellsProgress.TYPE if key.endswith("/cells") else m.Progress.TYPE
         try:
-            self.view.apply(progress_update(data), from_status=False)
+            if kind == m.CellsProgress.TYPE:
+                self.view.apply_cells(*cells_update(data))
+            else:
+                self.view.apply(progress_update(data), from_status=False)
         except m.MessageError as exc:
             self.errors += 1
-            self.view.status_failed(f"bad progress event ({exc})")
+            self.view.status_failed(f"bad {kind} event ({exc})")
 
     def _token(self, key: str, present: bool) -> None:
         rest = key.removeprefix(self.keys.prefix + "/").split("/")
@@ -209,7 +193,7 @@ class Feed:
         payload = sample.payload
         if len(payload) > MAX_EVENT_BYTES:
             return
-        self._hand(self._event, payload.to_bytes())
+        self._hand(self._event, str(sample.key_expr), payload.to_bytes())
 
     def _on_liveliness(self, sample: Any) -> None:
         import zenoh

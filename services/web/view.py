@@ -4,8 +4,10 @@
 normalised records :mod:`bpicert.services.web.feed` makes out of the wire messages
 (:class:`JobUpdate`, worker presence). It keeps what a single snapshot cannot give:
 samples/s and ETA (a sliding window over the samples done), the workers that left, a
-short activity log, and — while the coordinator does not publish it — a lower bound on
-the units re-queued, from consecutive status snapshots (docs/report.md §5):
+short activity log, the per-cell counts merged from the aggregator's events (each
+carries some cells), and — for a coordinator of progress schema 1, which does not
+publish the re-queue counter — a lower bound on the units re-queued, from consecutive
+status snapshots (docs/report.md §5):
 
     leased_after = leased_before + new_leases − results − returned
     ⇒ returned ≥ leased_before − leased_after − results,
@@ -48,6 +50,12 @@ class CellProgress:
     controller: str
     n: int
     failures: int
+    #: the cell's path (``c003.2`` once refined); empty means the root cell ``cell``
+    cell_id: str = ""
+
+    @property
+    def key(self) -> tuple[str, str, str]:
+        return (self.cell_id or f"c{self.cell:03d}", self.fidelity, self.controller)
 
 
 @dataclass(frozen=True)
@@ -65,13 +73,14 @@ class JobUpdate:
     leased: int | None = None
     certificate: str | None = None
     created: float | None = None
-    #: fields today's coordinator does not publish (docs/report.md §5)
     units_queued: int | None = None
     units_failed: int | None = None
+    #: progress schema 2 (docs/service.md §3.3); None from a schema-1 coordinator
     requeued: int | None = None
-    holdings: dict[str, tuple[str, ...]] | None = None
+    #: worker id -> (units it holds, the first few of them)
+    holdings: dict[str, tuple[int, tuple[str, ...]]] | None = None
+    holders_more: int = 0
     failed_units: tuple[FailedUnit, ...] | None = None
-    cells: tuple[CellProgress, ...] | None = None
     spec: str | None = None
 
 
@@ -94,9 +103,12 @@ class _Job:
     finished_at: float | None = None
     requeued: int | None = None
     requeued_min: int = 0
-    holdings: dict[str, tuple[str, ...]] | None = None
+    holdings: dict[str, tuple[int, tuple[str, ...]]] | None = None
+    holders_more: int = 0
     failed_units: tuple[FailedUnit, ...] | None = None
-    cells: tuple[CellProgress, ...] | None = None
+    #: (cell id, fidelity, controller) -> counts, from one aggregator process
+    cells: dict[tuple[str, str, str], CellProgress] | None = None
+    cells_from: str | None = None
     spec: Any = None
     history: deque[tuple[float, int]] = field(default_factory=lambda: deque(maxlen=512))
     last_status: tuple[int, int] | None = None  # (leased, units_done) of the last poll
@@ -162,11 +174,12 @@ class ClusterView:
             "requeued",
             "holdings",
             "failed_units",
-            "cells",
         ):
             value = getattr(u, name)
             if value is not None:
                 setattr(j, name, value)
+        if u.holdings is not None:
+            j.holders_more = u.holders_more
         if u.spec is not None and j.spec is None:
             j.spec = _parse_spec(u.spec)
         if not j.history or j.history[-1][1] != u.samples_done:
@@ -186,6 +199,18 @@ class ClusterView:
                         f"(leased {leased0} → {u.leased}, done {done0} → {u.units_done})"
                     )
             j.last_status = (u.leased, u.units_done)
+
+    def apply_cells(self, job_id: str, aggregator: str, cells: tuple[CellProgress, ...]) -> None:
+        """Merge an aggregator's per-cell event: its counts are cumulative, so each cell's
+        latest replaces what was known; a restarted aggregator (another id) recounted
+        from its log, and its counts replace the old process's."""
+        j = self.jobs.get(job_id)
+        if j is None:  # before the job's first status answer or progress event
+            j = self.jobs[job_id] = _Job(job_id=job_id, first_seen=self.clock())
+        if j.cells is None or j.cells_from != aggregator:
+            j.cells, j.cells_from = {}, aggregator
+        for c in cells:
+            j.cells[c.key] = c
 
     def worker_seen(self, worker_id: str) -> None:
         now = self.clock()
@@ -268,15 +293,16 @@ class ClusterView:
         bounds = {c.index: c.bounds for c in cells_of(spec)}
         level = 1.0 - spec.delta_cell
         out = []
-        for c in j.cells:
+        for c in sorted(j.cells.values(), key=lambda c: (c.fidelity, c.controller, c.key)):
             b = []
-            for name, lo, hi in bounds.get(c.cell, ()):
+            for name, lo, hi in _cell_bounds(spec, c, bounds):
                 f, _ = field_factor(name)
                 b.append([lo / f, hi / f])
             lo, hi = clopper_pearson(c.failures, c.n, level)
             out.append(
                 {
                     "cell": c.cell,
+                    "cell_id": c.key[0],
                     "fidelity": c.fidelity,
                     "controller": c.controller,
                     "b": b,
@@ -316,7 +342,8 @@ class ClusterView:
                     "requeued_at_least": j.requeued_min,
                     "holdings": None
                     if j.holdings is None
-                    else {k: list(v) for k, v in j.holdings.items()},
+                    else {w: {"units": n, "listed": list(v)} for w, (n, v) in j.holdings.items()},
+                    "holders_more": j.holders_more,
                     "failed_units": None
                     if j.failed_units is None
                     else [vars(f) for f in j.failed_units],
@@ -327,8 +354,13 @@ class ClusterView:
             )
         holds: dict[str, list[str]] = {}
         for j in self.jobs.values():
-            for w, units in (j.holdings or {}).items():
-                holds.setdefault(w, []).extend(f"{j.job_id}:{u}" for u in units)
+            if j.state in FINAL:
+                continue
+            for w, (n, units) in (j.holdings or {}).items():
+                mine = holds.setdefault(w, [])
+                mine.extend(f"{j.job_id}:{u}" for u in units)
+                if n > len(units):
+                    mine.append(f"… {n - len(units)} more of {j.job_id}")
         workers = [
             {
                 "worker_id": w.worker_id,
@@ -351,6 +383,18 @@ class ClusterView:
             "workers_connected": sum(1 for w in self.workers.values() if w.gone is None),
             "log": [{"t": t, "text": s} for t, s in reversed(self.log)],
         }
+
+
+def _cell_bounds(spec: Any, c: CellProgress, roots: dict[int, Any]) -> Any:
+    """A cell's bounds: a root cell's from the grid, a refined one's from the tree."""
+    if "." not in c.cell_id:
+        return roots.get(c.cell, ())
+    from bpicert.shared.mc.sampling import tree_of
+
+    try:
+        return tree_of(spec).cell(c.cell_id).bounds
+    except (KeyError, ValueError, IndexError):
+        return ()
 
 
 def _parse_spec(text: str) -> Any:

@@ -94,7 +94,8 @@
         }),
         onEnter: (cell, ev) => BP.tip(ev, (el) => {
           const c = cell.c;
-          h("div", { class: "tip-title" }, el, `cell ${c.cell} · ${up(c.fidelity)} × ${up(c.controller)}`);
+          const name = c.cell_id && c.cell_id.includes(".") ? c.cell_id : String(c.cell);
+          h("div", { class: "tip-title" }, el, `cell ${name} · ${up(c.fidelity)} × ${up(c.controller)}`);
           BP.kv(el, [
             ...c.axes.map((a, d) => [a, a, `${fmt(c.b[d][0])} – ${fmt(c.b[d][1])}${c.units[d] ? " " + c.units[d] : ""}`]),
             ["n", "samples done", `${c.n} of ${c.needed} (${c.n_required} needed to certify)`],
@@ -130,17 +131,18 @@
     if (j.failed_units === null) {
       h("p", { class: "hint", id: "failed-units" }, jobEl, j.reason
         ? `The job says: ${j.reason}`
-        : "This coordinator does not publish failed units yet (docs/report.md §5).");
+        : "This coordinator (progress schema 1) does not publish failed units (docs/report.md §5).");
     } else if (!j.failed_units.length) {
       h("p", { class: "hint", id: "failed-units" }, jobEl, "None.");
     } else {
-      BP.table(jobEl, ["unit", "attempts", "failures", "error"],
-        j.failed_units.map((f) => [f.unit_id, f.attempts ?? "—", f.failures ?? "—", f.error]), "grid failed");
+      BP.table(jobEl, ["unit", "attempts", "failures", "then", "error"],
+        j.failed_units.map((f) => [f.unit_id, f.attempts ?? "—", f.failures ?? "—",
+          f.final === null || f.final === undefined ? "—" : f.final ? "failed the job" : "re-queued", f.error]), "grid failed");
     }
     h("h3", {}, jobEl, "Cells: samples done of those needed, failures, bound vs ε");
     if (j.cells) liveMap(jobEl, j);
     else h("p", { class: "hint", id: "cells" }, jobEl, j.state === "running"
-      ? "This coordinator does not publish per-cell progress yet (docs/report.md §5)."
+      ? "No per-cell progress yet (the aggregator publishes it as results are persisted; the map needs the spec, which the coordinator sends every 10 s)."
       : j.report ? "Finished: see its report." : "No per-cell progress published.");
   }
 
