@@ -43,6 +43,7 @@ class _Job:
     cursor: int = 0
     last: float = float("-inf")
     seq: int = 0
+    closing: bool = False
 
 
 def _key(unit_id: str) -> tuple[Key, int] | None:
@@ -91,14 +92,23 @@ class CellTally:
                 job.dirty[key] = None
 
     def drop(self, job_id: str) -> None:
+        """The job is closed: its last changes go out with the next :meth:`due`, then
+        it is forgotten."""
         with self.lock:
-            self.jobs.pop(job_id, None)
+            job = self.jobs.get(job_id)
+            if job is not None:
+                job.closing = True
 
     def due(self, now: float, wall: float) -> Iterator[m.CellsProgress]:
         """The events due at monotonic time ``now`` (``wall``: the clock they carry)."""
         with self.lock:
             out = []
-            for job_id, job in self.jobs.items():
+            for job_id, job in list(self.jobs.items()):
+                if job.closing:
+                    if job.dirty:
+                        out.append(self._event(job_id, job, now, wall))
+                    del self.jobs[job_id]
+                    continue
                 wait = EVERY_S if job.dirty else IDLE_S
                 if not job.order or now - job.last < wait:
                     continue

@@ -357,26 +357,51 @@ def test_the_dashboard_follows_a_job_through_a_sigkilled_worker(
     )
     procs.procs["worker-0"].send_signal(signal.SIGKILL)
     procs.procs["worker-0"].wait(10)
-    # the dashboard sees the worker go and its unit come back to the queue
+    # the dashboard sees the worker go and its units come back to the queue, counted by
+    # the coordinator (a plain number, not the "≥ N" bound made from status snapshots)
     wait_page(
         p,
-        "(id) => document.querySelector(`tr[data-job='${id}'] td[data-k=requeued]`)"
-        "?.textContent.startsWith('≥')",
+        "(id) => /^[1-9][0-9]*$/.test(document.querySelector("
+        "`tr[data-job='${id}'] td[data-k=requeued]`)?.textContent || '')",
         j,
         timeout=30,
     )
-    assert cell(p, j, "leased") == "0" and int(cell(p, j, "requeued").split()[-1]) >= 1
+    assert cell(p, j, "leased") == "0"
     assert int(cell(p, j, "queued")) == reply.n_units - int(cell(p, j, "done"))
     log = p.locator("#log").inner_text()
     assert "gone (the coordinator re-queues what it held)" in log
-    assert "back in the queue after worker" in log
     assert p.locator("#workers-connected").inner_text() == "0 connected"
     page.screenshot("dashboard-killed-worker", full_page=True)
     # a replacement finishes the job; the counts end at the job's totals
     cluster.worker(1)
     wait_page(p, STATE_IS, [j, "done"])
     check_totals(p, reply)
-    assert int(cell(p, j, "requeued").split()[-1]) >= 1
+    # re-queues: the coordinator's log line per unit put back (an independent record of
+    # the same transitions), all of them the killed worker's
+    back = [
+        e for e in procs.events("coordinator") if e["event"] == "unit-requeued" and e["job_id"] == j
+    ]
+    assert back and len({e["worker_id"] for e in back}) == 1, back
+    assert cell(p, j, "requeued") == str(len(back))
+    # the live map's last counts, from the aggregator, equal the certificate's regions
+    import pyarrow.parquet as pq
+
+    regions = pq.read_table(Path(cluster.status(j).certificate) / "regions.parquet")
+    want = {
+        (r["cell"], r["fidelity"], r["controller"]): (r["n"], r["failures"])
+        for r in regions.select(["cell", "fidelity", "controller", "n", "failures"]).to_pylist()
+    }
+    deadline = time.monotonic() + 10
+    while True:
+        (job,) = [x for x in get_json(url + "api/state")["jobs"] if x["job_id"] == j]
+        got = {
+            (c["cell"], c["fidelity"], c["controller"]): (c["n"], c["k"])
+            for c in job["cells"] or ()
+        }
+        if got == want or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert got == want
     page.screenshot("dashboard-killed-worker-done", full_page=True)
     assert page.errors == []
 
@@ -547,9 +572,10 @@ def test_bpicert_dashboard_on_dashboard_credentials_behind_the_secure_router(
 def test_the_dashboard_shows_what_a_richer_progress_event_carries(
     cluster: Any, procs: Any, page: Any
 ) -> None:
-    """The fields docs/report.md §5 asks the coordinator for, published by this test in
-    the coordinator's place: exact counts and re-queues, holdings, failed units with their
-    errors, and the live cell map with samples done / needed, failures and bound vs ε."""
+    """Schema-2 progress and a cells event, published by this test in the coordinator's
+    and the aggregator's place with values no real job would give: exact counts and
+    re-queues, holdings, failed units with their errors, and the live cell map with
+    samples done / needed, failures and bound vs ε."""
     import threading
 
     from scipy.stats import beta
@@ -567,34 +593,47 @@ def test_the_dashboard_shows_what_a_richer_progress_event_carries(
         {"cell": 0, "fidelity": "lfm", "controller": "pi", "n": 0, "failures": 0},
         {"cell": 1, "fidelity": "lfm", "controller": "pi", "n": 8, "failures": 3},
     ]
-    event = {
-        **m.Progress(
-            job_id=job_id,
-            state="running",
-            units_done=4,
-            units_total=9,
-            samples_done=20,
-            samples_total=32,
-        ).to_obj(),
-        "name": "smoke",
-        "units_leased": 2,
-        "units_queued": 2,
-        "units_failed": 1,
-        "requeued": 3,
-        "workers": {"w-a": ["sim/c000/lfm/pi/k00", "sim/c001/lfm/pi/k01"]},
-        "failed_units": [
-            {"unit_id": "sim/c001/lfm/bpi/k01", "error": "RuntimeError: boom", "attempts": 3}
-        ],
-        "cells": cells,
-        "spec": spec_text,
-    }
+    event = m.Progress(
+        job_id=job_id,
+        name="smoke",
+        state="running",
+        units_done=4,
+        units_total=9,
+        units_leased=2,
+        units_queued=2,
+        units_failed=1,
+        samples_done=20,
+        samples_total=32,
+        requeued=3,
+        holdings=(
+            m.Holding(
+                worker_id="w-a", units=2, listed=("sim/c000/lfm/pi/k00", "sim/c001/lfm/pi/k01")
+            ),
+        ),
+        failed_units=(
+            m.FailedAttempt(
+                unit_id="sim/c001/lfm/bpi/k01",
+                error="RuntimeError: boom",
+                attempts=3,
+                failures=3,
+                final=True,
+            ),
+        ),  # fmt: skip
+        spec=spec_text,
+    ).to_bytes()
+    cells_event = m.CellsProgress(
+        job_id=job_id,
+        aggregator="a1",
+        cells=tuple(m.CellCount(cell_id=f"c{c['cell']:03d}", **c) for c in cells),
+    ).to_bytes()
     session = cluster.session
     token = session.liveliness().declare_token(cluster.keys.worker_token("w-a"))
     stop = threading.Event()
 
     def publish() -> None:
         while not stop.is_set():
-            session.put(cluster.keys.events(job_id), json.dumps(event).encode())
+            session.put(cluster.keys.events(job_id), event)
+            session.put(cluster.keys.cell_events(job_id), cells_event)
             stop.wait(0.2)
 
     pub = threading.Thread(target=publish)
