@@ -687,3 +687,46 @@ def tip_rows_of(page: Any) -> tuple[str, dict[str, str]]:
         tr.get_attribute("data-k"): tr.locator("td").inner_text() for tr in tip.locator("tr").all()
     }
     return tip.locator(".tip-title").inner_text(), rows
+
+
+def test_the_aggregator_tally_counts_fresh_results_once_and_bounds_each_event() -> None:
+    """services/cell_tally.py without a network: counts per cell from the ``passed``
+    column, only the fresh units of a message, at most one event per job every
+    ``EVERY_S``, changed cells first and ``REFRESH`` others in turn, the last changes of a
+    closed job flushed once."""
+    import numpy as np
+
+    from bpicert.services.cell_tally import EVERY_S, IDLE_S, REFRESH, CellTally
+
+    t = CellTally("ab12")
+    passed = np.array([True, False, True, True, False, False])
+    units = [("sim/c000/lfm/bpi/k00", 2), ("sim/c001.2/lfm/pi/k00", 3), ("lmi/b00", 0),
+             ("sim/c000/lfm/bpi/k01", 1)]  # fmt: skip
+    t.add(JOB, units, passed, fresh={u for u, _ in units} - {"sim/c000/lfm/bpi/k01"})
+    (ev,) = t.due(100.0, 1.0)
+    got = {(c.cell, c.cell_id, c.controller): (c.n, c.failures) for c in ev.cells}
+    assert got == {(0, "c000", "bpi"): (2, 1), (1, "c001.2", "pi"): (3, 1)}
+    assert list(t.due(100.0 + EVERY_S / 2, 1.0)) == []  # rate-limited
+    assert list(t.due(100.0 + EVERY_S, 1.0)) == []  # nothing changed: idle cadence
+    (idle,) = t.due(100.0 + IDLE_S, 1.0)
+    assert len(idle.cells) == 2 and idle.seq == 2
+    # many cells: one event carries the changed ones and REFRESH others, never all
+    many = [(f"sim/c{i:03d}/lfm/bpi/k00", 1) for i in range(3 * REFRESH)]
+    t.add(JOB, many, np.ones(len(many), bool), fresh={u for u, _ in many})
+    (ev,) = t.due(200.0, 1.0)
+    # (c000 × BPI was known already: counted on, not added)
+    assert len(ev.cells) == len(many) + 1 and ev.cells_known == len(many) + 1
+    assert (ev.cells[0].cell_id, ev.cells[0].n, ev.cells[0].failures) == ("c000", 3, 1)
+    t.add(JOB, many[:1], np.zeros(1, bool), fresh={many[0][0]})
+    (ev,) = t.due(200.0 + EVERY_S, 1.0)
+    assert (ev.cells[0].cell_id, ev.cells[0].failures) == ("c000", 2)
+    assert len(ev.cells) == 1 + REFRESH  # the changed cell, then REFRESH others in turn
+    t.add(JOB, many[1:2], np.zeros(1, bool), fresh={many[1][0]})
+    t.drop(JOB)
+    (last,) = t.due(200.0 + EVERY_S + 0.01, 1.0)  # closing: flushed at once, then gone
+    assert any(c.cell_id == "c001" and c.failures == 1 for c in last.cells)
+    assert list(t.due(1000.0, 1.0)) == [] and t.jobs == {}
+    # what it publishes decodes as the dashboard reads it
+    from bpicert.services.web.feed import cells_update
+
+    assert cells_update(last.to_bytes())[0] == JOB
