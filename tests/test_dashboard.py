@@ -51,42 +51,133 @@ def _job(**kw: Any) -> m.JobStatus:
         units_done=0,
         samples_total=100,
         samples_done=0,
-        leased=0,
+        units_leased=0,
         created=1.0,
+    )
+    kw.setdefault(
+        "units_queued", base["units_total"] - kw.get("units_done", 0) - kw.get("units_leased", 0)
     )
     return m.JobStatus(**{**base, **kw})
 
 
-def test_todays_progress_event_is_read_and_unknown_fields_are_ignored() -> None:
+JOB = "j-0123abcd-0a0b0c"
+
+
+def test_a_schema_1_event_as_the_merged_coordinator_published_it_is_read() -> None:
+    """Written out by hand as schema 1 was published (``workers`` an int: workers
+    connected, which the dashboard once misread as holdings), not made by today's class."""
+    ev = {
+        "v": 2, "type": "progress", "job_id": JOB, "state": "running", "name": "j",
+        "reason": None, "units_total": 9, "units_queued": 4, "units_leased": 2,
+        "units_done": 3, "units_failed": 0, "units_canceled": 0, "units_skipped": 0,
+        "samples_total": 90, "samples_done": 30, "workers": 2, "seq": 7, "ts": 1.0e9,
+        "schema": 1,
+    }  # fmt: skip
+    u = progress_update(json.dumps(ev).encode())
+    assert (u.units_done, u.units_total, u.samples_done, u.leased, u.units_queued) == (
+        3, 9, 30, 2, 4,
+    )  # fmt: skip
+    # what schema 1 does not say stays unknown: the page falls back to the bound
+    assert (u.requeued, u.holdings, u.failed_units, u.spec) == (None, None, None, None)
+    with pytest.raises(m.MessageError, match="^schema: 1 has no requeued"):
+        progress_update(json.dumps({**ev, "requeued": 1}).encode())
+    with pytest.raises(m.MessageError, match="units_done"):
+        progress_update(json.dumps({**ev, "units_done": -1}).encode())
+    with pytest.raises(m.MessageError, match="^v: "):
+        progress_update(json.dumps({**ev, "v": 1}).encode())
+
+
+def test_a_schema_2_event_carries_requeues_holdings_failed_units_and_the_spec() -> None:
     ev = m.Progress(
-        job_id="j-0123abcd-0a0b0c",
+        job_id=JOB,
         state="running",
-        units_done=3,
         units_total=9,
-        samples_done=30,
-        samples_total=90,
+        units_leased=12,
+        requeued=5,
+        holdings=(
+            m.Holding(worker_id="w-a", units=11, listed=("sim/c000/lfm/pi/k00",)),
+            m.Holding(worker_id="w-b", units=1, listed=("sim/c001/lfm/pi/k01",)),
+        ),
+        holders_more=3,
+        failed_units=(
+            m.FailedAttempt(
+                unit_id="sim/c001/lfm/bpi/k01",
+                error="RuntimeError: boom",
+                attempts=2,
+                failures=2,
+                final=True,
+            ),
+        ),  # fmt: skip
+        spec="name = 'x'",
     )
     u = progress_update(ev.to_bytes())
-    assert (u.units_done, u.units_total, u.samples_done, u.leased) == (3, 9, 30, None)
-    # a newer coordinator publishing more must not break the dashboard
-    obj = {**ev.to_obj(), "some_future_field": [1, 2], "units_leased": 2, "requeued": 1}
-    u = progress_update(json.dumps(obj).encode())
-    assert (u.leased, u.requeued) == (2, 1)
-    with pytest.raises(m.MessageError, match="units_done"):
-        progress_update(json.dumps({**obj, "units_done": -1}).encode())
-    with pytest.raises(m.MessageError, match="^v: "):
-        progress_update(json.dumps({**obj, "v": 2}).encode())
+    assert u.requeued == 5 and u.holders_more == 3 and u.spec == "name = 'x'"
+    assert u.holdings == {
+        "w-a": (11, ("sim/c000/lfm/pi/k00",)),
+        "w-b": (1, ("sim/c001/lfm/pi/k01",)),
+    }
+    (f,) = u.failed_units
+    assert (f.unit_id, f.error, f.attempts, f.failures, f.final) == (
+        "sim/c001/lfm/bpi/k01", "RuntimeError: boom", 2, 2, True,
+    )  # fmt: skip
+    # a newer schema keeps these fields' meaning: its additions are ignored, not fatal
+    newer = {**ev.to_obj(), "schema": 3, "some_future_field": [1, 2]}
+    assert progress_update(json.dumps(newer).encode()).requeued == 5
+    # each listed bound is enforced
+    obj = ev.to_obj()
+    held = obj["holdings"][0]
+    for bad, field in [
+        ({**held, "listed": ["sim/k"] * (m.MAX_HELD_LISTED + 1)}, "listed"),
+        ({**held, "worker_id": "../x"}, "worker_id"),
+    ]:
+        with pytest.raises(m.MessageError, match=f"holdings\\[0\\]\\.{field}"):
+            progress_update(json.dumps({**obj, "holdings": [bad]}).encode())
+    with pytest.raises(m.MessageError, match="^holdings: more than 64"):
+        progress_update(json.dumps({**obj, "holdings": [held] * 65}).encode())
+    with pytest.raises(m.MessageError, match="^failed_units: more than 8"):
+        progress_update(json.dumps({**obj, "failed_units": obj["failed_units"] * 9}).encode())
+
+
+def test_cells_events_merge_cell_by_cell_and_a_restarted_aggregator_replaces_them() -> None:
+    from bpicert.services.web.feed import cells_update
+
+    def event(agg: str, *cells: tuple[str, str, int, int]) -> bytes:
+        return m.CellsProgress(
+            job_id=JOB,
+            aggregator=agg,
+            cells=tuple(
+                m.CellCount(
+                    cell=int(cid[1:4]), cell_id=cid, fidelity="lfm", controller=c, n=n, failures=k
+                )
+                for cid, c, n, k in cells
+            ),  # fmt: skip
+        ).to_bytes()
+
+    view = ClusterView(clock=Clock())
+    view.apply_cells(*cells_update(event("a1", ("c000", "bpi", 4, 0), ("c001", "bpi", 4, 1))))
+    view.apply_cells(*cells_update(event("a1", ("c001", "bpi", 8, 1))))
+    got = {k: (c.n, c.failures) for k, c in view.jobs[JOB].cells.items()}
+    assert got == {("c000", "lfm", "bpi"): (4, 0), ("c001", "lfm", "bpi"): (8, 1)}
+    view.apply_cells(*cells_update(event("b2", ("c000", "bpi", 6, 0))))
+    assert {k: c.n for k, c in view.jobs[JOB].cells.items()} == {("c000", "lfm", "bpi"): 6}
+    bad = json.loads(event("a1", ("c000", "bpi", 4, 0)))
+    bad["cells"][0]["failures"] = 5
+    with pytest.raises(m.MessageError, match="failures: 5 failures in 4 samples"):
+        cells_update(json.dumps(bad).encode())
+    bad["cells"][0].update(failures=0, cell_id="../c1")
+    with pytest.raises(m.MessageError, match=r"cells\[0\]\.cell_id"):
+        cells_update(json.dumps(bad).encode())
 
 
 def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
     clock = Clock()
     view = ClusterView(clock=clock)
     view.worker_seen("w1")
-    view.apply(status_update(_job(leased=3, units_done=2, samples_done=20)), from_status=True)
+    view.apply(status_update(_job(units_leased=3, units_done=2, samples_done=20)), from_status=True)
     clock.t += 1
     view.worker_gone("w1")
     # two leases ended without a result (3 -> 0 leased, one result came in): ≥ 2 re-queued
-    view.apply(status_update(_job(leased=0, units_done=3, samples_done=30)), from_status=True)
+    view.apply(status_update(_job(units_leased=0, units_done=3, samples_done=30)), from_status=True)
     (j,) = view.snapshot()["jobs"]
     assert j["requeued_at_least"] == 2
     assert j["counts"] == {"queued": 7, "leased": 0, "done": 3, "failed": 0}
@@ -95,12 +186,12 @@ def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
     )
     # new leases hide returns, never invent them: 0 -> 2 leased, 1 result
     clock.t += 1
-    view.apply(status_update(_job(leased=2, units_done=4, samples_done=40)), from_status=True)
+    view.apply(status_update(_job(units_leased=2, units_done=4, samples_done=40)), from_status=True)
     assert view.snapshot()["jobs"][0]["requeued_at_least"] == 2
     assert view.snapshot()["jobs"][0]["samples_per_s"] == pytest.approx(10.0)
     clock.t += 1
     view.apply(
-        status_update(_job(state="done", leased=0, units_done=10, samples_done=100)),
+        status_update(_job(state="done", units_leased=0, units_done=10, samples_done=100)),
         from_status=True,
     )
     j = view.snapshot()["jobs"][0]
@@ -266,26 +357,51 @@ def test_the_dashboard_follows_a_job_through_a_sigkilled_worker(
     )
     procs.procs["worker-0"].send_signal(signal.SIGKILL)
     procs.procs["worker-0"].wait(10)
-    # the dashboard sees the worker go and its unit come back to the queue
+    # the dashboard sees the worker go and its units come back to the queue, counted by
+    # the coordinator (a plain number, not the "≥ N" bound made from status snapshots)
     wait_page(
         p,
-        "(id) => document.querySelector(`tr[data-job='${id}'] td[data-k=requeued]`)"
-        "?.textContent.startsWith('≥')",
+        "(id) => /^[1-9][0-9]*$/.test(document.querySelector("
+        "`tr[data-job='${id}'] td[data-k=requeued]`)?.textContent || '')",
         j,
         timeout=30,
     )
-    assert cell(p, j, "leased") == "0" and int(cell(p, j, "requeued").split()[-1]) >= 1
+    assert cell(p, j, "leased") == "0"
     assert int(cell(p, j, "queued")) == reply.n_units - int(cell(p, j, "done"))
     log = p.locator("#log").inner_text()
     assert "gone (the coordinator re-queues what it held)" in log
-    assert "back in the queue after worker" in log
     assert p.locator("#workers-connected").inner_text() == "0 connected"
     page.screenshot("dashboard-killed-worker", full_page=True)
     # a replacement finishes the job; the counts end at the job's totals
     cluster.worker(1)
     wait_page(p, STATE_IS, [j, "done"])
     check_totals(p, reply)
-    assert int(cell(p, j, "requeued").split()[-1]) >= 1
+    # re-queues: the coordinator's log line per unit put back (an independent record of
+    # the same transitions), all of them the killed worker's
+    back = [
+        e for e in procs.events("coordinator") if e["event"] == "unit-requeued" and e["job_id"] == j
+    ]
+    assert back and len({e["worker_id"] for e in back}) == 1, back
+    assert cell(p, j, "requeued") == str(len(back))
+    # the live map's last counts, from the aggregator, equal the certificate's regions
+    import pyarrow.parquet as pq
+
+    regions = pq.read_table(Path(cluster.status(j).certificate) / "regions.parquet")
+    want = {
+        (r["cell"], r["fidelity"], r["controller"]): (r["n"], r["failures"])
+        for r in regions.select(["cell", "fidelity", "controller", "n", "failures"]).to_pylist()
+    }
+    deadline = time.monotonic() + 10
+    while True:
+        (job,) = [x for x in get_json(url + "api/state")["jobs"] if x["job_id"] == j]
+        got = {
+            (c["cell"], c["fidelity"], c["controller"]): (c["n"], c["k"])
+            for c in job["cells"] or ()
+        }
+        if got == want or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert got == want
     page.screenshot("dashboard-killed-worker-done", full_page=True)
     assert page.errors == []
 
@@ -456,9 +572,10 @@ def test_bpicert_dashboard_on_dashboard_credentials_behind_the_secure_router(
 def test_the_dashboard_shows_what_a_richer_progress_event_carries(
     cluster: Any, procs: Any, page: Any
 ) -> None:
-    """The fields docs/report.md §5 asks the coordinator for, published by this test in
-    the coordinator's place: exact counts and re-queues, holdings, failed units with their
-    errors, and the live cell map with samples done / needed, failures and bound vs ε."""
+    """Schema-2 progress and a cells event, published by this test in the coordinator's
+    and the aggregator's place with values no real job would give: exact counts and
+    re-queues, holdings, failed units with their errors, and the live cell map with
+    samples done / needed, failures and bound vs ε."""
     import threading
 
     from scipy.stats import beta
@@ -476,34 +593,47 @@ def test_the_dashboard_shows_what_a_richer_progress_event_carries(
         {"cell": 0, "fidelity": "lfm", "controller": "pi", "n": 0, "failures": 0},
         {"cell": 1, "fidelity": "lfm", "controller": "pi", "n": 8, "failures": 3},
     ]
-    event = {
-        **m.Progress(
-            job_id=job_id,
-            state="running",
-            units_done=4,
-            units_total=9,
-            samples_done=20,
-            samples_total=32,
-        ).to_obj(),
-        "name": "smoke",
-        "units_leased": 2,
-        "units_queued": 2,
-        "units_failed": 1,
-        "requeued": 3,
-        "workers": {"w-a": ["sim/c000/lfm/pi/k00", "sim/c001/lfm/pi/k01"]},
-        "failed_units": [
-            {"unit_id": "sim/c001/lfm/bpi/k01", "error": "RuntimeError: boom", "attempts": 3}
-        ],
-        "cells": cells,
-        "spec": spec_text,
-    }
+    event = m.Progress(
+        job_id=job_id,
+        name="smoke",
+        state="running",
+        units_done=4,
+        units_total=9,
+        units_leased=2,
+        units_queued=2,
+        units_failed=1,
+        samples_done=20,
+        samples_total=32,
+        requeued=3,
+        holdings=(
+            m.Holding(
+                worker_id="w-a", units=2, listed=("sim/c000/lfm/pi/k00", "sim/c001/lfm/pi/k01")
+            ),
+        ),
+        failed_units=(
+            m.FailedAttempt(
+                unit_id="sim/c001/lfm/bpi/k01",
+                error="RuntimeError: boom",
+                attempts=3,
+                failures=3,
+                final=True,
+            ),
+        ),  # fmt: skip
+        spec=spec_text,
+    ).to_bytes()
+    cells_event = m.CellsProgress(
+        job_id=job_id,
+        aggregator="a1",
+        cells=tuple(m.CellCount(cell_id=f"c{c['cell']:03d}", **c) for c in cells),
+    ).to_bytes()
     session = cluster.session
     token = session.liveliness().declare_token(cluster.keys.worker_token("w-a"))
     stop = threading.Event()
 
     def publish() -> None:
         while not stop.is_set():
-            session.put(cluster.keys.events(job_id), json.dumps(event).encode())
+            session.put(cluster.keys.events(job_id), event)
+            session.put(cluster.keys.cell_events(job_id), cells_event)
             stop.wait(0.2)
 
     pub = threading.Thread(target=publish)
@@ -557,3 +687,46 @@ def tip_rows_of(page: Any) -> tuple[str, dict[str, str]]:
         tr.get_attribute("data-k"): tr.locator("td").inner_text() for tr in tip.locator("tr").all()
     }
     return tip.locator(".tip-title").inner_text(), rows
+
+
+def test_the_aggregator_tally_counts_fresh_results_once_and_bounds_each_event() -> None:
+    """services/cell_tally.py without a network: counts per cell from the ``passed``
+    column, only the fresh units of a message, at most one event per job every
+    ``EVERY_S``, changed cells first and ``REFRESH`` others in turn, the last changes of a
+    closed job flushed once."""
+    import numpy as np
+
+    from bpicert.services.cell_tally import EVERY_S, IDLE_S, REFRESH, CellTally
+
+    t = CellTally("ab12")
+    passed = np.array([True, False, True, True, False, False])
+    units = [("sim/c000/lfm/bpi/k00", 2), ("sim/c001.2/lfm/pi/k00", 3), ("lmi/b00", 0),
+             ("sim/c000/lfm/bpi/k01", 1)]  # fmt: skip
+    t.add(JOB, units, passed, fresh={u for u, _ in units} - {"sim/c000/lfm/bpi/k01"})
+    (ev,) = t.due(100.0, 1.0)
+    got = {(c.cell, c.cell_id, c.controller): (c.n, c.failures) for c in ev.cells}
+    assert got == {(0, "c000", "bpi"): (2, 1), (1, "c001.2", "pi"): (3, 1)}
+    assert list(t.due(100.0 + EVERY_S / 2, 1.0)) == []  # rate-limited
+    assert list(t.due(100.0 + EVERY_S, 1.0)) == []  # nothing changed: idle cadence
+    (idle,) = t.due(100.0 + IDLE_S, 1.0)
+    assert len(idle.cells) == 2 and idle.seq == 2
+    # many cells: one event carries the changed ones and REFRESH others, never all
+    many = [(f"sim/c{i:03d}/lfm/bpi/k00", 1) for i in range(3 * REFRESH)]
+    t.add(JOB, many, np.ones(len(many), bool), fresh={u for u, _ in many})
+    (ev,) = t.due(200.0, 1.0)
+    # (c000 × BPI was known already: counted on, not added)
+    assert len(ev.cells) == len(many) + 1 and ev.cells_known == len(many) + 1
+    assert (ev.cells[0].cell_id, ev.cells[0].n, ev.cells[0].failures) == ("c000", 3, 1)
+    t.add(JOB, many[:1], np.zeros(1, bool), fresh={many[0][0]})
+    (ev,) = t.due(200.0 + EVERY_S, 1.0)
+    assert (ev.cells[0].cell_id, ev.cells[0].failures) == ("c000", 2)
+    assert len(ev.cells) == 1 + REFRESH  # the changed cell, then REFRESH others in turn
+    t.add(JOB, many[1:2], np.zeros(1, bool), fresh={many[1][0]})
+    t.drop(JOB)
+    (last,) = t.due(200.0 + EVERY_S + 0.01, 1.0)  # closing: flushed at once, then gone
+    assert any(c.cell_id == "c001" and c.failures == 1 for c in last.cells)
+    assert list(t.due(1000.0, 1.0)) == [] and t.jobs == {}
+    # what it publishes decodes as the dashboard reads it
+    from bpicert.services.web.feed import cells_update
+
+    assert cells_update(last.to_bytes())[0] == JOB
