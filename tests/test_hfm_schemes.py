@@ -284,10 +284,11 @@ def test_paper_scenario_release_settles_as_the_independent_integration_does() ->
     inc, azi = _oracle_run(b, opts, 0.01 / 60)
     want = compute_metrics(_as_result(b, opts, inc, azi), settle_band=0.1)
     # the oracle: the inclination is in the band for good from 124 min, the azimuth from
-    # 179 min (178.0–178.2 at the cycle resolution); final errors 2.7e-5 and 1.26e-4 rad
-    assert 170.0 <= want.settle_azi_min[0] <= 185.0 and want.settle_inc_min[0] < 150.0
+    # 179 min (178.0–178.2 at the cycle resolution); final errors 2.7e-5 and 1.26e-4 rad —
+    # the figures README.md and docs/simulation.md §2.6 state
+    assert (want.settle_inc_min[0], want.settle_azi_min[0]) == (124.0, 179.0)
     final_inc, final_azi = abs(inc[0, -1] - 0.015 - b.inc0[0]), abs(azi[0, -1] - 0.015 - b.azi0[0])
-    assert 1e-6 < final_inc < 3e-4 and 1e-5 < final_azi < 3e-4
+    assert (f"{final_inc:.2g}", f"{final_azi:.3g}") == ("2.7e-05", "0.000126")
     r = simulate_hfm(b, opts)
     got = compute_metrics(r, settle_band=0.1)
     assert got.settle_inc_min[0] == want.settle_inc_min[0]
