@@ -7,7 +7,9 @@
 - the transient and invariance numbers from the independent ``solve_ivp`` method-of-steps
   reference (``sim.reference.lfm``, which shares only the control law with the fast LFM),
   with settling time, IAE and spread computed here from its trajectories;
-- the loop gain at θ_inc = 30° from the secant series written out by hand.
+- the loop gain at θ_inc = 30° from the secant series written out by hand;
+- the samples per cell the README and docs/statistics.md quote, from the zero-failure bound
+  (1 − ε)^N ≤ δ_cell with δ spread over every map by hand.
 
 docs/reproduction.md lists where every claim is pinned.
 """
@@ -15,15 +17,19 @@ docs/reproduction.md lists where every claim is pinned.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import control
 import numpy as np
 import pytest
 
 from bpicert.shared import paper
+from bpicert.shared.mc.spec import load_spec
 from bpicert.shared.model.series import lpv_parameter
 from bpicert.shared.sim.contract import Batch, SimOptions
 from bpicert.shared.sim.reference.lfm import reference_lfm
+
+JOBS = Path(__file__).resolve().parent.parent / "jobs"
 
 # -- E1 --------------------------------------------------------------------------------------
 
@@ -163,3 +169,33 @@ def test_bpi_azimuth_is_more_invariant_across_inclination() -> None:
             pi.append(p)
     assert (round(min(bpi), 2), round(max(bpi), 2)) == (0.33, 0.69)
     assert (round(min(pi), 2), round(max(pi), 2)) == (0.66, 1.53)
+
+
+# -- sample counts (the zero-failure bound, by hand) --------------------------------------
+
+
+def _n_by_hand(epsilon: float, delta_cell: float) -> int:
+    """The smallest N with (1 − ε)^N ≤ δ_cell, counted up one sample at a time."""
+    n, miss = 0, 1.0
+    while miss > delta_cell:
+        n, miss = n + 1, miss * (1.0 - epsilon)
+    return n
+
+
+def test_samples_per_cell_from_the_zero_failure_bound() -> None:
+    """README / docs/statistics.md §3–§4: one map and one cell need 90 samples at ε = 0.05,
+    δ = 1e-2 and 1375 at ε = 0.01, δ = 1e-6; with δ spread over every map, quickstart (2 maps ×
+    8 cells) takes 144 per cell and nightly (4 maps × 8 cells) 158; each refinement level
+    adds d·ln 2/ln(1/(1 − ε)) ≈ 27 samples for d = 2 at ε = 0.05 (docs/jobs.md §9)."""
+    assert _n_by_hand(0.05, 1e-2) == 90 and _n_by_hand(0.01, 1e-6) == 1375
+    quickstart, nightly = load_spec(JOBS / "quickstart.toml"), load_spec(JOBS / "nightly.toml")
+    assert (quickstart.n_maps, quickstart.n_cells, nightly.n_maps, nightly.n_cells) == (2, 8, 4, 8)
+    assert _n_by_hand(0.05, 1e-2 / 16) == quickstart.samples_per_cell == 144
+    assert _n_by_hand(0.05, 1e-2 / 32) == nightly.samples_per_cell == 158
+    assert round(2 * math.log(2) / -math.log(1 - 0.05)) == 27
+    # the refined job: level l at δ / (maps · (levels + 1) · cells · 2^(2l)), by hand
+    edge = load_spec(JOBS / "paper-edge.toml")
+    assert (edge.n_maps, edge.refine.levels, edge.n_cells, len(edge.refine.axes)) == (2, 4, 6, 2)
+    for level in range(5):
+        by_hand = _n_by_hand(0.05, 1e-2 / (2 * 5 * 6 * 4**level))
+        assert edge.n_required_at(level) == by_hand
