@@ -35,7 +35,7 @@ from bpicert.shared.mc.lmicells import (
     NOT_CERTIFICATES,
     cell_geometry,
     cell_lmi_verdict,
-    cell_problem,
+    cell_problems,
     is_delay_notion,
 )
 from bpicert.shared.mc.refine import MapTree, Node
@@ -369,6 +369,8 @@ def _regions(spec: JobSpec, rep: _Replay, results, by_problem: dict) -> pa.Table
             typ = _NULL_TYPES.get(fld.name, pa.float64())
             if fld.name.endswith("_certified"):
                 typ = pa.bool_()
+            elif fld.name.startswith("lmi_") and fld.name.endswith("_problem"):
+                typ = pa.int64()
             table = table.set_column(i, fld.name, table.column(i).cast(typ))
     return table
 
@@ -431,12 +433,16 @@ def _row(spec, f: _Fed, node: Node, fails, results, by_problem, param_cols) -> d
             row[f"{key}_certified"] = None
             row[f"{key}_beta_max_rad"] = None
             row[f"{key}_delay_max_min"] = None
+            row[f"{key}_problem"] = None
             continue
-        r = by_problem[cell_problem(spec, cell, f.ctrl, notion)]
-        ok, beta, delay = cell_lmi_verdict(geo, notion, r)
+        # the worst over the cell's corners for this notion (docs/lmi.md §5)
+        rows = [by_problem[p] for p in cell_problems(spec, cell, f.ctrl, notion)]
+        v = cell_lmi_verdict(geo, notion, rows)
+        ok = v.certified
         row[f"{key}_certified"] = ok
-        row[f"{key}_beta_max_rad"] = beta
-        row[f"{key}_delay_max_min"] = delay
+        row[f"{key}_beta_max_rad"] = v.beta_max_rad
+        row[f"{key}_delay_max_min"] = v.delay_max_min
+        row[f"{key}_problem"] = int(rows[v.binding]["problem"])
         # a delay-free notion proves nothing about a loop with delay
         counts = is_delay_notion(notion) or geo.delay_hi == 0
         if notion not in NOT_CERTIFICATES and counts:

@@ -37,6 +37,16 @@ schema 3 → 4 (adaptive refinement, docs/statistics.md §4–§6)
       older) certificate's ``delta_cell`` was δ / cells, per map. Reading an older certificate
       adds the new columns (a grid of leaves at level 0, each sample drawn by its cell's
       own stream) and keeps its ``delta_cell``.
+
+schema 4 → 5 (LMI at each notion's worst corners, docs/lmi.md §5)
+    - a cell's LMI verdict of a notion is the worst over the corners of the cell's box where
+      that notion's bound can be smallest (before: one *upper* corner, the largest build
+      rate and gains, for every notion — optimistic for the delay-free notions in a cell
+      spanning a range of build rate or gain scale). regions.parquet gained
+      ``lmi_<notion>_problem``, the ``problem`` of lmi.parquet that decides the cell's
+      verdict of that notion. An older certificate keeps the verdicts it was written with:
+      the upgrade adds ``lmi_<notion>_problem`` as null, and its problems are counted by the
+      old rule (one per cell, controller and notion at the upper corner).
 """
 
 from __future__ import annotations
@@ -54,6 +64,7 @@ from bpicert.shared.sim.contract import SampleStatus
 
 __all__ = [
     "SCHEMA_VERSION",
+    "LMI_CORNERS",
     "METRIC_COLUMNS",
     "LMI_COLUMNS",
     "RENAMED",
@@ -66,7 +77,9 @@ __all__ = [
 ]
 
 #: the schema this bpicert writes
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
+#: the first schema whose LMI problems are at each notion's own corners (docs/lmi.md §5)
+LMI_CORNERS = 5
 #: the first schema whose δ ledger spans every map (and has refinement columns)
 WHOLE_CERTIFICATE_LEDGER = 4
 
@@ -152,7 +165,28 @@ def upgrade(version: int, name: str, table: pa.Table) -> pa.Table:
     out = _upgrade_1(name, table) if version < 2 else table
     if version < 3:
         out = _hfm_parameters(name, out)
-    return _grid_as_tree(name, out)
+    out = _grid_as_tree(name, out)
+    return _upper_corner(name, out) if version < LMI_CORNERS else out
+
+
+def _upper_corner(name: str, table: pa.Table) -> pa.Table:
+    """Schema 4 → 5: a null ``lmi_<notion>_problem`` after each notion's columns (the old
+    verdict came from the cell's one upper-corner problem; it is kept as written)."""
+    have = table.column_names
+    n = table.num_rows
+    if name != "regions":
+        return table
+    for col in have:
+        key = col[: -len("_certified")]
+        if not (col.startswith("lmi_") and col.endswith("_certified")) or key == "lmi":
+            continue
+        if f"{key}_problem" in table.column_names:
+            continue
+        after = next(c for c in (f"{key}_delay_max_min", f"{key}_beta_max_rad", col)
+                      if c in table.column_names)  # fmt: skip
+        at = table.schema.get_field_index(after) + 1
+        table = table.add_column(at, f"{key}_problem", pa.nulls(n, pa.int64()))
+    return table
 
 
 def _hfm_parameters(name: str, out: pa.Table) -> pa.Table:

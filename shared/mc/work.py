@@ -10,8 +10,9 @@ first units are the grid cells' probes, later ones follow from the refinement ru
 (:mod:`bpicert.shared.mc.refine`). Their ids name everything the unit computes, so they
 stay pure: ``sim/c003.2/lfm/bpi/s1:144-176`` is positions [144, 176) of the sequence of
 cell ``c003.2`` (stage 1, the body; ``s0`` is the probe) for LFM × BPI, and
-``lmi/c003.2/bpi/delay-margin`` the LMI problem at that cell's worst corner (one problem
-per unit, named by the first leaf that needs it; planned once every map is refined).
+``lmi/c003.2/bpi/delay-margin/0`` the LMI problem at that cell's first corner for the
+notion (docs/lmi.md §5; one problem per unit, named by the first leaf that needs it;
+planned once every map is refined).
 
 A job is planned compactly as :class:`UnitGroup` runs (:func:`plan_groups`): one per
 cell × fidelity × controller (its sample chunks) plus one for the LMI batches, so a
@@ -22,7 +23,6 @@ A unit id parses back to its group and index in O(1) (:func:`unit_of`).
 from __future__ import annotations
 
 import importlib
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -32,7 +32,13 @@ import pyarrow as pa
 from bpicert.shared.errors import SolverFailure, SpecError
 from bpicert.shared.mc.criteria import evaluate
 from bpicert.shared.mc.envelope import Cell, region_cells
-from bpicert.shared.mc.lmicells import LmiProblem, cell_problem, is_delay_notion, lmi_problems
+from bpicert.shared.mc.lmicells import (
+    LmiProblem,
+    cell_problems,
+    is_delay_notion,
+    lmi_problems,
+    problem_key,
+)
 from bpicert.shared.mc.refine import MapTree
 from bpicert.shared.mc.sampling import cell_draws, memo, parameter_columns, to_batch, tree_of
 from bpicert.shared.mc.schema import LMI_COLUMNS, METRIC_COLUMNS, sim_status_array
@@ -73,6 +79,7 @@ class Unit:
     problems: tuple[int, ...] = ()
     path: tuple[int, ...] = ()
     notion: str = ""
+    corner: int = 0
 
     @property
     def cell_id(self) -> str:
@@ -221,11 +228,6 @@ def job_trees(spec: JobSpec) -> dict[tuple[int, str, str], MapTree]:
     }
 
 
-def _problem_key(p: LmiProblem) -> tuple:
-    return (p.notion, p.controller, p.build_rate, p.kpa, p.kia, p.compensator_terms,
-            -1.0 if math.isnan(p.beta_query) else p.beta_query)  # fmt: skip
-
-
 def lmi_units(
     spec: JobSpec, trees: dict[tuple[int, str, str], MapTree]
 ) -> list[tuple[LmiProblem, Unit]]:
@@ -235,14 +237,15 @@ def lmi_units(
     if not spec.refine.levels:
         probs = problems_of(spec)
         return [(probs[u.problems[0]], u) for u in _lmi_group(spec).units() if u.problems]
-    first: dict[LmiProblem, Cell] = {}
+    first: dict[LmiProblem, tuple[Cell, int]] = {}
     for (_, _, ctrl), tree in trees.items():
         for leaf in tree.leaves():
             for notion in spec.lmi.notions:
-                first.setdefault(cell_problem(spec, leaf.cell, ctrl, notion), leaf.cell)
+                for k, p in enumerate(cell_problems(spec, leaf.cell, ctrl, notion)):
+                    first.setdefault(p, (leaf.cell, k))
     return [
-        (p, lmi_unit(spec, first[p], p.controller, p.notion))
-        for p in sorted(first, key=_problem_key)
+        (p, lmi_unit(spec, first[p][0], p.controller, p.notion, first[p][1]))
+        for p in sorted(first, key=problem_key)
     ]
 
 
@@ -279,10 +282,11 @@ def sim_unit(spec: JobSpec, cell: Cell, fid: str, ctrl: str, start: int, stop: i
     )
 
 
-def lmi_unit(spec: JobSpec, cell: Cell, ctrl: str, notion: str) -> Unit:
-    """A refined job's LMI unit: ``notion`` for ``ctrl`` at ``cell``'s worst corner."""
+def lmi_unit(spec: JobSpec, cell: Cell, ctrl: str, notion: str, corner: int = 0) -> Unit:
+    """A refined job's LMI unit: ``notion`` for ``ctrl`` at corner number ``corner`` of
+    ``cell`` (an index into :func:`~bpicert.shared.mc.lmicells.cell_problems`)."""
     return Unit(
-        unit_id=f"lmi/{cell.cell_id}/{ctrl}/{notion}",
+        unit_id=f"lmi/{cell.cell_id}/{ctrl}/{notion}/{corner}",
         kind="lmi",
         n_samples=0,
         cost=_LMI_COST,
@@ -290,6 +294,7 @@ def lmi_unit(spec: JobSpec, cell: Cell, ctrl: str, notion: str) -> Unit:
         controller=ctrl,
         path=cell.path,
         notion=notion,
+        corner=corner,
     )
 
 
@@ -297,9 +302,15 @@ def _refined_unit(spec: JobSpec, unit_id: str, parts: list[str]) -> Unit:
     """A refined job's unit from its id (O(1)); ValueError if it cannot exist."""
     cell = tree_of(spec).cell(parts[1])
     if parts[0] == "lmi":
-        if len(parts) != 4 or parts[2] not in spec.controller or parts[3] not in spec.lmi.notions:
+        if (
+            len(parts) != 5
+            or parts[2] not in spec.controller
+            or parts[3] not in spec.lmi.notions
+            or not parts[4].isdigit()
+            or int(parts[4]) >= len(cell_problems(spec, cell, parts[2], parts[3]))
+        ):
             raise ValueError(unit_id)
-        return lmi_unit(spec, cell, parts[2], parts[3])
+        return lmi_unit(spec, cell, parts[2], parts[3], int(parts[4]))
     if len(parts) != 5 or parts[2] not in spec.fidelity or parts[3] not in spec.controller:
         raise ValueError(unit_id)
     stage, _, span = parts[4].partition(":")
@@ -457,9 +468,9 @@ def _solve(problem: LmiProblem, tol: float) -> dict:
 
 
 def _compute_lmi(spec: JobSpec, unit: Unit) -> pa.Table:
-    if unit.notion:  # a refined job's unit: one problem, at a cell's worst corner
+    if unit.notion:  # a refined job's unit: one problem, at one corner of a cell
         cell = tree_of(spec).cell(unit.cell_id)
-        probs = [cell_problem(spec, cell, unit.controller, unit.notion)]
+        probs = [cell_problems(spec, cell, unit.controller, unit.notion)[unit.corner]]
         index = [-1]  # numbered by the merge, once every problem of the job is known
     else:
         probs = problems_of(spec)
