@@ -24,7 +24,9 @@ samples.parquet
 lmi.parquet
     ``problem`` = 0 … P−1 for the spec's P problems; ``notion`` one of the spec's,
     ``status`` an LMI status; a certified problem's β̄ finite in [0, π/2] and a delay
-    margin, where given, ≥ 0.
+    margin, where given, ≥ 0. From schema 5, each leaf's ``lmi_<notion>_certified``, β̄,
+    delay margin and ``_problem`` are the worst over the problems at its cell's corners
+    (docs/lmi.md §5), and ``lmi_certified`` is what its counting notions give.
 
 Adaptive refinement (``[refine] levels`` > 0) changes which rows exist and how many
 samples a cell holds: rows are keyed by their path id ``cell_id``, the sample-count rules
@@ -47,11 +49,17 @@ import pyarrow as pa
 from bpicert.shared.errors import IntegrityError
 from bpicert.shared.mc.criteria import CRITERIA
 from bpicert.shared.mc.envelope import PARAMETERS
-from bpicert.shared.mc.schema import SIM_STATUS, WHOLE_CERTIFICATE_LEDGER
+from bpicert.shared.mc.schema import (
+    LMI_CORNERS,
+    SCHEMA_VERSION,
+    SIM_STATUS,
+    WHOLE_CERTIFICATE_LEDGER,
+)
 from bpicert.shared.mc.verdict import Verdict, required_samples
 
 if TYPE_CHECKING:
     from bpicert.shared.mc.certificate import Certificate
+    from bpicert.shared.mc.lmicells import LmiProblem
 
 __all__ = ["check_certificate", "EPS_TOLERANCE"]
 
@@ -389,8 +397,8 @@ def _check_samples(c: _Checker, leaves: np.ndarray) -> None:
 
 
 def _refined_problems(c: _Checker) -> int:
-    """A refined job's LMI problems: one per distinct worst corner of its leaves."""
-    from bpicert.shared.mc.lmicells import cell_problem
+    """A refined job's LMI problems: one per distinct corner of its leaves."""
+    from bpicert.shared.mc.lmicells import cell_problems
     from bpicert.shared.mc.sampling import tree_of
 
     spec, reg = c.spec, c.cert.regions
@@ -406,8 +414,31 @@ def _refined_problems(c: _Checker) -> int:
             raise c.fail(
                 "regions", f"row {i}: cell_id {ids[i]!r} is not a cell of the spec"
             ) from None
-        probs |= {cell_problem(spec, cell, ctrls[i], x) for x in spec.lmi.notions}
+        probs |= {p for x in spec.lmi.notions for p in cell_problems(spec, cell, ctrls[i], x)}
     return len(probs)
+
+
+def _upper_corner_problems(c: _Checker) -> int:
+    """A certificate older than schema 5: its LMI problems, one per distinct upper corner
+    of its cells (leaves, when refined)."""
+    from bpicert.shared.mc.lmicells import UPPER, cell_problems
+    from bpicert.shared.mc.work import cells_of
+
+    spec = c.spec
+    if not spec.refine.levels:
+        pairs = [(cell, ctrl) for cell in cells_of(spec) for ctrl in spec.controller]
+    else:
+        from bpicert.shared.mc.sampling import tree_of
+
+        reg = c.cert.regions
+        leaf = reg.column("leaf").to_numpy(zero_copy_only=False).astype(bool)
+        ids, ctrls = _strings(reg, "cell_id").to_pylist(), reg.column("controller").to_pylist()
+        tree = tree_of(spec)
+        pairs = [(tree.cell(ids[i]), ctrls[i]) for i in np.flatnonzero(leaf)]
+    return len({
+        p for cell, ctrl in pairs for x in spec.lmi.notions
+        for p in cell_problems(spec, cell, ctrl, x, corners=(UPPER,))
+    })  # fmt: skip
 
 
 def _check_lmi(c: _Checker) -> None:
@@ -416,7 +447,13 @@ def _check_lmi(c: _Checker) -> None:
     from bpicert.shared.mc.work import problems_of
 
     spec, lmi = c.spec, c.cert.lmi
-    want = len(problems_of(spec)) if not spec.refine.levels else _refined_problems(c)
+    version = int(c.cert.metadata.get("schema_version", SCHEMA_VERSION))
+    if version < LMI_CORNERS:  # one problem per cell and notion, at its upper corner
+        want = _upper_corner_problems(c)
+    elif not spec.refine.levels:
+        want = len(problems_of(spec))
+    else:
+        want = _refined_problems(c)
     if lmi.num_rows != want:
         raise c.fail("lmi", f"{lmi.num_rows} rows, the spec has {want} LMI problems")
     if not want:
@@ -450,3 +487,71 @@ def _check_lmi(c: _Checker) -> None:
         )
     if "delay_max_min" in lmi.column_names:
         c.first("lmi", _num(lmi, "delay_max_min") < 0, "a negative delay margin", where)
+    if version >= LMI_CORNERS:
+        _check_lmi_verdicts(c)
+
+
+def _check_lmi_verdicts(c: _Checker) -> None:
+    """Each leaf's ``lmi_<notion>_*`` are the worst over its cell's problems of that notion
+    (docs/lmi.md §5), recomputed from lmi.parquet: a verdict that claims more than the
+    problem it names, or than one of the cell's other corners, is refused; so is an
+    ``lmi_certified`` that no counting notion supports. Cost: Python per regions row."""
+    from bpicert.shared.mc.lmicells import (
+        NOT_CERTIFICATES,
+        cell_geometry,
+        cell_lmi_verdict,
+        cell_problems,
+        is_delay_notion,
+    )
+    from bpicert.shared.mc.sampling import tree_of
+
+    spec, reg = c.spec, c.cert.regions
+    rows = c.cert.lmi.to_pylist()
+    at = {_row_key(r): r for r in rows}
+    tree = tree_of(spec)
+    leaf = reg.column("leaf").to_pylist() if "leaf" in reg.column_names else [True] * len(reg)
+    ids, ctrls = _strings(reg, "cell_id").to_pylist(), reg.column("controller").to_pylist()
+    cols = {name: reg.column(name).to_pylist() for name in reg.column_names
+            if name.startswith("lmi_")}  # fmt: skip
+
+    def same(x: float | None, y: float) -> bool:
+        x = math.nan if x is None else float(x)
+        return (math.isnan(x) and math.isnan(y)) or x == y
+
+    for i in np.flatnonzero(np.asarray(leaf, bool)):
+        cell = tree.cell(ids[i])
+        geo = cell_geometry(spec, cell)
+        counted = False
+        for notion in spec.lmi.notions:
+            key = f"lmi_{notion.replace('-', '_')}"
+            got = [at.get(_problem_key(p)) for p in cell_problems(spec, cell, ctrls[i], notion)]
+            if any(r is None for r in got):
+                raise c.fail("lmi", f"no problem for {notion} at a corner of cell {ids[i]}")
+            v = cell_lmi_verdict(geo, notion, got)
+            want = {"certified": v.certified, "beta_max_rad": v.beta_max_rad,
+                    "delay_max_min": v.delay_max_min,
+                    "problem": got[v.binding]["problem"]}  # fmt: skip
+            for name, value in want.items():
+                col = cols.get(f"{key}_{name}")
+                if col is None or not same(col[i], float(value)):
+                    raise c.fail(
+                        "regions",
+                        f"row {i}: {key}_{name} = {None if col is None else col[i]}, its "
+                        f"cell's problems give {value} (the worst over its corners)",
+                    )
+            counts = is_delay_notion(notion) or geo.delay_hi == 0
+            counted = counted or (v.certified and counts and notion not in NOT_CERTIFICATES)
+        if bool(cols["lmi_certified"][i]) != counted:
+            raise c.fail("regions", f"row {i}: lmi_certified is not what its notions give")
+
+
+def _problem_key(p: LmiProblem) -> tuple:
+    q = -1.0 if math.isnan(p.beta_query) else p.beta_query
+    return (p.notion, p.controller, p.build_rate, p.kpa, p.kia, p.compensator_terms, q)
+
+
+def _row_key(r: dict) -> tuple:
+    q = r["beta_query_rad"]
+    q = -1.0 if q is None or math.isnan(q) else q
+    return (r["notion"], r["controller"], r["build_rate_rad_per_min"], r["kpa"],
+            r["kia_per_min"], int(r["compensator_terms"]), q)  # fmt: skip
