@@ -446,7 +446,7 @@ def test_refined_unit_ids_are_pure_parseable_and_on_the_wire(refined) -> None:
         "sim/c001.4/lfm/bpi/s0:0-16",  # no child 4 in 2-D
         "sim/c001.0.0.0/lfm/bpi/s0:0-16",  # deeper than levels
         "sim/c001/lfm/bpi/k00",  # the unrefined form
-        "lmi/c001.2/bpi/quadratic-polytope",  # not a notion of the job
+        "lmi/c001.2/bpi/quadratic-polytope/0",  # not a notion of the job
     ):
         with pytest.raises(SpecError) as info:
             work.unit_of(spec, bad)
@@ -464,7 +464,7 @@ def test_merge_refuses_missing_and_foreign_units(refined) -> None:
     with pytest.raises(SpecError, match="not in the plan"):
         merge_units(spec, {**results, "sim/c000.0/lfm/bpi/s0:0-16": results[deep]})
     with pytest.raises(SpecError, match="not in the plan"):
-        merge_units(spec, {**results, "lmi/c000/bpi/delay-margin": results[deep]})
+        merge_units(spec, {**results, "lmi/c000/bpi/delay-margin/0": results[deep]})
 
 
 def test_a_refined_job_has_no_plan_fixed_at_submit() -> None:
