@@ -100,7 +100,7 @@ def report(directory: Path, out: Path | None, no_figures: bool, html: bool) -> i
     if summary["lmi"]:
         from bpicert.shared.mc.lmicells import NOT_CERTIFICATES
 
-        lt = Table(title="LMI bounds (each cell checked at its worst corner)")
+        lt = Table(title="LMI bounds (per cell: the worst over each notion's corners)")
         lt.add_column("notion", no_wrap=True)
         for col in ("ctrl", "certified", "min β̄", "θ_inc ≥", "delay margin ≥"):
             # the unit sits beside each number (a narrow terminal cuts headers, not cells)

@@ -149,7 +149,7 @@
 
   // ---- LMI bounds ---------------------------------------------------------------------------
   if (D.lmi.length) {
-    h("h2", {}, app, "LMI bounds (each cell checked at its worst corner)");
+    h("h2", {}, app, "LMI bounds (per cell: the worst over each notion's corners)");
     BP.table(app, ["notion", "controller", "certified problems", "min β̄ [rad]", "max smallest inclination [deg]", "min delay margin [min]"],
       D.lmi.map((r) => [r.notion + (r.proof ? "" : " (not a proof)"), up(r.controller), `${r.certified}/${r.problems}`,
         fmt(r.beta_max_rad_min, 4), fmt(r.inclination_min_deg_max, 4), fmt(r.delay_max_min_min, 4)]), "grid lmi");
