@@ -685,6 +685,7 @@ def decode_table(data: bytes | memoryview, *, max_bytes: int = MAX_RESULT_BYTES)
     ``max_bytes`` bounds both the payload and what it decodes into: a compressed
     stream is measured (:func:`~bpicert.services.ipc.decoded_size`) before a byte of it
     is decompressed, so a small payload cannot make the receiver allocate gigabytes.
+    The decoded table is validated in full (offsets, lengths, UTF-8; ~10 % of a decode).
     """
     import struct
 
@@ -699,7 +700,11 @@ def decode_table(data: bytes | memoryview, *, max_bytes: int = MAX_RESULT_BYTES)
         if size > max_bytes:
             _fail("result", f"decodes into {size} bytes, over the limit of {max_bytes}")
         with pa.ipc.open_stream(pa.py_buffer(data)) as reader:
-            return reader.read_all()
+            table = reader.read_all()
+        # the reader checks the framing, not that offsets stay inside their buffers: a
+        # damaged stream could otherwise hand on a table whose reads leave its memory
+        table.validate(full=True)
+        return table
     except (pa.ArrowException, OSError, ValueError, struct.error, IndexError) as exc:
         _fail("result", f"not an Arrow IPC stream ({str(exc)[:80]})")
     raise AssertionError("unreachable")

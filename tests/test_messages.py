@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from hypothesis import given
+from hypothesis import event, given
 from hypothesis import strategies as st
 
 from bpicert.services import messages as m
@@ -214,8 +214,236 @@ def test_compression_bomb_is_refused_before_decompressing() -> None:
     assert m.decode_table(bomb, max_bytes=100 << 20).num_rows == 80 << 20
 
 
+# ---------------------------------------------------------------------------------------------
+# Fuzz: what decodes is what was encoded. The strategies below describe the messages of
+# docs/service.md §3.2 in their own terms (ids composed the way the daemons make them,
+# ranges from the schema table), not through the module's validators.
+
+_HEX = "0123456789abcdef"
+_hex = lambda n: st.text(_HEX, min_size=n, max_size=n)  # noqa: E731
+_slug = st.from_regex(r"[a-z0-9][a-z0-9_-]{0,20}", fullmatch=True)
+_job = st.builds(lambda s, a, b: f"{s}-{a}-{b}", _slug, _hex(8), _hex(6))
+_lease = _hex(16)
+_worker = st.from_regex(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,20}", fullmatch=True).filter(
+    lambda w: ".." not in w
+)
+_unit = st.one_of(
+    st.builds(
+        lambda c, f, ctrl, k: f"sim/c{c:03d}/{f}/{ctrl}/k{k:02d}",
+        st.integers(0, 999),
+        st.sampled_from(["lfm", "hfm"]),
+        st.sampled_from(["bpi", "pi"]),
+        st.integers(0, 99),
+    ),
+    st.builds(lambda b: f"lmi/b{b:03d}", st.integers(0, 999)),
+    st.from_regex(r"[A-Za-z0-9][A-Za-z0-9_:=+/-]{0,40}", fullmatch=True),
+)
+_state = st.sampled_from(["running", "merging", "done", "failed", "canceled"])
+_count = st.integers(0, 2**53)
+_text = lambda n: st.text(max_size=n)  # noqa: E731  any unicode, escapes included
+_time = st.floats(0, 1e12)
+_few = lambda s, n=3: st.lists(s, max_size=n).map(tuple)  # noqa: E731
+
+
+def _msg(cls: type[m.Message], required: dict, optional: dict | None = None):
+    """``cls`` built from the required fields and any subset of the defaulted ones."""
+    return st.fixed_dictionaries(required, optional=optional or {}).map(lambda kw: cls(**kw))
+
+
+_grant = _msg(
+    m.Grant, {"lease_id": _lease, "job_id": _job, "unit_id": _unit}, {"n_samples": _count}
+)
+_range = _msg(
+    m.UnitRange,
+    {
+        "kind": st.sampled_from(["sim", "lmi", "x-1_y"]),
+        "id_prefix": _unit,
+        "id_width": st.integers(1, 12),
+    },
+    {
+        "first": st.integers(0, 1 << 40),
+        "count": st.integers(1, 1 << 40),
+        "samples": _count,
+        "per_unit": _count,
+    },
+)
+_counts = {
+    f"units_{s}": _count for s in ("total", "queued", "leased", "done", "failed", "canceled")
+} | {"units_skipped": _count, "samples_total": _count, "samples_done": _count}
+_job_status = _msg(
+    m.JobStatus,
+    {"job_id": _job, "name": _text(30), "state": _state},
+    {
+        "reason": st.none() | _text(30),
+        "created": _time,
+        "finished": st.none() | _time,
+        "certificate": st.none() | _text(30),
+        **_counts,
+    },
+)
+_result_part = _msg(
+    m.ResultPart,
+    {
+        "job_id": _job,
+        "size": st.integers(1, m.MAX_RESULT_BYTES),
+        "units": _few(_msg(m.ResultUnit, {"unit_id": _unit, "lease_id": _lease, "rows": _count})),
+    },
+)
+MESSAGES = st.one_of(
+    _msg(m.Submit, {"spec": _text(200)}, {"source": _text(40)}),
+    _msg(
+        m.SubmitReply, {"job_id": _job, "name": _text(30), "n_units": _count, "n_samples": _count}
+    ),
+    _msg(m.StatusRequest, {}, {"job_id": st.none() | _job}),
+    _msg(m.StatusReply, {}, {"jobs": _few(_job_status), "workers": _count}),
+    _msg(m.Cancel, {"job_id": _job}),
+    _msg(m.CancelReply, {"job_id": _job, "state": _state}, {"changed": st.booleans()}),
+    _msg(m.Lease, {"worker_id": _worker}, {"max_units": st.integers(1, 1024), "have": _few(_job)}),
+    _msg(
+        m.LeaseReply,
+        {},
+        {
+            "leases": _few(_grant),
+            "specs": st.dictionaries(_job, _text(40), max_size=2),
+            "lease_seconds": st.floats(0.01, 86400.0),
+        },
+    ),
+    _msg(m.Renew, {"worker_id": _worker}, {"lease_ids": _few(_lease)}),
+    _msg(m.RenewReply, {}, {"valid": _few(_lease), "revoked": _few(_lease)}),
+    _msg(
+        m.Release,
+        {"worker_id": _worker, "lease_id": _lease, "job_id": _job, "unit_id": _unit},
+        {"error": st.none() | _text(60)},
+    ),
+    _msg(
+        m.UnitsDone,
+        {"job_id": _job},
+        {"units": _few(_unit), "add": _few(_range), "skip": _few(_unit)},
+    ),
+    _msg(m.JobDone, {"job_id": _job, "certificate": _text(60)}),
+    _msg(m.JobFailed, {"job_id": _job, "error": _text(60)}),
+    _msg(
+        m.DoneReply,
+        {"job_id": _job, "state": _state},
+        {
+            "ignored": _count,
+            "unknown": _few(_unit),
+            "complete": st.booleans(),
+            "spec": st.none() | _text(60),
+        },
+    ),
+    _msg(m.Ack, {}, {"duplicate": st.booleans()}),
+    _msg(m.ErrorReply, {"error": _text(60)}),
+    _msg(m.ResultHeader, {"worker_id": _worker, "parts": _few(_result_part)}),
+    _msg(m.ResultAck, {}, {"persisted": _count, "duplicates": _count}),
+    _msg(
+        m.Progress,
+        {"job_id": _job, "state": _state},
+        {
+            "name": _text(30),
+            "reason": st.none() | _text(30),
+            "workers": _count,
+            "seq": _count,
+            "ts": _time,
+            **_counts,
+        },
+    ),
+)
+ALL_TYPES = tuple(
+    c for c in vars(m).values() if isinstance(c, type) and issubclass(c, m.Message) and c.TYPE
+)
+
+
+def _says(msg: m.Message, obj: dict) -> None:
+    """``msg`` holds exactly what the JSON object ``obj`` says (fields ``obj`` leaves out
+    are the defaults, which :meth:`to_obj` writes out)."""
+    got = msg.to_obj()
+    assert set(obj) <= set(got), sorted(set(obj) - set(got))
+    assert {k: got[k] for k in obj} == obj
+
+
+@given(MESSAGES)
+def test_generated_messages_decode_to_what_was_encoded(msg: m.Message) -> None:
+    data = msg.to_bytes()
+    back = m.decode(data, type(msg))
+    assert back == msg and type(back) is type(msg)
+    assert back.to_bytes() == data  # one spelling per message
+    assert m.decode_any(data, ALL_TYPES) == msg  # chosen by its type, among all of them
+
+
+def _mutate(data: st.DataObject, raw: bytes) -> bytes:
+    """Replace, insert or delete up to four bytes, then maybe cut the tail."""
+    b = bytearray(raw)
+    for _ in range(data.draw(st.integers(1, 4), label="edits")):
+        op = data.draw(st.sampled_from(["replace", "insert", "delete"]))
+        i = data.draw(st.integers(0, max(0, len(b) - 1)))
+        # printable JSON punctuation and digits find the interesting neighbours of a
+        # valid message far more often than uniform bytes
+        byte = data.draw(st.sampled_from(b'{}[]",:0123456789.eE-+ ntfu\\') | st.integers(0, 255))
+        if op == "replace" and b:
+            b[i] = byte
+        elif op == "insert":
+            b.insert(i, byte)
+        elif b:
+            del b[i]
+    return bytes(b[: data.draw(st.integers(0, len(b)))]) if data.draw(st.booleans()) else bytes(b)
+
+
+@given(MESSAGES, st.data())
+def test_mutated_messages_are_refused_or_say_what_their_bytes_say(
+    msg: m.Message, data: st.DataObject
+) -> None:
+    bad = _mutate(data, msg.to_bytes())
+    try:
+        got = m.decode(bad, type(msg))
+    except m.MessageError:
+        event("refused")
+        return
+    event("accepted")
+    # accepted: it holds what the bytes say, field for field, and re-encodes to a
+    # message that decodes to itself. (Not necessarily to the same bytes: JSON spells
+    # one value several ways — 1e2 and 100.0, "\u0061" and "a".)
+    _says(got, json.loads(bad))
+    assert m.decode(got.to_bytes(), type(msg)) == got
+
+
+@given(st.binary(max_size=300))
+def test_arbitrary_bytes_are_refused_or_say_what_they_say(data: bytes) -> None:
+    for cls in (m.Lease, m.Submit, m.UnitsDone, m.ResultHeader):
+        try:
+            got = m.decode(data, cls)
+        except m.MessageError:
+            continue
+        _says(got, json.loads(data))
+
+
+@given(
+    st.sampled_from(["worker_id", "max_units", "have"]),
+    st.recursive(
+        st.none()
+        | st.booleans()
+        | st.integers()
+        | st.floats(allow_nan=False)
+        | st.text(max_size=20),
+        lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=10), c, max_size=4),
+        max_leaves=20,
+    ),
+)
+def test_arbitrary_json_fields_are_refused_or_kept(field: str, value: object) -> None:
+    obj = {"v": m.VERSION, "type": "lease", "worker_id": "w", field: value}
+    try:
+        got = m.decode(json.dumps(obj).encode(), m.Lease)
+    except m.MessageError:
+        return
+    _says(got, obj)
+    # and what was accepted is what the schema allows (docs/service.md §3.2)
+    assert isinstance(got.max_units, int) and not isinstance(got.max_units, bool)
+    assert 1 <= got.max_units <= 1024
+    assert all(isinstance(j, str) and len(j) <= 64 for j in got.have)
+
+
 @given(st.data())
-def test_corrupted_ipc_streams_fail_as_message_errors(data: st.DataObject) -> None:
+def test_corrupted_ipc_streams_are_refused_or_decode_to_valid_tables(data: st.DataObject) -> None:
     import pyarrow as pa
 
     table = pa.table({"x": [1.0, 2.0, 3.0], "s": ["a", "bb", None]})
@@ -225,37 +453,29 @@ def test_corrupted_ipc_streams_fail_as_message_errors(data: st.DataObject) -> No
         good[i] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(good)))
     try:
-        m.decode_table(bytes(good[:cut]))
+        got = m.decode_table(bytes(good[:cut]))
     except m.MessageError:
-        pass
+        return
+    # Arrow IPC has no checksum: a flipped value byte decodes to another value, which is
+    # the merge's problem (it checks the columns it needs). What must not come through
+    # is a table whose buffers contradict its lengths and offsets: reading it would
+    # touch memory outside them.
+    got.validate(full=True)
+    assert m.decode_table(m.encode_table(got)).equals(got)
 
 
-@given(st.binary(max_size=300))
-def test_arbitrary_bytes_never_escape_as_other_errors(data: bytes) -> None:
-    for cls in (m.Lease, m.Submit, m.UnitsDone, m.ResultHeader):
-        try:
-            m.decode(data, cls)
-        except m.MessageError:
-            pass
+def test_ipc_stream_with_offsets_past_its_buffer_is_refused() -> None:
+    """The corrupted-stream fuzz's rare find, pinned: a string column whose last offset
+    points 1 GiB past a 2-byte values buffer. The framing is intact (Arrow's reader
+    accepts it); only a full validation sees that reading row 1 would leave the buffer."""
+    import struct
 
+    import pyarrow as pa
 
-@given(
-    st.recursive(
-        st.none()
-        | st.booleans()
-        | st.integers()
-        | st.floats(allow_nan=False)
-        | st.text(max_size=20),
-        lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=10), c, max_size=4),
-        max_leaves=20,
-    )
-)
-def test_arbitrary_json_fields_never_escape(value: object) -> None:
-    for field in ("worker_id", "max_units", "have"):
-        data = json.dumps(
-            {"v": m.VERSION, "type": "lease", "worker_id": "w", field: value}
-        ).encode()
-        try:
-            m.decode(data, m.Lease)
-        except m.MessageError:
-            pass
+    data = m.encode_table(pa.table({"s": ["a", "b"]}))
+    offsets = struct.pack("<3i", 0, 1, 2)
+    at = data.rfind(offsets)  # the column's offsets buffer (the schema has no such run)
+    assert at > 0 and data.count(offsets) <= 2
+    bad = data[: at + 8] + struct.pack("<i", 1 << 30) + data[at + 12 :]
+    with pytest.raises(m.MessageError, match=r"^result: not an Arrow IPC stream \(.*offsets"):
+        m.decode_table(bad)
