@@ -157,6 +157,9 @@ class Worker:
         # seconds per unit, smoothed, of the job being computed (per job: one job's units
         # may last 1 ms and the next one's 100 ms; 0 before a job's first unit)
         self.per_unit_of: OrderedDict[str, float] = OrderedDict()
+        #: the process's first unit also pays for whatever no warm-up loaded (a --compute
+        #: target's imports and compiled kernels): not a measure of the job's units
+        self.cold = True
         self.current_job = ""
         self.done = 0
         self.idle_polls = 0
@@ -492,10 +495,13 @@ class Worker:
             return
         seconds = time.monotonic() - t0
         with self.cond:
-            last = self.per_unit_of.pop(g.job_id, 0.0)
-            self.per_unit_of[g.job_id] = seconds if last <= 0 else 0.8 * last + 0.2 * seconds
-            while len(self.per_unit_of) > 64:
-                self.per_unit_of.popitem(last=False)
+            if self.cold:  # seeded with it, the estimate stopped leasing ahead for units
+                self.cold = False
+            else:
+                last = self.per_unit_of.pop(g.job_id, 0.0)
+                self.per_unit_of[g.job_id] = seconds if last <= 0 else 0.8 * last + 0.2 * seconds
+                while len(self.per_unit_of) > 64:
+                    self.per_unit_of.popitem(last=False)
         self.log.info(
             "unit-computed",
             job_id=g.job_id,
