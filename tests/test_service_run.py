@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -57,36 +59,83 @@ def _wait_gone(pids, timeout: float = 20.0) -> list[int]:
     return [p for p in pids if _alive(p)]
 
 
-def _start_run(procs, job_spec: Path, out: Path, *extra: str) -> subprocess.Popen[str]:
-    env = {**procs.env, "BPICERT_TEST_UNIT_SLEEP": "0.5"}
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            LAUNCH,
-            "run",
-            str(job_spec),
-            "--out",
-            str(out),
-            "--compute",
-            COMPUTE,
-            *extra,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        stdin=subprocess.DEVNULL,
-    )
+class _Run:
+    """``bpicert run`` as a child, its stderr read line by line as it comes (the job line
+    is the sign that the submit was answered), its daemons' logs kept in ``logs``."""
+
+    def __init__(self, procs, job_spec: Path, out: Path, logs: Path, *extra: str) -> None:
+        env = {**procs.env, "BPICERT_TEST_UNIT_SLEEP": "0.5"}
+        self.logs = logs
+        argv = ["run", str(job_spec), "--out", str(out), "--compute", COMPUTE]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", LAUNCH, *argv, "--logs", str(logs), *extra],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
+        self.err: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.err.append(line)
+
+    def events(self, daemon: str) -> list[dict]:
+        try:
+            text = (self.logs / f"{daemon}.log").read_text(errors="replace")
+        except OSError:
+            return []
+        out = []
+        for line in text.splitlines():
+            try:
+                event = json.loads(line)
+            except ValueError:  # not an event, or the last line half written
+                continue
+            if isinstance(event, dict):
+                out.append(event)
+        return out
+
+    def wait_under_way(self, timeout: float = 60.0) -> None:
+        """Until the submit was answered (the run printed its job line) and a worker has
+        computed a unit of the job."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            assert self.proc.poll() is None, "".join(self.err)
+            submitted = any(ln.startswith("job ") and " units, " in ln for ln in self.err)
+            if submitted and any(
+                e.get("event") == "unit-computed"
+                for w in ("worker-0", "worker-1")
+                for e in self.events(w)
+            ):
+                return
+            time.sleep(0.1)
+        raise AssertionError("the job did not get under way: " + "".join(self.err))
+
+    def finish(self, timeout: float) -> str:
+        self.proc.wait(timeout)
+        self._reader.join(10)
+        return "".join(self.err)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._reader.join(10)
+        assert self.proc.stderr is not None
+        self.proc.stderr.close()
 
 
-def _wait_children(run: subprocess.Popen[str], n: int, timeout: float = 30.0) -> dict[int, str]:
+def _wait_children(run: _Run, n: int, timeout: float = 30.0) -> dict[int, str]:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
-        kids = _children(run.pid)
+        kids = _children(run.proc.pid)
         if len(kids) >= n:
             return kids
-        assert run.poll() is None, run.communicate()
+        assert run.proc.poll() is None, "".join(run.err)
         time.sleep(0.1)
     raise AssertionError("the cluster did not start")
 
@@ -127,31 +176,30 @@ def test_in_process_run_writes_the_same_certificate(
 
 @pytest.mark.parametrize("how", ["ctrl-c", "sigkill-run", "component-dies"])
 def test_run_stops_everything(procs, tmp_path, job_spec, how):
-    run = _start_run(procs, job_spec, tmp_path / "cert", "--workers", "2")
+    run = _Run(procs, job_spec, tmp_path / "cert", tmp_path / "run-logs", "--workers", "2")
+    proc = run.proc
     try:
         kids = _wait_children(run, 5)  # router, coordinator, aggregator, 2 workers
-        time.sleep(3.0)  # the job is under way
+        run.wait_under_way()
         if how == "ctrl-c":
-            run.send_signal(signal.SIGINT)
+            proc.send_signal(signal.SIGINT)
         elif how == "sigkill-run":
-            run.kill()
+            proc.kill()
         else:
             (coord,) = [p for p, cmd in kids.items() if " coordinator " in cmd]
             os.kill(coord, signal.SIGKILL)
-        _, err = run.communicate(timeout=60)
-        assert run.returncode != 0
+        err = run.finish(timeout=60)
+        assert proc.returncode != 0
         if how == "ctrl-c":
-            assert run.returncode == 130
+            assert proc.returncode == 130
         if how == "component-dies":
             assert "coordinator exited with code -9" in err
             assert "Traceback" not in err
         assert _wait_gone(list(kids)) == [], "orphans left behind"
         assert not (tmp_path / "cert").exists()
     finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
-        for pid in _children(run.pid):
+        run.close()
+        for pid in _children(proc.pid):
             os.kill(pid, signal.SIGKILL)
 
 

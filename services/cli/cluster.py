@@ -487,9 +487,13 @@ def _run_cluster(
                 client.wait_service(
                     session, settings.keys.service_token("coordinator"), check=cluster.check
                 )
-                reply = client.submit(
-                    session, settings.keys, text, source=job, router=cluster.endpoint
-                )
+                try:
+                    reply = client.submit(
+                        session, settings.keys, text, source=job, router=cluster.endpoint
+                    )
+                except TransportError:
+                    cluster.check()  # a daemon that died explains the silence: say so
+                    raise
                 click.echo(
                     f"job {reply.job_id}: {reply.n_units} units, {reply.n_samples} samples",
                     err=True,
