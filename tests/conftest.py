@@ -119,17 +119,49 @@ class Procs:
                     pass
         return out
 
-    def wait_event(self, name: str, event: str, timeout: float = 60.0, **match: object) -> dict:
+    def mark(self, name: str) -> int:
+        """How many events ``name`` has logged so far: ``since=`` for :meth:`wait_event`."""
+        return len(self.events(name))
+
+    def wait_event(
+        self,
+        name: str,
+        event: str,
+        timeout: float = 60.0,
+        *,
+        since: int = 0,
+        **match: object,
+    ) -> dict:
+        """The first ``event`` (with fields ``match``) that ``name`` logged after its first
+        ``since`` events, polled every 0.1 s for at most ``timeout`` s."""
+        return self.wait_any([name], event, timeout, since={name: since}, **match)
+
+    def wait_any(
+        self,
+        names: list[str],
+        event: str | tuple[str, ...],
+        timeout: float = 60.0,
+        *,
+        since: dict[str, int] | None = None,
+        **match: object,
+    ) -> dict:
+        """:meth:`wait_event` for whichever of ``names`` first logs ``event`` (or one of
+        several); the event dict gets the logger's name under ``"_from"``."""
+        since = since or {}
+        wanted = (event,) if isinstance(event, str) else event
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
-            for e in self.events(name):
-                if e.get("event") == event and all(e.get(k) == v for k, v in match.items()):
-                    return e
-            p = self.procs[name]
-            if p.poll() is not None:
-                raise AssertionError(f"{name} exited ({p.returncode}): {self.tail(name)}")
+            for name in names:
+                for e in self.events(name)[since.get(name, 0) :]:
+                    if e.get("event") in wanted and all(e.get(k) == v for k, v in match.items()):
+                        return {**e, "_from": name}
+            dead = [n for n in names if self.procs[n].poll() is not None]
+            if len(dead) == len(names):
+                n = dead[0]
+                raise AssertionError(f"{n} exited ({self.procs[n].returncode}): {self.tail(n)}")
             time.sleep(0.1)
-        raise AssertionError(f"{name}: no {event!r} within {timeout} s: {self.tail(name)}")
+        tails = "\n".join(f"{n}: {self.tail(n)}" for n in names)
+        raise AssertionError(f"{names}: no {event!r} within {timeout} s:\n{tails}")
 
     def leases(self, name: str = "coordinator") -> list[dict]:
         """Every lease the coordinator granted, one dict per unit (its log has one line
@@ -183,16 +215,10 @@ def procs(tmp_path: Path, compute_dir: Path) -> Iterator[Procs]:
         pm.close()
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def port() -> int:
+    from bpicert.services.cluster import free_port
+
     return free_port()
 
 
@@ -286,6 +312,40 @@ def cluster(procs: Procs, port: int) -> Iterator[ServiceCluster]:
         yield c
     finally:
         c.close()
+
+
+def standin_simulator(scale: float = 1.0, fail_above: float | None = None):
+    """The analytic stand-in for ``simulate_metrics`` of the certificate, report and CLI
+    tests: cheap and deterministic, so what they check is the writer, reader and report,
+    not a simulator (the real ones go through the same code in test_mc_lfm.py).
+
+    The tracking error grows linearly with the delay, twice as fast for PI as for BPI:
+    ``0.015 (1 + d/k) scale`` rad with k = 2 min (BPI) or 1 min (PI); with
+    ``fail_above`` a trajectory whose error exceeds it also reports a failed status.
+    """
+    import numpy as np
+
+    def simulate_metrics(spec, fidelity, controller, params):
+        d = params["delay"]
+        n = d.shape[0]
+        k = 2.0 if controller == "bpi" else 1.0
+        err = 0.015 * (1 + d / k) * scale
+        failed = err > fail_above if fail_above is not None else np.zeros(n, bool)
+        return {
+            "status": failed.astype(np.int8),
+            "max_abs_err_rad": err,
+            "settle_min": 20 * d,
+            "overshoot": d / 10,
+            "saturated_min": np.zeros(n),
+        }
+
+    return simulate_metrics
+
+
+@pytest.fixture(scope="session")
+def standin():
+    """:func:`standin_simulator`, for the test modules."""
+    return standin_simulator
 
 
 def assert_identical_certificates(a: Path, b: Path) -> None:

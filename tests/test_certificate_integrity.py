@@ -54,27 +54,13 @@ notions = ["delay-margin"]
 LEGACY = Path(__file__).parent / "data" / "legacy-schema1"
 
 
-def _toy(spec, fidelity, controller, params):
-    """Fails beyond ~5 min of delay (more often for PI): some cells certified, some not."""
-    d = params["delay"]
-    n = d.shape[0]
-    k = 2.0 if controller == "bpi" else 1.0
-    err = 0.015 * (1 + d / k) * 1.2
-    return {
-        "status": np.where(err > 0.11, 1, 0).astype(np.int8),
-        "max_abs_err_rad": err,
-        "settle_min": 20 * d,
-        "overshoot": d / 10,
-        "saturated_min": np.zeros(n),
-    }
-
-
 @pytest.fixture(scope="module")
-def made(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def made(tmp_path_factory: pytest.TempPathFactory, standin) -> tuple[Path, Path]:
     """Two certificates of the same spec from two runs (two job ids)."""
     root = tmp_path_factory.mktemp("made")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(units_mod, "simulate_metrics", _toy)
+        # fails beyond ~5 min of delay (more often for PI): some cells certified, some not
+        mp.setattr(units_mod, "simulate_metrics", standin(scale=1.2, fail_above=0.11))
         cert = run_local(parse_spec(SPEC))
         other = run_local(parse_spec(SPEC.replace("seed = 11", "seed = 12")))
     a = write_certificate(cert, root / "a", job_id="integrity-aaaaaaaa-000001")

@@ -39,33 +39,24 @@ notions = ["delay-margin"]
 """
 
 
-def _toy(limit: float):
-    def simulate_metrics(spec, fidelity, controller, params):
-        d = params["delay"]
-        n = d.shape[0]
-        k = 2.0 if controller == "bpi" else 1.0
-        err = 0.015 * (1 + d / k) * (0.1 / limit)
-        return {
-            "status": np.zeros(n, np.int8),
-            "max_abs_err_rad": err,
-            "settle_min": 20 * d,
-            "overshoot": d / 10,
-            "saturated_min": np.zeros(n),
-        }
-
-    return simulate_metrics
+def _toy(standin, limit: float):
+    """The stand-in simulator with the criterion's limit scaled in: the error relative to a
+    0.1 rad limit is what a ``limit`` rad one would see (a worse controller)."""
+    return standin(scale=0.1 / limit)
 
 
-def _certificate(tmp: Path, name: str, limit: float, monkeypatch: pytest.MonkeyPatch) -> Path:
-    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(limit))
+def _certificate(
+    tmp: Path, name: str, limit: float, monkeypatch: pytest.MonkeyPatch, standin
+) -> Path:
+    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(standin, limit))
     cert = run_local(parse_spec(SPEC))
     return write_certificate(cert, tmp / name, job_id=name)
 
 
 @pytest.fixture
-def certs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, Path]:
-    good = _certificate(tmp_path, "good", 0.1, monkeypatch)
-    worse = _certificate(tmp_path, "worse", 0.05, monkeypatch)
+def certs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, standin) -> tuple[Path, Path]:
+    good = _certificate(tmp_path, "good", 0.1, monkeypatch, standin)
+    worse = _certificate(tmp_path, "worse", 0.05, monkeypatch, standin)
     return good, worse
 
 
@@ -148,9 +139,9 @@ def test_verify_without_baseline_checks_integrity_alone(
 
 
 def test_verify_says_first_that_the_jobs_differ_and_how(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], standin
 ) -> None:
-    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(0.1))
+    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(standin, 0.1))
     base = write_certificate(run_local(parse_spec(SPEC)), tmp_path / "base", job_id="base")
     other = SPEC.replace("seed = 5", "seed = 6").replace('"8 min"', '"9 min"')
     other = other.replace("epsilon = 0.3", "epsilon = 0.25")

@@ -12,11 +12,11 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +26,7 @@ import pytest
 import trustme
 import zenoh
 
+from bpicert.services.cluster import free_port
 from bpicert.services.keys import Keys
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -143,14 +144,9 @@ def write_config(conf: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 # ---------------------------------------------------------------------------------------------
 # processes and sessions
+
 
 def bpicert_exe() -> str:
     return str(Path(sys.executable).with_name("bpicert"))
@@ -215,6 +211,32 @@ def get_once(session: Any, key: str, timeout: float = 1.5) -> list[bytes]:
         for r in session.get(key, payload=b"{}", timeout=timeout)
         if r.ok is not None
     ]
+
+
+def denied(session: Any, key: str, fence: str, payload: bytes = b"{}") -> list[bytes]:
+    """The replies to a query the ACL should drop, collected up to a fence, not a timeout.
+
+    First the session's allowed query on ``fence`` is answered: the routes to the service
+    exist, so silence afterwards is the ACL's doing, not a route not yet learnt. Then the
+    query, then the fence again: the router handles one link's messages in order, the
+    service answers in the order queries arrive, and replies come back on one link in
+    order, so once the second fence is answered any reply the query was going to get has
+    arrived (the query pends meanwhile; closing the session drops it).
+    """
+    assert get_until(session, fence) == [b"ok"], f"the fence {fence} was not answered"
+    pending = session.get(key, payload=payload, timeout=60.0)
+    assert get_until(session, fence) == [b"ok"], f"the fence {fence} was not answered"
+    out = []
+    while True:
+        try:
+            reply = pending.try_recv()
+        except zenoh.ZError:  # finalized: empty and closed
+            break
+        if reply is None:
+            break
+        if reply.ok is not None:
+            out.append(reply.ok.payload.to_bytes())
+    return out
 
 
 def wait_for(pred: Callable[[], bool], deadline: float = 10.0) -> bool:
@@ -430,15 +452,19 @@ def test_roles_get_exactly_what_the_acl_grants(secure: Secure, service: Service)
         assert wait_for(published)
 
         # refused: the worker submits, cancels, reads status, plays aggregator; nobody wildcards
-        before = list(service.seen)
+        # (each denied query is fenced by an allowed one of the same session: see denied())
+        before = len(service.seen)
         for key in (KEYS.submit, KEYS.cancel, KEYS.status, KEYS.done):
-            assert get_once(worker, key) == [], key
-        assert get_once(worker, f"{KEYS.prefix}/**") == []
-        assert get_once(op, f"{KEYS.prefix}/**") == []
+            assert denied(worker, key, fence=KEYS.lease) == [], key
+        assert denied(worker, f"{KEYS.prefix}/**", fence=KEYS.lease) == []
+        assert denied(op, f"{KEYS.prefix}/**", fence=KEYS.status) == []
         # the router's admin space (a session always answers for its own, so name the router)
         router_zid = str(op.info.routers_zid()[0])
-        assert get_once(op, f"@/{router_zid}/**") == []
-        assert service.seen == before, "a denied query reached the service"
+        assert denied(op, f"@/{router_zid}/**", fence=KEYS.status) == []
+        # the service saw the fences and nothing else
+        assert Counter(service.seen[before:]) == {KEYS.lease: 10, KEYS.status: 4}, (
+            "a denied query reached the service"
+        )
         # a worker cannot subscribe to events nor publish them (its own session still delivers
         # its own put to its own subscriber, which is local and not what is checked)
         wevents: list[bytes] = []
@@ -559,6 +585,8 @@ def test_credentials_of_one_role_with_the_certificate_of_another_get_nothing(
     tls["connect_private_key"] = str(secure.pki.dir / "tls" / "worker.key")
     tls["connect_certificate"] = str(secure.pki.dir / "tls" / "worker.pem")
     with open_client(conf) as mixed:
+        # no key is this session's to fence with (every one is denied), so these two wait
+        # out their timeout: the one negative check here that rests on a clock
         assert get_once(mixed, KEYS.submit) == [] and get_once(mixed, KEYS.lease) == []
     assert service.seen == []
 
@@ -588,7 +616,7 @@ def test_two_sites_a_worker_at_site_b_reaches_the_coordinator_at_site_a(tmp_path
                 worker.liveliness().declare_token(KEYS.worker_token("wb"))
                 assert wait_for(lambda: (KEYS.worker_token("wb"), "SampleKind.PUT") in svc.tokens)
                 # site B's own ACL still applies to its clients
-                assert get_once(worker, KEYS.submit) == []
+                assert denied(worker, KEYS.submit, fence=KEYS.lease) == []
                 assert KEYS.submit not in svc.seen
         finally:
             svc.close()
@@ -638,8 +666,7 @@ def test_the_provisioning_script_makes_a_working_tree(tmp_path: Path) -> None:
         svc = Service(client("service"))
         try:
             with open_client(client("worker")) as worker:
-                assert get_until(worker, KEYS.lease) == [b"ok"]
-                assert get_once(worker, KEYS.submit) == []
+                assert denied(worker, KEYS.submit, fence=KEYS.lease) == []  # lease: ok
             with open_client(client("operator")) as op:
                 assert get_until(op, KEYS.submit) == [b"ok"]
         finally:

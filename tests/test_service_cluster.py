@@ -33,6 +33,32 @@ def _start(cluster, workers: int = 2, lease: str = "3", env=None) -> list[str]:
     return [cluster.worker(i, env=env) for i in range(workers)]
 
 
+WORKERS = ["worker-0", "worker-1"]
+
+
+def _marks(procs) -> dict[str, int]:
+    return {n: procs.mark(n) for n in WORKERS}
+
+
+def _wait_felt(procs, event: str, marks: dict[str, int], job_units: int) -> None:
+    """Until a worker logs ``event`` after ``marks``, or every unit of the job has been
+    acknowledged to the workers (then no worker has anything left to feel it with)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 30:
+        if any(e["event"] == event for n in WORKERS for e in procs.events(n)[marks[n] :]):
+            return
+        if len({e["unit_id"] for n in WORKERS for e in procs.acked(n)}) == job_units:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no worker logged {event!r} within 30 s")
+
+
+def _progress(sample) -> dict:
+    import json
+
+    return json.loads(sample.payload.to_bytes())
+
+
 def _duplicates(procs) -> int:
     return sum(e["event"] == "result-duplicate" for e in procs.events("aggregator"))
 
@@ -148,8 +174,10 @@ def test_coordinator_sigkill_and_restart(cluster, procs, job_spec, reference_cer
     _start(cluster, env=SLOW)
     job_id = cluster.submit(job_spec)
     cluster.wait_until(job_id, lambda j: j.units_done >= 3)
+    marks = _marks(procs)
     procs.kill("coordinator")
-    time.sleep(1.0)
+    # restart once the others have felt the loss (a renew or a lease request failed)
+    procs.wait_any(WORKERS, ("renew-failed", "coordinator-unreachable"), 30, since=marks)
     cluster.coordinator("--lease-seconds", "3", name="coordinator-2")
     ready = procs.events("coordinator-2")
     assert any(e["event"] == "ready" for e in ready)
@@ -162,8 +190,9 @@ def test_aggregator_sigkill_and_restart(cluster, procs, job_spec, reference_cert
     _start(cluster, env=SLOW)
     job_id = cluster.submit(job_spec)
     cluster.wait_until(job_id, lambda j: j.units_done >= 3)
+    marks = _marks(procs)
     procs.kill("aggregator")
-    time.sleep(1.5)
+    _wait_felt(procs, "aggregator-unreachable", marks, job_units=cluster.status(job_id).units_total)
     cluster.aggregator(name="aggregator-2")
     ready = [e for e in procs.events("aggregator-2") if e["event"] == "ready"]
     assert ready[0]["reannounced"] >= 3
@@ -174,7 +203,7 @@ def test_aggregator_sigkill_and_restart(cluster, procs, job_spec, reference_cert
 
 def test_worker_started_before_router(cluster, procs, job_spec, reference_certificate):
     cluster.worker(0)
-    time.sleep(2.0)
+    procs.wait_event("worker-0", "router-unreachable", 30)  # it tried, and keeps trying
     assert procs.procs["worker-0"].poll() is None
     cluster.router()
     cluster.coordinator()
@@ -192,8 +221,7 @@ def test_sigterm_drains_a_worker(cluster, procs, job_spec, reference_certificate
     _start(cluster, workers=1, lease="15", env=SLOW)
     job_id = cluster.submit(job_spec)
     wid, current, ahead = _catch_mid_unit(procs)
-    time.sleep(0.15)  # inside the unit's 0.4 s
-    procs.signal("worker-0", signal.SIGTERM)
+    procs.signal("worker-0", signal.SIGTERM)  # at once: inside the unit's 0.4 s
     assert procs.procs["worker-0"].wait(30) == 0
     ev = procs.events("worker-0")
     acked = {e["lease_id"] for e in procs.acked("worker-0")}
@@ -234,12 +262,15 @@ def test_worker_concurrency_spawns_processes(cluster, procs, job_spec, reference
         _assert_same_certificate(job.certificate, reference_certificate)
         workers = {e["worker_id"] for e in procs.leases()}
         assert len(workers) == 2  # two processes, two sessions, two tokens
-        time.sleep(0.5)
+        # the event of the final state is published before status can report it, but may
+        # reach this subscriber after the status reply did
+        t0 = time.monotonic()
+        while not any(_progress(e)["state"] == "done" for e in list(events)):
+            assert time.monotonic() - t0 < 20, "no progress event with state done"
+            time.sleep(0.05)
     finally:
         sub.undeclare()
-    import json
-
-    last = json.loads(events[-1].payload.to_bytes())
+    last = _progress(events[-1])
     assert last["type"] == "progress" and last["state"] == "done"
     assert last["units_done"] == last["units_total"] == job.units_total
     procs.signal("worker-0", signal.SIGTERM)
@@ -251,8 +282,11 @@ def test_router_sigkill_and_restart(cluster, procs, job_spec, reference_certific
     _start(cluster, env=SLOW)
     job_id = cluster.submit(job_spec)
     cluster.wait_until(job_id, lambda j: j.units_done >= 2)
+    marks = _marks(procs)
     procs.kill("router")
-    time.sleep(1.0)
+    # restart once the daemons have felt the loss (their requests found no route)
+    felt = ("renew-failed", "coordinator-unreachable", "aggregator-unreachable")
+    procs.wait_any(WORKERS, felt, 30, since=marks)
     cluster.router(name="router-2")
     job = cluster.wait(job_id, timeout=120)
     assert job.state == "done", job.reason
