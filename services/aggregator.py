@@ -17,6 +17,7 @@ result is lost.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import queue
 import secrets
@@ -33,6 +34,7 @@ from bpicert.services import messages as m
 from bpicert.services.cell_tally import CellTally
 from bpicert.services.config import Settings
 from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
+from bpicert.services.ledger_schema import RangePlan
 from bpicert.services.logs import Log
 from bpicert.services.rpc import Inbox, Rejected, Unavailable, payload_bytes, request_retry
 from bpicert.services.segments import SegmentLog
@@ -41,6 +43,8 @@ from bpicert.shared.errors import BpicertError
 
 if TYPE_CHECKING:
     import zenoh
+
+    from bpicert.services.growth import JobGrowth
 
 __all__ = ["AggregatorOptions", "Aggregator", "run_aggregator"]
 
@@ -137,6 +141,13 @@ class Aggregator:
         self.seen: dict[str, set[str]] = {}  # units persisted per job: the first one wins
         self.closed_jobs: set[str] = set()  # done/failed/canceled: further results dropped
         self.merging: set[str] = set()
+        # refinement (notifier thread; "growth" is read under the lock by the serving
+        # thread): each job's JobGrowth, None for a fixed plan; the pass/fail of
+        # persisted sim units not fed yet (only while the job may be refined)
+        self.growth: dict[str, JobGrowth | None] = {}
+        self.rows: dict[str, dict[str, Any]] = {}
+        self.reannounced: set[str] = set()
+        self.stop = threading.Event()
         self.stats = {"messages": 0, "persisted": 0, "duplicates": 0, "rejected": 0}
         self.ident = secrets.token_hex(4)
         self.cells = CellTally(self.ident)
@@ -209,6 +220,8 @@ class Aggregator:
                     log = self.logs[job_id] = SegmentLog(self.partial / job_id)
                 log.append(units, chunk)
                 seen.update(u.unit_id for u in fresh)
+                if self.growth.get(job_id, self) is not None:  # unknown yet, or refined
+                    self._keep_rows(job_id, part.units, table, {u.unit_id for u in fresh})
             self._count_cells(job_id, units, table, {u.unit_id for u in fresh})
             touched.add(job_id)
             new.setdefault(job_id, []).extend(u.unit_id for u in fresh)
@@ -304,62 +317,162 @@ class Aggregator:
                 fsync_ms=round(synced * 1e3, 2),
             )
 
+    def _keep_rows(self, job_id: str, units: Any, table: Any, fresh: set[str]) -> None:
+        """Keep the pass/fail of the fresh sim units of one part (the lock is held)."""
+        if "passed" not in table.column_names:
+            return
+        passed = table.column("passed").to_numpy(zero_copy_only=False)
+        rows = self.rows.setdefault(job_id, {})
+        at = 0
+        for u in units:
+            if u.unit_id in fresh:
+                rows.setdefault(u.unit_id, passed[at : at + u.rows])
+            at += u.rows
+
     # -- coordinator notices (notifier thread) ------------------------------------------
-    def _next_notice(self) -> m.Message | None:
-        """The next message for the coordinator: waiting completions of one job merged
-        into one ``units-done`` (up to the message limit), with what they refine."""
+    def _next_notice(self) -> list[m.Message] | None:
+        """The next messages for the coordinator: waiting completions of one job merged
+        into one ``units-done`` (up to the message limit), with what they refine. When
+        the refinement asks for more units than one message holds, the first messages
+        carry only units to add, the last the completions (docs/service.md §4.4)."""
         item = self.notices.get(m.MAX_HELD, gather=NOTICE_DELAY)
         if not isinstance(item, tuple):
-            return item
+            return None if item is None else [item]
         job_id, units = item
-        add, skip = self._refine(job_id, units)
-        return m.UnitsDone(job_id=job_id, units=tuple(units), add=tuple(add), skip=tuple(skip))
+        try:
+            add, skip = self._refine(job_id, units)
+        except Unavailable:
+            raise
+        except Exception as exc:  # a bug in the refinement must fail its job, not stall it
+            text = f"refinement failed: {type(exc).__name__}: {exc}"
+            self.log.error("refine-failed", job_id=job_id, error=text[:500])
+            return [m.JobFailed(job_id=job_id, error=text[: m.MAX_ERROR_CHARS])]
+        a, k = m.MAX_UNITS_PER_MESSAGE, m.MAX_HELD
+        adds = [tuple(add[i : i + a]) for i in range(0, len(add), a)] or [()]
+        skips = [tuple(skip[i : i + k]) for i in range(0, len(skip), k)] or [()]
+        return [
+            *(m.UnitsDone(job_id=job_id, add=x) for x in adds[:-1]),
+            *(m.UnitsDone(job_id=job_id, skip=x) for x in skips[:-1]),
+            m.UnitsDone(job_id=job_id, units=tuple(units), add=adds[-1], skip=skips[-1]),
+        ]
 
     def _refine(self, job_id: str, units: list[str]) -> tuple[list[m.UnitRange], list[str]]:
         """Units to add to the job, and planned units to skip, now that ``units`` are
-        persisted: the seam for adaptive refinement (docs/service.md §4). A fixed plan
-        asks for neither. Whatever is returned reaches the coordinator in the same
-        message as the completions, which it applies in one transaction, so the job
-        cannot be seen complete in between; it must be a pure function of the persisted
-        results (a restart re-announces them and asks again: adding known units and
+        persisted (adaptive refinement, docs/service.md §4.4): a pure function of the
+        persisted results, computed by the job's :class:`JobGrowth`. A fixed plan asks
+        for neither. Whatever is returned reaches the coordinator with the completions,
+        which it applies in one transaction, so the job cannot be seen complete in
+        between; a restart feeds the log again and asks again (adding known units and
         skipping finished ones are no-ops)."""
-        return [], []
+        growth = self._growth_of(job_id)
+        with self.lock:
+            if growth is None:
+                self.rows.pop(job_id, None)
+                return [], []
+            kept = self.rows.get(job_id, {})
+            rows = [kept.pop(u, None) for u in units]
+        for unit_id, passed in zip(units, rows, strict=True):
+            if passed is None and growth.needs_rows(unit_id):
+                raise ValueError(f"unit {unit_id}: its pass/fail was not kept")
+            growth.feed(unit_id, passed)
+        add, skip = growth.drain()
+        if add or skip:
+            self.log.info(
+                "units-refined",
+                job_id=job_id,
+                added=len(add),
+                skipped=len(skip),
+                lmi=sum(u.kind == "lmi" for u in add),
+                done=growth.done,
+            )
+        ranges = [RangePlan.of_unit(u.kind, u.unit_id, u.n_samples) for u in add]
+        return [m.UnitRange(**dataclasses.asdict(r)) for r in ranges], skip
+
+    def _growth_of(self, job_id: str) -> JobGrowth | None:
+        """The job's refinement, made on its first results: the spec is asked of the
+        coordinator (once per job and process); None for a fixed plan or a job the
+        coordinator does not know."""
+        if job_id in self.growth:
+            return self.growth[job_id]
+        from bpicert.services.growth import JobGrowth
+        from bpicert.shared.mc.spec import parse_spec
+
+        try:
+            reply = request_retry(
+                self.session,
+                self.keys.done,
+                m.UnitsDone(job_id=job_id, spec_wanted=True),
+                m.DoneReply,
+                timeout=5.0,
+                give_up_after=None,
+                should_stop=self.stop.is_set,
+            )
+        except Rejected as exc:
+            self.log.error("spec-refused", job_id=job_id, error=str(exc)[:300])
+            return None  # the completions will be refused too, and the job closed
+        growth = None
+        if reply.spec is not None:
+            spec = parse_spec(reply.spec, source=f"job {job_id}")
+            if spec.refine.levels:
+                growth = JobGrowth(spec)
+        with self.lock:
+            self.growth[job_id] = growth
+            again = growth is not None and job_id in self.reannounced
+        if again:
+            self._rows_from_log(job_id)
+        return growth
+
+    def _rows_from_log(self, job_id: str) -> None:
+        """After a restart: the pass/fail of every unit in the job's log (the re-announced
+        units, fed next), read once."""
+        for units, payload in SegmentLog(self.partial / job_id).records():
+            table = m.decode_table(payload)
+            listed = [_Row(u, n) for u, n in units]
+            with self.lock:
+                self._keep_rows(job_id, listed, table, {u for u, _ in units})
 
     def _notify_loop(self, stop: threading.Event) -> None:
-        while True:
-            msg = self._next_notice()
-            if msg is None:
-                return
-            job_id = msg.job_id  # type: ignore[attr-defined]
-            try:
-                reply = request_retry(
-                    self.session,
-                    self.keys.done,
-                    msg,
-                    m.DoneReply,
-                    timeout=5.0,
-                    give_up_after=None,
-                    should_stop=stop.is_set,
-                )
-            except Unavailable:
-                return  # stopping; the restart re-announces from disk
-            except Rejected as exc:
-                self.log.error("done-rejected", job_id=job_id, error=str(exc)[:300])
-                if str(exc).startswith("job_id: unknown job"):
-                    # the coordinator does not know this job: it can never count, so its
-                    # results must not sit in .partial forever
-                    self._close_job(job_id, "unknown")
-                continue
-            if reply.unknown:
-                self.log.error("units-unknown", job_id=job_id, units=list(reply.unknown[:20]))
-            if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in FINAL_JOB_STATES:
-                self._close_job(job_id, reply.state)
-            elif reply.complete and reply.spec is not None:
-                with self.lock:
-                    start = job_id not in self.merging
-                    self.merging.add(job_id)
-                if start:
-                    self.merges.put((job_id, reply.spec))
+        try:
+            while (batch := self._next_notice()) is not None:
+                for msg in batch:
+                    if not self._notify(msg, stop):
+                        break
+        except Unavailable:
+            return  # stopping; the restart re-announces from disk
+
+    def _notify(self, msg: m.Message, stop: threading.Event) -> bool:
+        """Send one message to the coordinator (retried while it is away) and act on the
+        reply; False when the rest of its batch is moot (refused, or the job stopped)."""
+        job_id = msg.job_id  # type: ignore[attr-defined]
+        try:
+            reply = request_retry(
+                self.session,
+                self.keys.done,
+                msg,
+                m.DoneReply,
+                timeout=5.0,
+                give_up_after=None,
+                should_stop=stop.is_set,
+            )
+        except Rejected as exc:
+            self.log.error("done-rejected", job_id=job_id, error=str(exc)[:300])
+            if str(exc).startswith("job_id: unknown job"):
+                # the coordinator does not know this job: it can never count, so its
+                # results must not sit in .partial forever
+                self._close_job(job_id, "unknown")
+            return False
+        if reply.unknown:
+            self.log.error("units-unknown", job_id=job_id, units=list(reply.unknown[:20]))
+        if isinstance(msg, m.JobDone | m.JobFailed) or reply.state in FINAL_JOB_STATES:
+            self._close_job(job_id, reply.state)
+            return False
+        if reply.complete and reply.spec is not None:
+            with self.lock:
+                start = job_id not in self.merging
+                self.merging.add(job_id)
+            if start:
+                self.merges.put((job_id, reply.spec))
+        return True
 
     def _close_job(self, job_id: str, state: str) -> None:
         with self.lock:
@@ -368,6 +481,8 @@ class Aggregator:
             if log is not None:
                 log.close()
             self.seen.pop(job_id, None)
+            self.growth[job_id] = None  # results still arriving are not kept
+            self.rows.pop(job_id, None)
         self.cells.drop(job_id)
         shutil.rmtree(self.partial / job_id, ignore_errors=True)
         self.log.info("job-closed", job_id=job_id, state=state)
@@ -467,10 +582,12 @@ class Aggregator:
             with self.lock:
                 self.logs[job_id] = log
                 self.seen[job_id] = seen
+                self.reannounced.add(job_id)
             self._recount_cells(job_id)
         return n
 
     def serve(self, stop: threading.Event) -> None:
+        self.stop = stop
         notifier = threading.Thread(target=self._notify_loop, args=(stop,), name="notify")
         ready = threading.Event()
         merger = threading.Thread(target=self._merge_loop, args=(ready,), name="merge")
@@ -503,6 +620,14 @@ class Aggregator:
                     except OSError as exc:  # the restart will find what is intact
                         self.log.error("log-close-failed", error=repr(exc)[:300])
             self.log.info("stopped", **self.stats)
+
+
+@dataclass(frozen=True)
+class _Row:
+    """A unit of a log record, as :meth:`Aggregator._keep_rows` reads one."""
+
+    unit_id: str
+    rows: int
 
 
 class _UnitTables(Mapping[str, Any]):

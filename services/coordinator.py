@@ -124,7 +124,7 @@ class Coordinator:
 
         msg = m.decode(data, m.Submit)
         spec = parse_spec(msg.spec, source=msg.source, max_work=self.options.max_work)
-        ranges = [RangePlan.of_group(g) for g in check_job(spec)]
+        ranges = check_job(spec)  # a refined job: its first units, one range each
         for r in ranges:  # the wire and the aggregator's files need this form
             m.unit_id("unit_id", r.unit_id(r.first + r.count - 1))
         job_id = m.make_job_id(spec.name, spec.sha256, secrets.token_hex(3))
@@ -251,7 +251,7 @@ class Coordinator:
             ignored=len(out.ignored),
             unknown=out.unknown,
             complete=out.complete,
-            spec=self.ledger.spec(msg.job_id) if out.complete else None,
+            spec=self.ledger.spec(msg.job_id) if out.complete or msg.spec_wanted else None,
         ).to_bytes()
 
     # -- helpers -------------------------------------------------------------------------

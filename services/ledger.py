@@ -33,7 +33,6 @@ unit that is already known is a no-op.
 
 from __future__ import annotations
 
-import re
 import secrets
 import sqlite3
 import time
@@ -54,6 +53,7 @@ from bpicert.services.ledger_schema import (
     RangePlan,
     Requeued,
     check_range,
+    split_id,
     sub_range,
 )
 from bpicert.services.states import (
@@ -68,7 +68,6 @@ __all__ = ["Ledger", "LedgerError", "RangePlan", "Granted", "Requeued", "JobRow"
 Q, L, D = UnitState.QUEUED, UnitState.LEASED, UnitState.DONE
 _SRC = {event: t.sql_source() for event, t in UNIT_TRANSITIONS.items()}
 _JOB_SRC = {event: t.sql_source() for event, t in JOB_TRANSITIONS.items()}
-_ID = re.compile(r"^(.*\D)(\d+)$")
 #: counter column of each unit state (a fresh unit counts as queued, and in n_fresh)
 _COL = {s: f"n_{s.value}" for s in UnitState}
 
@@ -710,11 +709,7 @@ class Ledger:
 
     # -- internals -----------------------------------------------------------------------
     def _range_of(self, job_id: str, unit_id: str) -> RangePlan | None:
-        m = _ID.match(unit_id)
-        if m is None:
-            return None
-        prefix, digits = m.groups()
-        k = int(digits)
+        prefix, k, _ = split_id(unit_id)
         r = self.db.execute(
             "SELECT kind, id_prefix, id_width, count, samples, per_unit, first FROM ranges"
             " WHERE job_id=? AND id_prefix=? AND first<=? ORDER BY first DESC LIMIT 1",
@@ -739,7 +734,7 @@ class Ledger:
         if plan is None:
             return None
         (state,) = self._job(job_id)
-        k = int(_ID.match(unit_id).group(2))  # type: ignore[union-attr]
+        k = split_id(unit_id)[1]
         ustate = Q if state in (JobState.RUNNING, JobState.MERGING) else UnitState.CANCELED
         return ustate, None, plan.n_samples(k), ustate == Q
 

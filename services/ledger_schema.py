@@ -8,6 +8,7 @@ ledger` how the rows change.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,7 +27,22 @@ __all__ = [
     "MAX_UNITS",
     "check_range",
     "sub_range",
+    "split_id",
 ]
+
+#: a unit id is its range's prefix and its index: the trailing digits (none: index 0 of a
+#: one-unit range whose id is the prefix itself, id width 0)
+_ID = re.compile(r"^(.*\D)(\d+)$")
+
+
+def split_id(unit_id: str) -> tuple[str, int, int]:
+    """(prefix, index, id width) of a unit id: ``sim/c003/lfm/bpi/k07`` is index 7 of
+    prefix ``sim/c003/lfm/bpi/k`` (width 2); ``sim/c003.2/lfm/bpi/s1:144-176`` index 176
+    of ``…/s1:144-`` (width 3); an id without trailing digits is its own prefix (width 0)."""
+    m = _ID.match(unit_id)
+    if m is None:
+        return unit_id, 0, 0
+    return m.group(1), int(m.group(2)), len(m.group(2))
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -132,7 +148,16 @@ class RangePlan:
         return max(0, min(self.per_unit, self.samples - (k - self.first) * self.per_unit))
 
     def unit_id(self, k: int) -> str:
+        if not self.id_width:
+            return self.id_prefix
         return f"{self.id_prefix}{k:0{self.id_width}d}"
+
+    @classmethod
+    def of_unit(cls, kind: str, unit_id: str, samples: int) -> RangePlan:
+        """A one-unit range holding ``unit_id`` (a unit planned on its own, as a refined
+        job's are: their ids name a cell and a span of its samples, not an index)."""
+        prefix, k, width = split_id(unit_id)
+        return cls(kind, prefix, width, 1, samples, samples, k)
 
     @classmethod
     def of_group(cls, group: Any) -> RangePlan:
@@ -214,8 +239,10 @@ MAX_UNITS = 1 << 26
 def check_range(r: RangePlan) -> None:
     if not r.id_prefix or r.id_prefix[-1].isdigit():
         raise LedgerError(f"units: id prefix {r.id_prefix!r} must not end in a digit")
-    if r.id_width < 1 or r.count < 0 or r.first < 0 or r.per_unit < 0:
+    if r.id_width < 0 or r.count < 0 or r.first < 0 or r.per_unit < 0:
         raise LedgerError(f"units: bad range {r}")
+    if r.id_width == 0 and (r.count, r.first) != (1, 0):
+        raise LedgerError(f"units: a range of id width 0 is one unit, index 0 (got {r})")
     if not 0 <= r.samples <= r.count * r.per_unit:
         raise LedgerError(f"units: {r.samples} samples do not fit {r.count} x {r.per_unit}")
 

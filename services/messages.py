@@ -362,12 +362,13 @@ class Release(Message):
 @dataclass(frozen=True)
 class UnitRange(Message):
     """Units ``first .. first+count-1`` with ids ``<id_prefix><k, id_width digits>``
-    holding ``samples`` in order, ``per_unit`` each (the ledger's range of units)."""
+    holding ``samples`` in order, ``per_unit`` each (the ledger's range of units); id
+    width 0: one unit whose id is the prefix (docs/service.md §4.4)."""
 
     TYPE: ClassVar[str] = "range"
     kind: str = _f(_str(16, re.compile(r"^[a-z][a-z0-9_-]*$"), "a unit kind"))
-    id_prefix: str = _f(_str(120, UNIT_ID_RE, "a unit id prefix"))
-    id_width: int = _f(_int(1, 12))
+    id_prefix: str = _f(_str(128, UNIT_ID_RE, "a unit id prefix"))
+    id_width: int = _f(_int(0, 12))
     first: int = _f(_int(0, 1 << 40), 0)
     samples: int = _f(_int(0, 1 << 53), 0)
     per_unit: int = _f(_int(0, 1 << 53), 0)
@@ -380,7 +381,8 @@ class UnitsDone(Message):
 
     ``add`` and ``skip`` are for adaptive refinement: units the persisted results call
     for and planned units they make unnecessary, applied by the coordinator in the same
-    transaction as the completions (docs/service.md §4).
+    transaction as the completions (docs/service.md §4). ``spec_wanted``: the reply
+    carries the job's spec (the aggregator needs it to refine).
     """
 
     TYPE: ClassVar[str] = "units-done"
@@ -388,6 +390,7 @@ class UnitsDone(Message):
     units: tuple[str, ...] = _f(_list(unit_id, MAX_HELD), ())
     add: tuple[UnitRange, ...] = _f(_list(_record(UnitRange), MAX_UNITS_PER_MESSAGE), ())
     skip: tuple[str, ...] = _f(_list(unit_id, MAX_HELD), ())
+    spec_wanted: bool = _f(_bool, False)
 
 
 @dataclass(frozen=True)
@@ -410,7 +413,7 @@ class JobFailed(Message):
 class DoneReply(Message):
     """Coordinator's answer to units-done / job-done / job-failed: the job's state, how
     many reported units changed nothing (already done, or the job stopped), the ids the
-    job does not have, and — with ``complete`` — the spec to merge."""
+    job does not have, and — with ``complete``, or when asked — the spec."""
 
     TYPE: ClassVar[str] = "done-reply"
     job_id: str = _f(job_id)

@@ -468,13 +468,13 @@ def test_merge_refuses_missing_and_foreign_units(refined) -> None:
 
 
 def test_a_refined_job_has_no_plan_fixed_at_submit() -> None:
-    """plan_units/plan_groups refuse it in one line (a service that plans up front thus
-    refuses it at submit); its first units are the grid cells' probes."""
+    """plan_units/plan_groups refuse it in one line, naming where it starts instead: its
+    first units, the grid cells' probes."""
     spec = _spec()
     for plan in (work.plan_units, work.plan_groups):
         with pytest.raises(SpecError) as info:
             plan(spec)
-        assert info.value.field == "refine.levels" and "run_local" in info.value.allowed
+        assert info.value.field == "refine.levels" and "first_units" in info.value.allowed
     first = [u.unit_id for u in work.first_units(spec)]
     assert first[:2] == ["sim/c000/lfm/bpi/s0:0-16", "sim/c000/lfm/pi/s0:0-16"]
     assert len(first) == 4 * 2

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bpicert.services.ledger import Ledger, RangePlan
+from bpicert.services.ledger import Ledger
 from bpicert.services.limits import MAX_JOB_SAMPLES, MAX_JOB_UNITS, check_job
 from bpicert.shared.mc.spec import parse_spec
 
@@ -60,8 +60,8 @@ def test_a_ten_million_sample_job_is_a_few_rows_in_the_ledger(tmp_path: Path) ->
     """10^7 LFM samples (default chunk): planned as ranges, no unit row written at
     submit; counted, not timed."""
     spec = parse_spec(_spec_text(1_250_000, 256))  # 4 cells x 2 controllers
-    groups = check_job(spec)
-    assert sum(g.n_samples for g in groups) == 10_000_000
+    ranges = check_job(spec)
+    assert sum(r.samples for r in ranges) == 10_000_000
     lg = Ledger(tmp_path / "l.sqlite3")
     try:
         before = lg.db.total_changes
@@ -70,12 +70,12 @@ def test_a_ten_million_sample_job_is_a_few_rows_in_the_ledger(tmp_path: Path) ->
             name=spec.name,
             spec_text=spec.text,
             sha256=spec.sha256,
-            ranges=[RangePlan.of_group(g) for g in groups],
+            ranges=ranges,
         )
         # one job row, one row per range (and its counters): nothing per unit
-        assert lg.db.total_changes - before <= 2 * (len(groups) + 1)
+        assert lg.db.total_changes - before <= 2 * (len(ranges) + 1)
         (row,) = lg.jobs("big-00000000-000000")
-        assert row.units_total == sum(g.count for g in groups) > 39_000
+        assert row.units_total == sum(r.count for r in ranges) > 39_000
         assert row.samples_total == 10_000_000
         units = lg.db.execute("SELECT COUNT(*) FROM units").fetchone()[0]
         assert units == 0

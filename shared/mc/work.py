@@ -194,8 +194,8 @@ def plan_groups(spec: JobSpec) -> list[UnitGroup]:
             "refine.levels",
             spec.refine.levels,
             "0 for a plan fixed at submit: a refined job grows by its refinement rule as "
-            "results come (it runs in one process, run_local, until the service plans "
-            "units as cells are decided)",
+            "results come (its first units are first_units; the service adds the rest as "
+            "cells are decided, docs/service.md §4.4)",
         )
     groups = [
         _sim_group(spec, cell, fid, ctrl)
@@ -212,8 +212,8 @@ def plan_units(spec: JobSpec) -> list[Unit]:
     chunks; then the LMI batches): the expansion of :func:`plan_groups`.
 
     Only for jobs without refinement: a refined job has no plan fixed at submit (a
-    :class:`SpecError` on ``refine.levels`` says so, which is also how a service that
-    plans jobs up front refuses one); it starts from :func:`first_units`.
+    :class:`SpecError` on ``refine.levels`` says so); it starts from :func:`first_units`
+    and grows as its cells are decided.
     """
     return [u for g in plan_groups(spec) for u in g.units()]
 
