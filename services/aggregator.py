@@ -383,6 +383,7 @@ class Aggregator:
                 added=len(add),
                 skipped=len(skip),
                 lmi=sum(u.kind == "lmi" for u in add),
+                cells=growth.cells,
                 done=growth.done,
             )
         ranges = [RangePlan.of_unit(u.kind, u.unit_id, u.n_samples) for u in add]

@@ -56,6 +56,8 @@ class JobGrowth:
             tree.take(eager=True)  # the probes: planned at submit (first_units)
         self._done: set[Key] = {k for k, t in self.trees.items() if t.done}
         self.lmi_planned = False
+        #: cells created so far (the grid cells of every map, then their children)
+        self.cells = len(self.trees)
         self._add: dict[str, Unit] = {}
         self._skip: dict[str, None] = {}
         # results of cells not created yet (cannot happen when results are fed in the
@@ -102,6 +104,7 @@ class JobGrowth:
                 self._hand(key, nd)
                 continue
             self._skip_past(key, nd)
+            self.cells += len(nd.children)
             for kid in nd.children:
                 todo.append(kid)
                 for u, p in self._orphans.pop((key, kid.cell.cell_id), ()):

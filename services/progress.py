@@ -27,8 +27,10 @@ __all__ = ["ProgressDisplay", "follow_job", "summary_line"]
 
 
 def summary_line(job: m.JobStatus, seconds: float) -> str:
+    # a refined job skips the units its decisions made moot: they count as finished
+    skipped = f" ({job.units_skipped} skipped)" if job.units_skipped else ""
     return (
-        f"{job.job_id}: {job.state}, {job.units_done}/{job.units_total} units, "
+        f"{job.job_id}: {job.state}, {job.units_done}/{job.units_total} units{skipped}, "
         f"{job.samples_done} samples in {seconds:.1f} s"
     )
 
