@@ -85,9 +85,13 @@ def test_quickstart_certificate_and_report(tmp_path: Path) -> None:
     out = write_certificate(run_local(spec), tmp_path / "quickstart", job_id="test")
     data = read_certificate(out)
     reg = data.regions_df
-    assert len(reg) == 8 * 2 and (reg.n == spec.samples_per_cell).all()
-    # the envelope contains the safe region's boundary
-    assert (reg.verdict == "certified").any() and (reg.verdict == "violated").any()
+    grid = reg[reg.level == 0]
+    assert len(grid) == 8 * 2 and spec.refine.levels == 2 and reg.level.max() == 2
+    # the envelope contains the safe region's boundary; the cells it crosses are split
+    leaves = reg[reg.leaf]
+    assert (leaves.verdict == "certified").any() and (leaves.verdict == "violated").any()
+    ok = leaves[leaves.verdict == "certified"]
+    assert (ok.n >= ok.n_required).all()
     _readme_map_holds(spec, data)
     assert main(["report", str(out)]) == 0
     for ctrl in ("bpi", "pi"):
@@ -96,13 +100,15 @@ def test_quickstart_certificate_and_report(tmp_path: Path) -> None:
 
 
 def _readme_map_holds(spec, data) -> None:
-    """README: for the quickstart job BPI is certified in 3 of 8 cells (100–200 ft/h with
-    0–3 min delay, 200–300 ft/h with 0–6 min), PI in 2 (0–3 min at either ROP). Where they
-    differ (200–300 ft/h, 3–6 min) the verdicts are re-checked on the solve_ivp reference
-    integrator with the criteria evaluated here: the PI's stored counterexample really fails,
-    the BPI's samples nearest to failing really pass."""
-    from bpicert.shared.mc.sampling import cell_samples, to_batch
-    from bpicert.shared.mc.work import cells_of, sim_options
+    """README: for the quickstart job (grid cells split along delay where the edge crosses
+    them) BPI is certified at 0–3 min of delay at either ROP and 3–6 min at 200–300 ft/h,
+    PI at 0–4.5 min at either ROP and 4.5–5.25 min at 200–300 ft/h. Where they differ at
+    200–300 ft/h, 5.25–6 min, the verdicts are re-checked on the solve_ivp reference
+    integrator with the criteria evaluated here: the PI's stored counterexample really
+    fails, the BPI's samples there nearest to failing really pass."""
+    from bpicert.shared.mc.envelope import PARAMETERS
+    from bpicert.shared.mc.sampling import to_batch
+    from bpicert.shared.mc.work import sim_options
     from bpicert.shared.sim.reference.lfm import reference_lfm
     from bpicert.shared.units import FT
 
@@ -110,22 +116,24 @@ def _readme_map_holds(spec, data) -> None:
     to_fth = 60 / FT
     certified = {
         (r.controller, round(r.rop_m_per_min_lo * to_fth), round(r.rop_m_per_min_hi * to_fth),
-         round(r.delay_min_lo), round(r.delay_min_hi))
-        for r in reg.itertuples() if r.verdict == "certified"
+         round(r.delay_min_lo, 2), round(r.delay_min_hi, 2))
+        for r in reg.itertuples() if r.leaf and r.verdict == "certified"
     }
     assert certified == {
         ("bpi", 100, 200, 0, 3), ("bpi", 200, 300, 0, 3), ("bpi", 200, 300, 3, 6),
-        ("pi", 100, 200, 0, 3), ("pi", 200, 300, 0, 3),
+        ("pi", 100, 200, 0, 3), ("pi", 100, 200, 3, 4.5), ("pi", 200, 300, 0, 3),
+        ("pi", 200, 300, 3, 4.5), ("pi", 200, 300, 4.5, 5.25),
     }
-    row = reg[(reg.controller == "pi") & (reg.rop_m_per_min_lo * to_fth > 150)
-              & (reg.delay_min_lo > 2)].iloc[0]
-    cell = cells_of(spec)[int(row.cell)]
-    params = cell_samples(spec, cell)
+    row = reg[(reg.controller == "pi") & reg.leaf & (reg.rop_m_per_min_lo * to_fth > 150)
+              & (reg.delay_min_lo > 5.2) & (reg.delay_min_hi < 6.1)].iloc[0]
     crit = spec.criteria
+    columns = {p.column: name for name, p in PARAMETERS.items()}
 
-    def passes(controller: str, sample: int) -> bool:
-        one = {k: v[[sample]] for k, v in params.items()}
-        res = reference_lfm(to_batch(one), sim_options(spec, controller))
+    def params_of(rows) -> dict:
+        return {name: rows[col].to_numpy(np.float64) for col, name in columns.items()}
+
+    def passes(controller: str, rows) -> bool:
+        res = reference_lfm(to_batch(params_of(rows)), sim_options(spec, controller))
         assert res.status[0] == 0
         ok = True
         for theta, ref in ((res.inc[0], res.ref_inc[0]), (res.azi[0], res.ref_azi[0])):
@@ -143,9 +151,14 @@ def _readme_map_holds(spec, data) -> None:
                        and overshoot <= crit.max_overshoot)
         return ok
 
-    assert row.verdict == "violated" and not passes("pi", int(row.worst_sample))
-    bpi = smp[(smp.cell == row.cell) & (smp.controller == "bpi")]
-    assert bpi.passed.all()
-    for sample in bpi.sort_values("limit_ratio", ascending=False)["sample"].iloc[:2]:
-        assert passes("bpi", int(sample))
+    pi = smp[(smp.cell_id == row.cell_id) & (smp.controller == "pi")]
+    worst = pi[pi["sample"] == int(row.worst_sample)]
+    assert row.verdict == "violated" and not passes("pi", worst)
+    delay = smp[PARAMETERS["delay"].column]
+    bpi = smp[(smp.cell == row.cell) & (smp.controller == "bpi")
+              & (delay >= row.delay_min_lo) & (delay < row.delay_min_hi)]
+    assert len(bpi) and bpi.passed.all()
+    nearest = bpi.sort_values("limit_ratio", ascending=False)
+    for i in range(2):
+        assert passes("bpi", nearest.iloc[i : i + 1])
 
