@@ -184,14 +184,17 @@ def _n_by_hand(epsilon: float, delta_cell: float) -> int:
 
 def test_samples_per_cell_from_the_zero_failure_bound() -> None:
     """README / docs/statistics.md §3–§4: one map and one cell need 90 samples at ε = 0.05,
-    δ = 1e-2 and 1375 at ε = 0.01, δ = 1e-6; with δ spread over every map, quickstart (2 maps ×
-    8 cells) takes 144 per cell and nightly (4 maps × 8 cells) 158; each refinement level
-    adds d·ln 2/ln(1/(1 − ε)) ≈ 27 samples for d = 2 at ε = 0.05 (docs/jobs.md §9)."""
+    δ = 1e-2 and 1375 at ε = 0.01, δ = 1e-6; with δ spread over every map and level, the
+    refined quickstart (2 maps × 8 cells, 2 levels along one axis) takes 166 / 179 / 193 per
+    cell at levels 0 / 1 / 2 and nightly (4 maps) 179 / 193 / 206; each refinement level adds
+    d·ln 2/ln(1/(1 − ε)) ≈ 27 samples for d = 2 at ε = 0.05 (docs/jobs.md §9)."""
     assert _n_by_hand(0.05, 1e-2) == 90 and _n_by_hand(0.01, 1e-6) == 1375
     quickstart, nightly = load_spec(JOBS / "quickstart.toml"), load_spec(JOBS / "nightly.toml")
     assert (quickstart.n_maps, quickstart.n_cells, nightly.n_maps, nightly.n_cells) == (2, 8, 4, 8)
-    assert _n_by_hand(0.05, 1e-2 / 16) == quickstart.samples_per_cell == 144
-    assert _n_by_hand(0.05, 1e-2 / 32) == nightly.samples_per_cell == 158
+    for job, maps, want in ((quickstart, 2, (166, 179, 193)), (nightly, 4, (179, 193, 206))):
+        assert (job.refine.levels, len(job.refine.axes)) == (2, 1)
+        by_hand = [_n_by_hand(0.05, 1e-2 / (maps * 3 * 8 * 2**level)) for level in range(3)]
+        assert by_hand == [job.n_required_at(level) for level in range(3)] == list(want)
     assert round(2 * math.log(2) / -math.log(1 - 0.05)) == 27
     # the refined job: level l at δ / (maps · (levels + 1) · cells · 2^(2l)), by hand
     edge = load_spec(JOBS / "paper-edge.toml")
