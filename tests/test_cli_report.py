@@ -110,17 +110,34 @@ def _rewritten(src: Path, dest: Path, **tables: object) -> Path:
 
 
 def test_verify_reports_schema_and_lmi_changes(
-    certs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    certs: tuple[Path, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    standin,
 ) -> None:
-    import pyarrow as pa
+    from dataclasses import replace
 
     from bpicert.shared.mc.pipeline import read_certificate
 
     good, _ = certs
-    t = read_certificate(good).lmi
-    i = t.schema.get_field_index("delay_max_min")
-    t = t.set_column(i, "delay_max_min", pa.array(t.column(i).to_numpy() * 0.5))
-    changed = _rewritten(good, tmp_path / "changed", lmi=t.drop_columns(["p_bar"]))
+    # the same job whose LMI solves find half the delay margin: a consistent certificate
+    # (its cells' LMI columns follow from its lmi rows), written without p_bar
+    real = units_mod._solve
+
+    def halved(problem, tol):
+        row = real(problem, tol)
+        return row | {"delay_max_min": 0.5 * row["delay_max_min"]}
+
+    monkeypatch.setattr(units_mod, "_solve", halved)
+    monkeypatch.setattr(units_mod, "simulate_metrics", _toy(standin, 0.1))
+    t = run_local(parse_spec(SPEC))
+    assert t.lmi.column("delay_max_min").to_pylist() == [
+        0.5 * x for x in read_certificate(good).lmi.column("delay_max_min").to_pylist()
+    ]
+    changed = write_certificate(
+        replace(t, lmi=t.lmi.drop_columns(["p_bar"])), tmp_path / "changed", job_id="changed"
+    )
     assert main(["verify", str(changed), "--baseline", str(good)]) == 1
     out = capsys.readouterr().out
     assert "lost columns p_bar" in out and "delay margin" in out

@@ -347,30 +347,63 @@ def test_a_failed_write_leaves_no_partial_certificate(reference, tmp_path, monke
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cert"]
 
 
+def _units_of(spec, data) -> dict[str, pa.Table]:
+    """A refined certificate's samples and LMI rows split back into the units its job
+    computed. The units are found by driving the refinement rule afresh (one range of a
+    cell at a time, as run_local does); a unit's rows are the certificate's samples drawn
+    where the unit's positions are drawn (the ancestor's stream at ``stream_level``, index
+    ``stream_index``), whichever leaf holds them now."""
+    from bpicert.shared.mc.sampling import cell_draws
+
+    def path(cell_id: str) -> tuple[int, ...]:
+        return tuple(int(x) for x in cell_id.split(".")[1:])
+
+    names = ("fidelity", "controller", "cell", "cell_id", "stream_level", "stream_index")
+    cols = {k: data.samples.column(k).to_pylist() for k in names}
+    row_of = {}
+    for i, (fid, ctrl, cell, leaf, level, index) in enumerate(zip(*cols.values(), strict=True)):
+        row_of[fid, ctrl, cell, path(leaf)[:level], level, index] = i
+    samples = data.samples.replace_schema_metadata(None)
+    at = samples.schema.get_field_index("cell_id")
+    samples = samples.set_column(at, "cell_id", samples.column(at).cast(pa.string()))
+    results: dict[str, pa.Table] = {}
+    trees = units_mod.job_trees(spec)
+    for (_, fid, ctrl), tree in trees.items():
+        while todo := tree.take():
+            for cell, a, b in todo:
+                unit = units_mod.sim_unit(spec, cell, fid, ctrl, a, b)
+                draws = cell_draws(spec, cell, a, b)
+                drawn = zip(draws.stream_level.tolist(), draws.stream_index.tolist(), strict=True)
+                rows = [row_of[fid, ctrl, cell.index, cell.path[:lv], lv, ix] for lv, ix in drawn]
+                t = samples.take(pa.array(rows, pa.int64()))
+                t = t.set_column(t.schema.get_field_index("cell_id"), "cell_id",
+                                 pa.array([cell.cell_id] * len(rows), pa.string()))  # fmt: skip
+                t = t.set_column(t.schema.get_field_index("sample"), "sample",
+                                 pa.array(np.arange(a, b, dtype=np.int32)))  # fmt: skip
+                results[unit.unit_id] = t
+                tree.feed(unit.cell_id, a, b, t.column("passed").to_numpy(zero_copy_only=False))
+    lmi = data.lmi.to_pylist()
+    wanted = units_mod.lmi_units(spec, trees)
+    assert len(wanted) == len(lmi)
+    for row, (_, unit) in zip(lmi, wanted, strict=True):
+        results[unit.unit_id] = units_mod.rows_to_table([row])
+    return results
+
+
 def test_committed_nightly_baseline_is_consistent_with_the_code() -> None:
     """Split the baseline's own samples/lmi rows back into units and merge them again: the
-    regions (verdicts, intervals, worst counterexamples, LMI columns) must come out the same."""
+    regions (verdicts, intervals, worst counterexamples, LMI columns) must come out the
+    same, and every sample is used (the refinement rule, replayed, asks for exactly the
+    trajectories the certificate holds)."""
     from pathlib import Path
 
-    from bpicert.shared.mc.work import problems_of
+    import pandas as pd
 
     base = Path(__file__).parent.parent / "jobs" / "baselines" / "nightly"
     data = read_certificate(base)
     spec = data.spec
-    # the tables as read_certificate gives them: upgraded to the current schema
-    samples = data.samples.replace_schema_metadata(None)
-    lmi = data.lmi.to_pylist()
-    assert len(lmi) == len(problems_of(spec))
-    results = {}
-    offset = 0
-    for u in plan_units(spec):
-        if u.kind == "sim":
-            results[u.unit_id] = samples.slice(offset, u.n_samples)
-            offset += u.n_samples
-        else:
-            results[u.unit_id] = units_mod.rows_to_table([lmi[i] for i in u.problems])
-    assert offset == samples.num_rows
+    assert spec.refine.levels  # the nightly job refines: its units follow from its results
+    results = _units_of(spec, data)
+    assert sum(t.num_rows for u, t in results.items() if u.startswith("sim/")) == data.n_samples
     again = merge_units(spec, results)
-    import pandas as pd
-
     pd.testing.assert_frame_equal(again.regions.to_pandas(), data.regions_df, check_exact=True)

@@ -64,7 +64,9 @@ class _Run:
     is the sign that the submit was answered), its daemons' logs kept in ``logs``."""
 
     def __init__(self, procs, job_spec: Path, out: Path, logs: Path, *extra: str) -> None:
-        env = {**procs.env, "BPICERT_TEST_UNIT_SLEEP": "0.5"}
+        # units long enough that the job is still running when the test acts on it: it
+        # is stopped then, so this costs one unit's wait, not the job's
+        env = {**procs.env, "BPICERT_TEST_UNIT_SLEEP": "2.0"}
         self.logs = logs
         argv = ["run", str(job_spec), "--out", str(out), "--compute", COMPUTE]
         self.proc = subprocess.Popen(
