@@ -45,8 +45,10 @@ run: $(VENV)/.installed
 	$(BIN)/bpicert run $(JOB) $(if $(WORKERS),--workers $(WORKERS))
 	$(BIN)/bpicert report certificates/$(basename $(notdir $(JOB)))
 
+# test files spread over TEST_WORKERS processes (pytest-xdist; 1 runs them in this one)
+TEST_WORKERS ?= 2
 test: $(VENV)/.installed-test chromium
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python -m benchmarks $(BENCH_ARGS)

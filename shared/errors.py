@@ -36,9 +36,16 @@ class BpicertError(Exception):
     """Base of every error bpicert raises on purpose."""
 
 
+#: a value longer than this is shown by its two ends (a path's file name is its end)
+_SHOW_CHARS = 200
+
+
 def _show(value: Any) -> str:
     text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
+    if len(text) <= _SHOW_CHARS:
+        return text
+    half = (_SHOW_CHARS - 3) // 2
+    return text[:half] + "..." + text[-half:]
 
 
 class SpecError(BpicertError, ValueError):

@@ -21,7 +21,12 @@ SUMMARY = re.compile(
     r"^[a-z0-9_-]+-[0-9a-f]{8}-[0-9a-f]{6}: done, (\d+)/\1 units, \d+ samples in [\d.]+ s$"
 )
 
-LAUNCH = "import sys; from bpicert.services.cli import main; sys.exit(main(sys.argv[1:]))"
+# SIGINT as a terminal's Ctrl-C delivers it: a child of a process that ignores SIGINT (a
+# pytest-xdist worker does) would inherit SIG_IGN, which Python then keeps
+LAUNCH = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "from bpicert.services.cli import main; sys.exit(main(sys.argv[1:]))"
+)
 COMPUTE = "svc_test_compute:compute_unit"
 
 
