@@ -22,8 +22,9 @@ the two runs interleaved REPEATS_AB times (so a load change hits both), best and
 each and their ratio. Where nothing switches the target is a ratio of ~1: saturation costs
 nothing until it engages.
 
-Per unit, as a worker runs it (``_per_unit``): ``compute_unit`` of a sim unit of
-``jobs/quickstart.toml`` (what ``make run`` runs; ``saturate = true``, 64 samples per unit) —
+Per unit, as a worker runs it (``_per_unit``): ``compute_unit`` of a sim unit of the grid of
+``jobs/quickstart.toml``, unrefined (what ``make run`` runs; ``saturate = true``, 64 samples
+per unit) —
 sampling, the simulation, the metrics, the criteria and the Arrow table, in one process on
 one core — against the reference on samples of that very unit. The unit is taken from the
 cell with the longest delays, where the method of steps needs the fewest segments (the
@@ -179,12 +180,13 @@ def _per_unit() -> None:
 
     from bpicert.shared.mc.pipeline import compute_unit
     from bpicert.shared.mc.sampling import cell_samples, to_batch
-    from bpicert.shared.mc.spec import load_spec
+    from bpicert.shared.mc.spec import NO_REFINE, load_spec
     from bpicert.shared.mc.work import cells_of, plan_units, sim_options
     from bpicert.shared.sim.lfm import simulate_lfm
     from bpicert.shared.sim.reference.lfm import reference_lfm
 
-    spec = load_spec(UNIT_JOB)
+    # its grid, unrefined: a plan fixed up front, units of the job's chunk
+    spec = dataclasses.replace(load_spec(UNIT_JOB), refine=NO_REFINE)
     assert spec.saturate and "lfm" in spec.fidelity
     cell = max(cells_of(spec), key=lambda c: (c.box("delay") or (0.0, 0.0))[0])
     unit = next(u for u in plan_units(spec) if u.kind == "sim" and u.cell == cell.index)

@@ -3,7 +3,8 @@
 - **Units/s by job size**: jobs of one-sample LFM units (20-min horizon, ``chunk = 1``)
   of 10³, 10⁴, 10⁵ (and with ``--sizes``, 10⁶) units on a warm 2-worker cluster, timed
   from submit to done, with the CPU each daemon spent per unit (from /proc) and the
-  same units computed in process as the one-core baseline. Target: within 25 % of each
+  same units computed in process as the one-core baseline (jobs of up to 10⁴ units are run
+  three times, the best counts: they last a second or so). Target: within 25 % of each
   other and ≥ 500 units/s. During the biggest job, ``status`` and ``cancel`` (of a
   second job queued behind it) are timed: their round trip and the whole command.
 - **Efficiency**: a CPU-bound 50,000-sample saturated LFM job, ``bpicert run --workers
@@ -239,10 +240,16 @@ def units_per_second(sizes: tuple[int, ...]) -> None:
                 before, t0 = c.cpu(), time.perf_counter()
                 job = c.wait(reply.job_id, during=probe)
                 elapsed = time.perf_counter() - t0
+                after = c.cpu()
             else:
-                before = c.cpu()
-                job, elapsed = c.run(_tiny(units, f"n{units}"))
-            after = c.cpu()
+                # a job of a second or so is at the mercy of the machine's other load:
+                # small ones are run three times and the best counts (as in every bench)
+                runs = []
+                for k in range(3 if units <= 10_000 else 1):
+                    before = c.cpu()
+                    job, elapsed = c.run(_tiny(units, f"n{units}r{k}", seed=11 + k))
+                    runs.append((elapsed, job, before, c.cpu()))
+                elapsed, job, before, after = min(runs, key=lambda r: r[0])
             rates[units] = job.units_done / elapsed
             per_unit = {k: (after[k] - before[k]) / job.units_done * 1e6 for k in after}
             workers = sum(v for k, v in per_unit.items() if k.startswith("worker"))
