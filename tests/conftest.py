@@ -478,3 +478,37 @@ def page(browser: Any, tmp_path: Path) -> Iterator[Page]:
         yield p
     finally:
         p.close()
+
+
+def _results_eagerly(spec, order_seed: int) -> dict[str, Any]:
+    """Compute a refined job the way a parallel scheduler might: every range up to each
+    cell's next decision at once, results fed back in a shuffled order."""
+    import random
+
+    from bpicert.shared.mc import work
+
+    rng = random.Random(order_seed)
+    trees = work.job_trees(spec)
+    results: dict[str, Any] = {}
+    while True:
+        batch = [
+            (tree, work.sim_unit(spec, c, fid, ctrl, a, b))
+            for (_, fid, ctrl), tree in trees.items()
+            for c, a, b in tree.take(eager=True)
+        ]
+        if not batch:
+            break
+        rng.shuffle(batch)
+        for tree, u in batch:
+            t = work.compute_unit(spec, u.unit_id)
+            results[u.unit_id] = t
+            tree.feed(u.cell_id, u.start, u.stop, t.column("passed").to_numpy(zero_copy_only=False))
+    for _, u in work.lmi_units(spec, trees):
+        results[u.unit_id] = work.compute_unit(spec, u.unit_id)
+    return results
+
+
+@pytest.fixture
+def results_eagerly():
+    """:func:`_results_eagerly`, for the test modules."""
+    return _results_eagerly

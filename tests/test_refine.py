@@ -13,7 +13,6 @@ import random
 from collections.abc import Iterator
 
 import numpy as np
-import pyarrow as pa
 import pytest
 
 import bpicert.shared.mc.work as work
@@ -315,34 +314,12 @@ def test_rule_without_refinement_is_the_grid() -> None:
 # -- the tree, determinism, the certificate ---------------------------------------------
 
 
-def _results_eagerly(spec, order_seed: int) -> dict[str, pa.Table]:
-    """Compute a refined job the way a parallel scheduler might: every range up to each
-    cell's next decision at once, results fed back in a shuffled order."""
-    rng = random.Random(order_seed)
-    trees = work.job_trees(spec)
-    results: dict[str, pa.Table] = {}
-    while True:
-        batch = [
-            (tree, work.sim_unit(spec, c, fid, ctrl, a, b))
-            for (_, fid, ctrl), tree in trees.items()
-            for c, a, b in tree.take(eager=True)
-        ]
-        if not batch:
-            break
-        rng.shuffle(batch)
-        for tree, u in batch:
-            t = work.compute_unit(spec, u.unit_id)
-            results[u.unit_id] = t
-            tree.feed(u.cell_id, u.start, u.stop, t.column("passed").to_numpy(zero_copy_only=False))
-    for _, u in work.lmi_units(spec, trees):
-        results[u.unit_id] = work.compute_unit(spec, u.unit_id)
-    return results
-
-
 @pytest.mark.parametrize("order_seed", [0, 1])
-def test_eager_shuffled_scheduling_gives_the_same_certificate(refined, order_seed) -> None:
+def test_eager_shuffled_scheduling_gives_the_same_certificate(
+    refined, order_seed, results_eagerly
+) -> None:
     spec = _spec()
-    results = _results_eagerly(spec, order_seed)
+    results = results_eagerly(spec, order_seed)
     n_lazy = refined.n_samples
     sims = sum(t.num_rows for uid, t in results.items() if uid.startswith("sim/"))
     assert sims >= n_lazy  # eager work may be simulated past a decision, then dropped
@@ -429,9 +406,9 @@ def test_refined_map_finds_the_edge_and_the_ledger_holds(refined) -> None:
     assert reg[~reg.leaf].lmi_certified.isna().all()
 
 
-def test_refined_unit_ids_are_pure_parseable_and_on_the_wire(refined) -> None:
+def test_refined_unit_ids_are_pure_parseable_and_on_the_wire(refined, results_eagerly) -> None:
     spec = refined.spec
-    ids = list(_results_eagerly(spec, 3))
+    ids = list(results_eagerly(spec, 3))
     assert any(i.startswith("sim/c001.") for i in ids)
     for uid in ids:
         assert UNIT_ID_RE.match(uid), uid
@@ -453,9 +430,9 @@ def test_refined_unit_ids_are_pure_parseable_and_on_the_wire(refined) -> None:
         assert info.value.field == "unit_id"
 
 
-def test_merge_refuses_missing_and_foreign_units(refined) -> None:
+def test_merge_refuses_missing_and_foreign_units(refined, results_eagerly) -> None:
     spec = refined.spec
-    results = _results_eagerly(spec, 5)
+    results = results_eagerly(spec, 5)
     deep = sorted(u for u in results if u.startswith("sim/c001.0."))[0]
     # a unit the replay needs is missing
     missing = {k: v for k, v in results.items() if k != "sim/c001/lfm/bpi/s0:0-16"}

@@ -8,7 +8,6 @@ sequence gives.
 
 from __future__ import annotations
 
-import random
 import tomllib
 from pathlib import Path
 
@@ -53,25 +52,9 @@ def test_paper_edge_refines_where_the_edge_is(edge) -> None:
         assert len(top) and (top.verdict == "violated").all() and (top.n == 16).all()
 
 
-def test_eager_shuffled_execution_gives_the_same_certificate(edge) -> None:
+def test_eager_shuffled_execution_gives_the_same_certificate(edge, results_eagerly) -> None:
     spec, cert = edge
-    trees = work.job_trees(spec)
-    results = {}
-    rng = random.Random(1)
-    while True:
-        batch = [
-            (tree, work.sim_unit(spec, c, fid, ctrl, a, b))
-            for (_, fid, ctrl), tree in trees.items()
-            for c, a, b in tree.take(eager=True)
-        ]
-        if not batch:
-            break
-        rng.shuffle(batch)
-        for tree, u in batch:
-            t = work.compute_unit(spec, u.unit_id)
-            results[u.unit_id] = t
-            tree.feed(u.cell_id, u.start, u.stop, t.column("passed").to_numpy(zero_copy_only=False))
-    assert tables_equal(merge_units(spec, results), cert)
+    assert tables_equal(merge_units(spec, results_eagerly(spec, 1)), cert)
 
 
 def test_a_leaf_holds_its_own_sequence_simulated(edge) -> None:
