@@ -144,6 +144,8 @@ class _Replay:
         self.first_sim = ""
         self.handed: set[str] = set()
         self.missing: list[str] = []
+        self.bulk = hasattr(results, "concat")
+        self.piece = _BULK_PIECE if self.bulk else _PIECE
         self.fed = [_Fed(t, fid, ctrl) for (_, fid, ctrl), t in job_trees(spec).items()]
         for f in self.fed:
             self._drive(f)
@@ -157,28 +159,32 @@ class _Replay:
             for _, run in groupby(tree.take(eager=True), key=lambda t: id(t[0])):
                 units = [sim_unit(self.spec, c, f.fid, f.ctrl, a, b) for c, a, b in run]
                 self.handed.update(u.unit_id for u in units)
-                # a mapping that concatenates (many units per stored table) is asked
-                # for a presence and then the run's rows; any other is read once per
-                # unit, a piece at a time (it may be reading from disk)
-                bulk = hasattr(self.results, "concat")
-                piece = _BULK_PIECE if bulk else _PIECE
-                for i in range(0, len(units), piece):
-                    present, tables = [], []
-                    for u in units[i : i + piece]:
-                        table = True if bulk and u.unit_id in self.results else None
-                        if not bulk:
-                            table = self.results.get(u.unit_id)
-                        if table is None:
-                            absent.append(u)
-                        else:
-                            present.append(u)
-                            tables.append(table)
-                    if present:
-                        self._feed(f, present, None if bulk else tables)
+                for i in range(0, len(units), self.piece):
+                    absent += self._feed_piece(f, units[i : i + self.piece])
             still = [u.unit_id for u in absent if not tree.nodes[u.cell_id].decision]
             if still:
                 self.missing += still
                 return
+
+    def _feed_piece(self, f: _Fed, units: list[Unit]) -> list[Unit]:
+        """Feed the units of ``units`` that have results; return the others. A mapping
+        that concatenates (many units per stored table) is asked for presence and then
+        for the rows at once; any other is read once per unit (it may read from disk)."""
+        present: list[Unit] = []
+        absent: list[Unit] = []
+        tables: list[pa.Table] = []
+        for u in units:
+            if self.bulk:
+                there = u.unit_id in self.results
+            else:
+                table = self.results.get(u.unit_id)
+                there = table is not None
+                if there:
+                    tables.append(table)
+            (present if there else absent).append(u)
+        if present:
+            self._feed(f, present, None if self.bulk else tables)
+        return absent
 
     def _feed(self, f: _Fed, units: list[Unit], tables: list[pa.Table] | None) -> None:
         """Check the results of consecutive units of one cell (``tables``: theirs, or
