@@ -108,9 +108,9 @@ def _nice_this_thread() -> None:
 
 
 def _warm_imports() -> None:
-    """Import what a merge needs (scipy.stats, the LMI cell code, parquet) ahead of the
-    first job's completion: 0.8 s measured, otherwise paid between the last result and
-    the certificate of every fresh daemon's first job (``bpicert run`` has only that one).
+    """Import what a merge needs (the pipeline, scipy.special's Beta⁻¹, parquet) ahead of
+    the first job's completion: otherwise paid between the last result and the
+    certificate of every fresh daemon's first job (``bpicert run`` has only that one).
     """
     import pyarrow.parquet  # noqa: F401
 

@@ -59,6 +59,7 @@ import numpy as np
 import pyarrow as pa
 
 from bpicert.shared import paper
+from bpicert.shared.mc import arrow
 from bpicert.shared.mc.spec import JobSpec
 from bpicert.shared.sim.contract import SampleStatus
 
@@ -140,7 +141,7 @@ def sim_status_array(codes: np.ndarray) -> pa.DictionaryArray:
     Raises ``pyarrow.ArrowInvalid`` for a code that is not a status.
     """
     return pa.DictionaryArray.from_arrays(
-        pa.array(np.asarray(codes, np.int8)), pa.array(SIM_STATUS, pa.string()), safe=True
+        arrow.numeric(np.asarray(codes, np.int8)), arrow.strings(SIM_STATUS), safe=True
     )
 
 

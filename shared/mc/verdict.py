@@ -60,15 +60,17 @@ def clopper_pearson(k: int, n: int, confidence: float) -> tuple[float, float]:
     lo = Beta⁻¹(α/2; k, n−k+1) (0 when k = 0), hi = Beta⁻¹(1−α/2; k+1, n−k) (1 when
     k = n), α = 1 − confidence.
     """
-    from scipy.stats import beta
+    # Beta⁻¹ is scipy.special's betaincinv (what scipy.stats' beta.ppf calls, without the
+    # second or so scipy.stats takes to import in every process that merges)
+    from scipy.special import betaincinv
 
     if not 0 <= k <= n:
         raise ValueError("need 0 ≤ k ≤ n")
     if n == 0:
         return 0.0, 1.0  # no information
     alpha = 1.0 - confidence
-    lo = 0.0 if k == 0 else float(beta.ppf(alpha / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(beta.ppf(1 - alpha / 2, k + 1, n - k))
+    lo = 0.0 if k == 0 else float(betaincinv(k, n - k + 1, alpha / 2))
+    hi = 1.0 if k == n else float(betaincinv(k + 1, n - k, 1 - alpha / 2))
     return lo, hi
 
 

@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 
 from bpicert.shared.errors import SolverFailure, SpecError
+from bpicert.shared.mc import arrow
 from bpicert.shared.mc.criteria import evaluate
 from bpicert.shared.mc.envelope import Cell, region_cells
 from bpicert.shared.mc.lmicells import (
@@ -420,28 +421,29 @@ def _compute_sim(spec: JobSpec, unit: Unit) -> pa.Table:
     cols = simulate_metrics(spec, unit.fidelity, unit.controller, params)
     passed, failed, severity = evaluate(cols, spec.criteria)
     n = unit.n_samples
+    # from their buffers: pyarrow.array would import pandas in every worker (mc/arrow.py)
     data: dict[str, pa.Array] = {
-        "cell": pa.array(np.full(n, cell.index, np.int32)),
+        "cell": arrow.numeric(np.full(n, cell.index, np.int32)),
         # the cell the unit computed; in a certificate, the leaf that holds the sample
-        "cell_id": pa.array([cell.cell_id] * n, pa.string()),
+        "cell_id": arrow.repeated(cell.cell_id, n),
         # position in that cell's sequence
-        "sample": pa.array(np.arange(unit.start, unit.stop, dtype=np.int32)),
+        "sample": arrow.numeric(np.arange(unit.start, unit.stop, dtype=np.int32)),
         # where it was drawn: the stream of the ancestor at this level, this index in it
-        "stream_level": pa.array(draws.stream_level),
-        "stream_index": pa.array(draws.stream_index),
-        "fidelity": pa.array([unit.fidelity] * n, pa.string()),
-        "controller": pa.array([unit.controller] * n, pa.string()),
+        "stream_level": arrow.numeric(draws.stream_level),
+        "stream_index": arrow.numeric(draws.stream_index),
+        "fidelity": arrow.repeated(unit.fidelity, n),
+        "controller": arrow.repeated(unit.controller, n),
     }
     for k, v in parameter_columns(params).items():
-        data[k] = pa.array(np.asarray(v, np.float64))
+        data[k] = arrow.numeric(np.asarray(v, np.float64))
     for k, v in cols.items():
         if k == "status":
             data["sim_status"] = sim_status_array(v)
         elif k not in data:
-            data[METRIC_COLUMNS.get(k, k)] = pa.array(v)
-    data["passed"] = pa.array(passed)
-    data["failed_criterion"] = pa.array(failed, pa.string())
-    data["limit_ratio"] = pa.array(severity)
+            data[METRIC_COLUMNS.get(k, k)] = arrow.numeric(v)
+    data["passed"] = arrow.numeric(passed)
+    data["failed_criterion"] = arrow.strings(failed)
+    data["limit_ratio"] = arrow.numeric(severity)
     return pa.table(data)
 
 
