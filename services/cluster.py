@@ -124,12 +124,15 @@ class LocalCluster:
                 raise ComponentDied("router could not start: " + tail)
 
     def _spawn_all(self) -> None:
-        """The router and the coordinator first, the others once the router listens:
-        on two cores, five interpreters starting at once would hold up the two that
-        the first lease waits for."""
+        """The workers first — their numerical imports and compiled kernels take longest,
+        and need no router — then the router and the coordinator, the aggregator once
+        the router listens."""
         common = ["--namespace", self.namespace]
-        self._spawn("router", ["router", "--listen", self.endpoint])
         conn = ["--connect", self.endpoint, *common]
+        for i in range(self.workers):
+            extra = ["--compute", self.compute] if self.compute else []
+            self._spawn(f"worker-{i}", ["worker", *conn, *extra])
+        self._spawn("router", ["router", "--listen", self.endpoint])
         coord = ["coordinator", *conn, "--state", str(self.state_dir)]
         if self.lease_seconds is not None:
             coord += ["--lease-seconds", str(self.lease_seconds)]
@@ -140,9 +143,6 @@ class LocalCluster:
         if self.procs["router"].poll() is not None:
             return  # the port was taken: start() tries another
         self._spawn("aggregator", ["aggregator", *conn, "--out", str(self.out_root)])
-        for i in range(self.workers):
-            extra = ["--compute", self.compute] if self.compute else []
-            self._spawn(f"worker-{i}", ["worker", *conn, *extra])
 
     def _kill_all(self) -> None:
         for p in self.procs.values():

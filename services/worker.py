@@ -60,7 +60,9 @@ if TYPE_CHECKING:
 
 __all__ = ["WorkerOptions", "Worker", "run_workers", "load_compute", "DEFAULT_COMPUTE"]
 
-DEFAULT_COMPUTE = "bpicert.shared.mc.pipeline:compute_unit"
+#: the unit computation alone (the pipeline module would also import the merge and the
+#: certificate writer, which a worker never uses)
+DEFAULT_COMPUTE = "bpicert.shared.mc.work:compute_unit"
 
 
 @dataclass(frozen=True)

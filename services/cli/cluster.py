@@ -185,7 +185,7 @@ def coordinator(
     default=None,
     metavar="MODULE:FUNC",
     help="Unit function (spec, unit_id) -> pyarrow.Table "
-    "[default: bpicert.shared.mc.pipeline:compute_unit].",
+    "[default: bpicert.shared.mc.work:compute_unit].",
 )
 @click.option(
     "--max-units",

@@ -16,21 +16,6 @@ Modules: :mod:`.spec`, :mod:`.envelope`, :mod:`.sampling`, :mod:`.criteria`,
 (the facade); the report lives in :mod:`bpicert.shared.report`.
 """
 
-from bpicert.shared.mc.pipeline import (
-    Certificate,
-    JobSpec,
-    Unit,
-    compute_unit,
-    load_spec,
-    merge_units,
-    parse_spec,
-    plan_units,
-    read_certificate,
-    run_local,
-    tables_equal,
-    write_certificate,
-)
-
 __all__ = [
     "Certificate",
     "JobSpec",
@@ -45,3 +30,13 @@ __all__ = [
     "tables_equal",
     "write_certificate",
 ]
+
+
+def __getattr__(name: str) -> object:
+    # the facade's names on first use: importing a submodule (the coordinator and every
+    # CLI command parse specs with .spec) must not import pyarrow and the whole pipeline
+    if name in __all__:
+        from bpicert.shared.mc import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
