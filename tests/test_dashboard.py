@@ -169,6 +169,68 @@ def test_cells_events_merge_cell_by_cell_and_a_restarted_aggregator_replaces_the
         cells_update(json.dumps(bad).encode())
 
 
+def test_a_refined_cell_on_the_live_map_is_judged_at_its_own_level() -> None:
+    """A level-l cell needs the sample count of δ at its level, and its bound is the
+    certificate's: one-sided at 1 − δ_cell(l). Both by hand from the spec's numbers."""
+    import math
+
+    from scipy.stats import beta
+
+    from bpicert.services.web.feed import cells_update
+
+    spec_text = """
+name = "live-refined"
+seed = 3
+fidelity = ["lfm"]
+controller = ["bpi"]
+[envelope]
+delay = { uniform = ["0 min", "8 min"] }
+[regions]
+delay = 2
+[certify]
+epsilon = 0.05
+delta = 0.01
+[refine]
+levels = 2
+axes = ["delay"]
+[lmi]
+notions = []
+"""
+    view = ClusterView(clock=Clock())
+    view.apply(
+        progress_update(m.Progress(job_id=JOB, state="running", spec=spec_text).to_bytes()),
+        from_status=False,
+    )
+    cells = (("c000", 40, 3), ("c001.1", 20, 0), ("c001.0.1", 16, 16))
+    view.apply_cells(
+        *cells_update(
+            m.CellsProgress(
+                job_id=JOB,
+                aggregator="a1",
+                cells=tuple(
+                    m.CellCount(cell=int(cid[1:4]), cell_id=cid, fidelity="lfm",
+                                controller="bpi", n=n, failures=k)
+                    for cid, n, k in cells
+                ),  # fmt: skip
+            ).to_bytes()
+        )
+    )
+    (job,) = view.snapshot()["jobs"]
+    shown = {c["cell_id"]: c for c in job["cells"]}
+    for cid, n, k in cells:
+        level = cid.count(".")
+        # one map, (levels + 1) = 3 levels, 2 grid cells, 2 children per split
+        delta_l = 0.01 / (1 * 3 * 2 * 2**level)
+        need = math.ceil(math.log(1 / delta_l) / math.log(1 / 0.95))
+        c = shown[cid]
+        assert (c["needed"], c["n_required"]) == (need, need), cid
+        hi = 1.0 if k == n else float(beta.ppf(1 - delta_l, k + 1, n - k))
+        assert c["hi"] == pytest.approx(hi, rel=1e-9), cid
+        lo = 0.0 if k == 0 else float(beta.ppf(delta_l, k, n - k + 1))
+        assert c["lo"] == pytest.approx(lo, rel=1e-9), cid
+    assert shown["c000"]["needed"] < shown["c001.1"]["needed"] < shown["c001.0.1"]["needed"]
+
+
 def test_the_requeue_bound_and_counts_follow_status_snapshots() -> None:
     clock = Clock()
     view = ClusterView(clock=clock)
@@ -669,7 +731,8 @@ def test_the_dashboard_shows_what_a_richer_progress_event_carries(
             assert rows["n"].startswith(f"{c['n']} of {spec.samples_per_cell} ")
             assert rows["failures"] == str(c["failures"])
             n, k = c["n"], c["failures"]
-            hi = 1.0 if n == 0 or k == n else float(beta.ppf(1 - (1 - level) / 2, k + 1, n - k))
+            # the certificate's one-sided upper bound at 1 − δ_cell (docs/statistics.md §3)
+            hi = 1.0 if n == 0 or k == n else float(beta.ppf(level, k + 1, n - k))
             shown = float(rows["bound"].split()[0])
             assert shown == pytest.approx(hi, rel=1e-3), (c, rows["bound"])
             assert rows["bound"].endswith(f"ε = {spec.certify.epsilon:g}")

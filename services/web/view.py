@@ -285,20 +285,22 @@ class ClusterView:
         if j.cells is None or j.spec is None:
             return None
         from bpicert.shared.mc.envelope import PARAMETERS
-        from bpicert.shared.mc.verdict import clopper_pearson
+        from bpicert.shared.mc.schema import fail_rate_bounds
         from bpicert.shared.mc.work import cells_of
         from bpicert.shared.report.summary import field_factor
 
         spec = j.spec
         bounds = {c.index: c.bounds for c in cells_of(spec)}
-        level = 1.0 - spec.delta_cell
         out = []
         for c in sorted(j.cells.values(), key=lambda c: (c.fidelity, c.controller, c.key)):
             b = []
             for name, lo, hi in _cell_bounds(spec, c, bounds):
                 f, _ = field_factor(name)
                 b.append([lo / f, hi / f])
-            lo, hi = clopper_pearson(c.failures, c.n, level)
+            # as the certificate will say: the cell's level sets its δ and its sample count,
+            # and the bounds are one-sided at 1 − δ_cell (docs/statistics.md §3)
+            level = _level(c.cell_id)
+            lo, hi = fail_rate_bounds(c.failures, c.n, 1.0 - spec.delta_at(level))
             out.append(
                 {
                     "cell": c.cell,
@@ -307,8 +309,8 @@ class ClusterView:
                     "controller": c.controller,
                     "b": b,
                     "n": c.n,
-                    "needed": spec.samples_per_cell,
-                    "n_required": spec.n_required,
+                    "needed": spec.n_cert_at(level),
+                    "n_required": spec.n_required_at(level),
                     "k": c.failures,
                     "lo": lo,
                     "hi": hi,
@@ -383,6 +385,16 @@ class ClusterView:
             "workers_connected": sum(1 for w in self.workers.values() if w.gone is None),
             "log": [{"t": t, "text": s} for t, s in reversed(self.log)],
         }
+
+
+def _level(cell_id: str) -> int:
+    """A cell's refinement level from its id (0 for a root, or an id that is not one)."""
+    from bpicert.shared.mc.envelope import parse_cell_id
+
+    try:
+        return len(parse_cell_id(cell_id)[1]) if cell_id else 0
+    except ValueError:
+        return 0
 
 
 def _cell_bounds(spec: Any, c: CellProgress, roots: dict[int, Any]) -> Any:
