@@ -7,7 +7,7 @@ JOB    ?= jobs/quickstart.toml
 # workers for `make run`; the embedded cluster defaults to the number of cores
 WORKERS ?=
 
-.PHONY: run test bench lint clean setup setup-test chromium
+.PHONY: run test bench lint clean setup setup-test chromium bytecode
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,13 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 setup: $(VENV)/.installed
 setup-test: $(VENV)/.installed-test
 
+# The package's bytecode, as a regular install has it. An editable install writes none
+# where PYTHONDONTWRITEBYTECODE is set (CI machines, containers), and then every process
+# compiled the sources it imports, every time: each daemon of `bpicert run` 0.1-0.2 s of
+# CPU. Only the files changed since are compiled again.
+bytecode: | $(BIN)/python
+	$(BIN)/python -m compileall -q -j 0 shared services benchmarks
+
 # The browser tests drive Debian's Chromium through Playwright (which cannot download a
 # browser here). Installed when missing and we can (root with apt, as CI is); otherwise
 # say how. The tests themselves fail, never skip, without it. BPICERT_CHROMIUM overrides.
@@ -41,16 +48,16 @@ chromium:
 		echo "warning: no $(CHROMIUM): the browser tests need it (sudo apt-get install -y chromium, or set BPICERT_CHROMIUM)"; \
 	fi
 
-run: $(VENV)/.installed
+run: $(VENV)/.installed bytecode
 	$(BIN)/bpicert run $(JOB) $(if $(WORKERS),--workers $(WORKERS))
 	$(BIN)/bpicert report certificates/$(basename $(notdir $(JOB)))
 
 # test files spread over TEST_WORKERS processes (pytest-xdist; 1 runs them in this one)
 TEST_WORKERS ?= 2
-test: $(VENV)/.installed-test chromium
+test: $(VENV)/.installed-test chromium bytecode
 	$(BIN)/python -m pytest $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
 
-bench: $(VENV)/.installed-test
+bench: $(VENV)/.installed-test bytecode
 	$(BIN)/python -m benchmarks $(BENCH_ARGS)
 
 lint: $(VENV)/.installed-test
@@ -58,3 +65,4 @@ lint: $(VENV)/.installed-test
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache certificates
+	find shared services benchmarks tests -name __pycache__ -prune -exec rm -rf {} +
