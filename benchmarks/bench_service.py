@@ -1,7 +1,7 @@
 """The service at scale, on the embedded cluster of real processes on 127.0.0.1.
 
 - **Units/s by job size**: jobs of one-sample LFM units (20-min horizon, ``chunk = 1``)
-  of 10³, 10⁴, 10⁵ (and with ``--sizes``, 10⁶) units on a warm 2-worker cluster, timed
+  of 10³, 10⁴, 10⁵ and 10⁶ units (``--sizes`` chooses others) on a warm 2-worker cluster, timed
   from submit to done, with the CPU each daemon spent per unit (from /proc) and the
   same units computed in process as the one-core baseline (jobs of up to 10⁴ units are run
   three times, the best counts: they last a second or so). Target: within 25 % of each
@@ -16,8 +16,8 @@
   result acknowledged (from the daemons' logs, ``--logs``), a small job, 3 runs.
 - **Lease rate**: 64 threads requesting one-unit leases straight from the coordinator.
 
-``python -m benchmarks service [--sizes 1e3,1e4,1e5,1e6]`` (default 1e3,1e4,1e5; the
-10⁶-unit job takes half an hour on 2 cores). Every figure is measured in this run.
+``python -m benchmarks service [--sizes 1e3,1e4,1e5]`` (default 1e3,1e4,1e5,1e6; the
+10⁶-unit job takes about 15 minutes on 2 cores). Every figure is measured in this run.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import threading
 import time
 from pathlib import Path
 
-DEFAULT_SIZES = (1_000, 10_000, 100_000)
+DEFAULT_SIZES = (1_000, 10_000, 100_000, 1_000_000)
 
 TINY_JOB = """
 name = "bench-tiny-{tag}"
