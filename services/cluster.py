@@ -85,6 +85,8 @@ class LocalCluster:
         self.compute = compute
         self.port = 0
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        #: the workers' ends of their socket pairs to the pool, until they are spawned
+        self._pool_ends: list[socket.socket] = []
         self._logs: list[IO[bytes]] = []
         self.stopping = False
         #: set when the job is done: the cluster may then stop all at once
@@ -94,7 +96,7 @@ class LocalCluster:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def _spawn(self, name: str, args: Sequence[str]) -> None:
+    def _spawn(self, name: str, args: Sequence[str], fds: Sequence[int] = ()) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{name}.log", "ab")
         self._logs.append(log)
@@ -105,7 +107,11 @@ class LocalCluster:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             env=env,
-            start_new_session=True,
+            # its own process group, so that the terminal's ^C reaches only `bpicert run`
+            # (which stops the daemons in order); not its own session, so that it stays
+            # in the run's scheduling group (autogroup), where a thread's niceness counts
+            process_group=0,
+            pass_fds=tuple(fds),
         )
 
     def start(self) -> None:
@@ -123,15 +129,48 @@ class LocalCluster:
             if attempt == 4:
                 raise ComponentDied("router could not start: " + tail)
 
+    def start_pool(self) -> None:
+        """Spawn the compute pool, if the cluster has one (two workers or more): it is
+        the slowest to start — the numerical imports and the compiled kernels — and
+        needs nothing else, so ``bpicert run`` starts it before it reads the spec.
+
+        The workers compute in servants forked from this one warm process
+        (services/pool.py), each over a socket pair made here: the kernels load once,
+        not once per worker. A single worker computes in its own process."""
+        if self.workers < 2 or "pool" in self.procs:
+            return
+        pairs = [socket.socketpair() for _ in range(self.workers)]
+        fds = [b.fileno() for _, b in pairs]
+        extra = ["--compute", self.compute] if self.compute else []
+        try:
+            self._spawn("pool", ["pool", *[f"--fd={fd}" for fd in fds], *extra], fds=fds)
+        finally:
+            for _, b in pairs:  # the pool has its ends; ours would hide a worker's EOF
+                b.close()
+        self._pool_ends = [a for a, _ in pairs]
+
+    def _close_pool_ends(self) -> None:
+        for a in self._pool_ends:
+            a.close()
+        self._pool_ends = []
+
     def _spawn_all(self) -> None:
-        """The workers first — their numerical imports and compiled kernels take longest,
-        and need no router — then the router and the coordinator, the aggregator once
-        the router listens."""
+        """The compute pool first (if not already started), then the workers, the
+        router and the coordinator, the aggregator once the router listens."""
         common = ["--namespace", self.namespace]
         conn = ["--connect", self.endpoint, *common]
-        for i in range(self.workers):
-            extra = ["--compute", self.compute] if self.compute else []
-            self._spawn(f"worker-{i}", ["worker", *conn, *extra])
+        extra = ["--compute", self.compute] if self.compute else []
+        self.start_pool()
+        try:
+            for i in range(self.workers):
+                if self._pool_ends:
+                    fd = self._pool_ends[i].fileno()
+                    args = ["worker", *conn, *extra, f"--pool-fd={fd}"]
+                    self._spawn(f"worker-{i}", args, fds=[fd])
+                else:
+                    self._spawn(f"worker-{i}", ["worker", *conn, *extra])
+        finally:
+            self._close_pool_ends()  # each worker has its end now
         self._spawn("router", ["router", "--listen", self.endpoint])
         coord = ["coordinator", *conn, "--state", str(self.state_dir)]
         if self.lease_seconds is not None:
@@ -150,6 +189,7 @@ class LocalCluster:
                 p.kill()
             p.wait(5)
         self.procs.clear()
+        self._close_pool_ends()
 
     def tail(self, name: str, lines: int = 5) -> str:
         try:
@@ -163,6 +203,8 @@ class LocalCluster:
         if self.stopping:
             return
         for name, p in self.procs.items():
+            if name == "pool":  # not needed: without it, the workers compute themselves
+                continue
             rc = p.poll()
             if rc is not None:
                 raise ComponentDied(f"{name} exited with code {rc}: {self.tail(name, 3)}")
@@ -174,9 +216,10 @@ class LocalCluster:
         once."""
         self.stopping = True
         workers = [n for n in self.procs if n.startswith("worker-")]
-        groups = [workers] + [[n] for n in ("aggregator", "coordinator", "router")]
+        # the pool after the workers: a worker draining still computes its unit there
+        groups = [workers] + [[n] for n in ("pool", "aggregator", "coordinator", "router")]
         if idle:
-            groups = [[*workers, "aggregator", "coordinator", "router"]]
+            groups = [[*workers, "pool", "aggregator", "coordinator", "router"]]
         for group in groups:
             group = [n for n in group if n in self.procs]
             for name in group:
@@ -191,6 +234,7 @@ class LocalCluster:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait(5)
+        self._close_pool_ends()
         for log in self._logs:
             log.close()
         return {n: p.returncode for n, p in self.procs.items()}

@@ -51,12 +51,32 @@ def stop_on_signals(stop: threading.Event, *signals: signal.Signals) -> None:
         signal.signal(sig, handler)
 
 
+#: the numerical libraries' thread pools: one worker process per core, and a daemon's
+#: numerics are small (a unit's batch, a merge); a pool of threads per core on top only
+#: spins on cores the workers need (oversubscription halves a 2-core machine's
+#: throughput). setdefault: an operator can still choose otherwise
+_SINGLE_THREAD_ENV = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+)
+
+
+def single_threaded_numerics() -> None:
+    """One thread per numerical library, unless the environment says otherwise; before
+    numpy is first imported (it reads these once)."""
+    for var in _SINGLE_THREAD_ENV:
+        os.environ.setdefault(var, "1")
+
+
 def start_daemon(component: str) -> tuple[Log, threading.Event]:
     """Set up a daemon process: its logger, and the event SIGTERM/SIGINT set.
 
     Call it first thing in the process (before connecting), so a cluster parent that
     dies meanwhile still takes the daemon with it.
     """
+    single_threaded_numerics()
     die_with_parent()
     log = Log(component)
     stop = threading.Event()

@@ -50,8 +50,14 @@ from typing import TYPE_CHECKING, Any
 
 from bpicert.services import messages as m
 from bpicert.services.config import PDEATHSIG_ENV, Settings, die_with_parent
-from bpicert.services.daemon import daemon_session, start_daemon, undeclare_quietly
+from bpicert.services.daemon import (
+    daemon_session,
+    single_threaded_numerics,
+    start_daemon,
+    undeclare_quietly,
+)
 from bpicert.services.logs import Log
+from bpicert.services.pool import PoolClient, PoolLost, UnitError
 from bpicert.services.rpc import Rejected, Unavailable, request
 from bpicert.shared.errors import SpecError
 
@@ -88,6 +94,9 @@ class WorkerOptions:
     max_outbox: int = 2048
     #: how long a computed result may wait for others to travel with it
     send_delay: float = 0.02
+    #: this worker's end of a socket pair to a warm compute pool (services/pool.py): the
+    #: embedded cluster's workers compute there; None computes in this process
+    pool_fd: int | None = None
 
 
 #: results that go out at once without waiting for send_delay
@@ -138,8 +147,8 @@ class Worker:
         self.worker_id = _worker_id()
         self.log = log.bind(worker_id=self.worker_id)
         # the compute function, or how to get it (an import still running: see _Importer)
-        self._load = load or (lambda: load_compute(options.compute))
-        self.compute: Callable[[Any, str], Any] | None = None
+        self._load: Callable[[], Any] = load or (lambda: load_compute(options.compute))
+        self.compute: Callable[[Any, str], Any] | PoolClient | None = None
         # one lock; a condition per waiter, so that each event wakes only the thread it
         # concerns (waking every thread per unit cost tiny units a GIL hand-off each)
         self.cond = threading.Lock()
@@ -489,9 +498,12 @@ class Worker:
                 raise
         t0 = time.monotonic()
         try:
-            table = self.compute(self._spec(g.job_id), g.unit_id)
+            table = self._compute_table(g)
+        except PoolLost as exc:
+            self._pool_lost(g, exc)
+            return
         except Exception as exc:  # the unit's own failure: reported, counted, never fatal
-            text = f"{type(exc).__name__}: {exc}"
+            text = str(exc) if isinstance(exc, UnitError) else f"{type(exc).__name__}: {exc}"
             self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
             self._release(g, text)
             return
@@ -519,6 +531,31 @@ class Worker:
             # the sender sleeps until its first result, then gathers for send_delay
             if len(self.outbox) == 1 or len(self.outbox) >= SEND_BATCH:
                 self.send_cv.notify()
+
+    def _compute_table(self, g: m.Grant) -> Any:
+        if isinstance(self.compute, PoolClient):
+            text = self.spec_texts.get(g.job_id)
+            if text is None:
+                raise SpecError("job_id", g.job_id, "a job whose spec came with the lease")
+            return self.compute.compute(g.job_id, text, g.unit_id)
+        assert self.compute is not None
+        return self.compute(self._spec(g.job_id), g.unit_id)
+
+    def _pool_lost(self, g: m.Grant, exc: PoolLost) -> None:
+        """The servant died under the unit (the unit may have killed it) or the pool was
+        stopped: a failed attempt, unless this worker is stopping too; later units are
+        computed here, in this process."""
+        assert isinstance(self.compute, PoolClient)
+        self.compute.close()
+        self.compute = None
+        self._load = lambda: _load_here(self.options.compute, self.log)
+        if self.stop.is_set():
+            self.log.info("pool-gone", unit_id=g.unit_id, error=str(exc)[:300])
+            self._release(g, None)
+            return
+        text = f"the compute pool's process ended during the unit ({exc})"
+        self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
+        self._release(g, text)
 
     def _hand_back(self) -> None:
         """Draining: every unit leased ahead goes back to the queue, no failure counted."""
@@ -560,20 +597,6 @@ class Worker:
             self.log.info("stopped", units=self.done, idle_polls=self.idle_polls, wakes=self.wakes)
 
 
-#: one worker process per core: numeric libraries must not start their own thread pools
-#: on top (oversubscription halves throughput on a 2-core machine). setdefault, so an
-#: operator can still choose otherwise.
-_SINGLE_THREAD_ENV = (
-    "OMP_NUM_THREADS",
-    "OPENBLAS_NUM_THREADS",
-    "MKL_NUM_THREADS",
-    "NUMBA_NUM_THREADS",
-)
-
-
-def _single_threaded_numerics() -> None:
-    for var in _SINGLE_THREAD_ENV:
-        os.environ.setdefault(var, "1")
 
 
 #: one sample per controller of the default LFM (saturated), 20 minutes: computed once at
@@ -601,34 +624,54 @@ def _warm_up_spec() -> Any:
     return parse_spec(_WARM_UP, source="worker warm-up")
 
 
+def warm_up(fn: Callable[[Any, str], Any], log: Log) -> None:
+    """Load the simulators' compiled kernels now, not in the first unit."""
+    try:
+        spec = _warm_up_spec()
+        for unit in ("sim/c000/lfm/bpi/k00", "sim/c000/lfm/pi/k00"):
+            fn(spec, unit)
+    except Exception as exc:  # a warm-up only: the first unit will fail if it must
+        log.warning("warm-up-failed", error=f"{type(exc).__name__}: {exc}"[:300])
+
+
+def _load_here(target: str, log: Log) -> Callable[[Any, str], Any]:
+    """The compute target in this process, warmed up (a worker whose pool is gone)."""
+    fn = load_compute(target)
+    if target == DEFAULT_COMPUTE:
+        warm_up(fn, log)
+    return fn
+
+
 class _Importer(threading.Thread):
     """Imports the compute target while the session opens: a fresh worker's numerical
-    stack takes longer to import than reaching the router and the first lease."""
+    stack takes longer to import than reaching the router and the first lease. With a
+    pool, there is nothing to import but the sender's pyarrow."""
 
-    def __init__(self, target: str, log: Log) -> None:
+    def __init__(self, target: str, log: Log, pool_fd: int | None = None) -> None:
         super().__init__(name="import", daemon=True)
         self.target = target
         self.log = log
-        self.fn: Callable[[Any, str], Any] | None = None
+        self.pool_fd = pool_fd
+        self.fn: Callable[[Any, str], Any] | PoolClient | None = None
         self.error: BaseException | None = None
         self.start()
 
     def run(self) -> None:
         try:
+            if self.pool_fd is not None:
+                self.fn = PoolClient(self.pool_fd)
+                import pyarrow
+
+                return
             self.fn = load_compute(self.target)
-            import pyarrow  # noqa: F401  (the sender's)
+            import pyarrow  # noqa: F401
         except BaseException as exc:
             self.error = exc
             return
         if self.target == DEFAULT_COMPUTE:
-            try:  # load the simulators' compiled kernels now, not in the first unit
-                spec = _warm_up_spec()
-                for unit in ("sim/c000/lfm/bpi/k00", "sim/c000/lfm/pi/k00"):
-                    self.fn(spec, unit)
-            except Exception as exc:  # a warm-up only: the first unit will fail if it must
-                self.log.warning("warm-up-failed", error=f"{type(exc).__name__}: {exc}"[:300])
+            warm_up(self.fn, self.log)
 
-    def result(self) -> Callable[[Any, str], Any]:
+    def result(self) -> Callable[[Any, str], Any] | PoolClient:
         """The compute function, once imported (raises the import's error)."""
         self.join()
         if self.error is not None:
@@ -641,11 +684,11 @@ class _Importer(threading.Thread):
 
 
 def _one_process(settings_json: dict[str, Any], options_json: dict[str, Any]) -> int:
-    _single_threaded_numerics()  # before numpy is first imported (by the compute target)
+    single_threaded_numerics()  # before numpy is first imported (by the compute target)
     log, stop = start_daemon("worker")
     settings = Settings.from_json(settings_json)
     options = WorkerOptions(**options_json)
-    importer = _Importer(options.compute, log)
+    importer = _Importer(options.compute, log, options.pool_fd)
     with daemon_session(settings, log, stop) as session:
         if importer.failed():  # a wrong target fails before the worker declares itself
             importer.result()
@@ -663,7 +706,7 @@ def run_workers(settings: Settings, options: WorkerOptions) -> int:
     if options.concurrency <= 1:
         return _one_process(settings.to_json(), asdict(options))
     die_with_parent()
-    _single_threaded_numerics()  # inherited by the spawned children
+    single_threaded_numerics()  # inherited by the spawned children
     ctx = multiprocessing.get_context("spawn")
     os.environ[PDEATHSIG_ENV] = str(os.getpid())
     child_opts = asdict(options) | {"concurrency": 1}

@@ -186,8 +186,12 @@ def test_run_stops_everything(procs, tmp_path, job_spec, how):
     run = _Run(procs, job_spec, tmp_path / "cert", tmp_path / "run-logs", "--workers", "2")
     proc = run.proc
     try:
-        kids = _wait_children(run, 5)  # router, coordinator, aggregator, 2 workers
+        kids = _wait_children(run, 6)  # pool, 2 workers, router, coordinator, aggregator
         run.wait_under_way()
+        (pool,) = [p for p, cmd in kids.items() if " pool " in cmd]
+        servants = _children(pool)
+        assert len(servants) == 2  # one per worker, forked from the warm pool
+        kids.update(servants)
         if how == "ctrl-c":
             proc.send_signal(signal.SIGINT)
         elif how == "sigkill-run":
@@ -208,6 +212,36 @@ def test_run_stops_everything(procs, tmp_path, job_spec, how):
         run.close()
         for pid in _children(proc.pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_run_survives_its_pool_dying(procs, tmp_path, job_spec, reference_certificate,
+                                    identical_certificates):
+    """The compute pool killed under way (its servants die with it): each worker's unit in
+    flight is a failed attempt, re-queued; the workers compute the rest themselves; the
+    certificate is the reference's."""
+    out = tmp_path / "cert"
+    run = _Run(procs, job_spec, out, tmp_path / "run-logs", "--workers", "2")
+    try:
+        kids = _wait_children(run, 6)
+        run.wait_under_way()
+        (pool,) = [p for p, cmd in kids.items() if " pool " in cmd]
+        servants = _children(pool)
+        os.kill(pool, signal.SIGKILL)
+        assert _wait_gone([pool, *servants]) == []
+        err = run.finish(timeout=180)
+        assert run.proc.returncode == 0, err
+        assert [line for line in err.splitlines() if SUMMARY.match(line)], err
+        identical_certificates(out, reference_certificate)
+        failed = [
+            e
+            for w in ("worker-0", "worker-1")
+            for e in run.events(w)
+            if e.get("event") == "unit-failed"
+        ]
+        assert failed and all("compute pool's process ended" in e["error"] for e in failed)
+        assert len(failed) <= 2  # at most the unit each worker had in its servant
+    finally:
+        run.close()
 
 
 def test_single_worker_run_equals_in_process_pipeline(job_spec, reference_certificate):

@@ -52,15 +52,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 
+#: commands the embedded cluster starts and nobody types: not listed in the help
+HIDDEN = {"pool": ("bpicert.services.cli.cluster:pool", "The embedded cluster's compute pool.")}
+
 
 class _LazyGroup(click.Group):
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(COMMANDS)
 
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
-        if cmd_name not in COMMANDS:
+        entry = COMMANDS.get(cmd_name) or HIDDEN.get(cmd_name)
+        if entry is None:
             return None
-        target, short = COMMANDS[cmd_name]
+        target, short = entry
         module, attr = target.split(":")
         mod = importlib.import_module(module)
         cmd: click.Command = getattr(mod, attr)

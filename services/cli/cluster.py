@@ -194,6 +194,7 @@ def coordinator(
     type=int,
     help="Most units held leased ahead (when units are short).",
 )
+@click.option("--pool-fd", default=None, type=int, hidden=True)
 def worker(
     connect: tuple[str, ...],
     config_file: str | None,
@@ -201,6 +202,7 @@ def worker(
     concurrency: int,
     compute: str | None,
     max_units: int,
+    pool_fd: int | None,
 ) -> int:
     """Run worker processes that lease and compute units."""
     from bpicert.services.worker import DEFAULT_COMPUTE, WorkerOptions, run_workers
@@ -210,10 +212,35 @@ def worker(
         raise SpecError("--concurrency", concurrency, "an integer in [1, 1024]")
     if not 1 <= max_units <= 1024:
         raise SpecError("--max-units", max_units, "an integer in [1, 1024]")
+    if pool_fd is not None:
+        import stat
+
+        if concurrency != 1:
+            raise SpecError("--pool-fd", pool_fd, "a single worker process (--concurrency 1)")
+        try:
+            is_socket = stat.S_ISSOCK(os.fstat(pool_fd).st_mode)
+        except OSError:
+            is_socket = False
+        if not is_socket:
+            raise SpecError("--pool-fd", pool_fd, "a socket descriptor this process inherited")
     opts = WorkerOptions(
-        concurrency=concurrency, compute=compute or DEFAULT_COMPUTE, max_units=max_units
+        concurrency=concurrency,
+        compute=compute or DEFAULT_COMPUTE,
+        max_units=max_units,
+        pool_fd=pool_fd,
     )
     return run_workers(_settings(connect, config_file, namespace), opts)
+
+
+@click.command("pool", hidden=True)
+@click.option("--fd", "fds", multiple=True, type=int, required=True)
+@click.option("--compute", default=None, metavar="MODULE:FUNC")
+def pool(fds: tuple[int, ...], compute: str | None) -> int:
+    """The embedded cluster's warm compute process: one servant per worker's socket."""
+    from bpicert.services.pool import run_pool
+    from bpicert.services.worker import DEFAULT_COMPUTE
+
+    return run_pool(list(fds), compute or DEFAULT_COMPUTE)
 
 
 @click.command("aggregator")
@@ -411,15 +438,95 @@ def run(
     compute: str | None,
 ) -> int:
     """Run JOB.toml on an embedded local cluster and write its certificate."""
+    from bpicert.services.daemon import single_threaded_numerics
+
+    single_threaded_numerics()  # as in every worker: the same numerics, no idle BLAS pool
+    early = None
+    if not in_process:
+        early = _start_pool_early(workers, out, state_dir, log_dir, lease_seconds, compute)
+    try:
+        return _run(
+            job, workers, in_process, out, state_dir, log_dir, lease_seconds, compute, early
+        )
+    except BaseException:
+        if early is not None and early[0].procs and not early[0].stopping:
+            _discard(early)  # refused before the cluster started: nothing of it is left
+        raise
+
+
+def _start_pool_early(
+    workers: int | None,
+    out: str | None,
+    state_dir: str | None,
+    log_dir: str | None,
+    lease_seconds: float | None,
+    compute: str | None,
+) -> tuple[Any, Path] | None:
+    """The embedded cluster's compute pool, spawned before the spec is read: it is the
+    slowest process to start (about a second of imports and compiled kernels) and
+    needs nothing from the spec, so it warms up while the spec is parsed and checked.
+    Only where the run's work directory can go without creating anything (the
+    destination's parent exists); a refused spec stops it and leaves nothing."""
+    import secrets
+    import tempfile
+
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    if not 2 <= n <= 256:
+        return None
+    parent = Path(out).absolute().parent if out else Path("certificates").absolute()
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        return None
+    from bpicert.services.cluster import LocalCluster
+
+    try:
+        work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=parent))
+    except OSError:  # the checks after the spec will say what is wrong with the path
+        return None
+    cluster = LocalCluster(
+        workers=n,
+        work_dir=work,
+        state_dir=Path(state_dir) if state_dir else None,
+        log_dir=Path(log_dir).absolute() if log_dir else None,
+        lease_seconds=lease_seconds,
+        compute=compute,
+    )
+    try:
+        cluster.start_pool()
+    except OSError:  # a log that cannot be opened, say: started again, and refused, later
+        _discard((cluster, work))
+        return None
+    except BaseException:
+        _discard((cluster, work))
+        raise
+    return cluster, work
+
+
+def _discard(prepared: tuple[Any, Path]) -> None:
+    import shutil
+
+    cluster, work = prepared
+    cluster.stop(timeout=2.0)
+    shutil.rmtree(work, ignore_errors=True)
+
+
+def _run(
+    job: str,
+    workers: int | None,
+    in_process: bool,
+    out: str | None,
+    state_dir: str | None,
+    log_dir: str | None,
+    lease_seconds: float | None,
+    compute: str | None,
+    early: tuple[Any, Path] | None,
+) -> int:
     import signal
 
     from bpicert.shared.errors import SpecError
 
     spec, text = _read_spec(job)
     if in_process and (workers is not None or state_dir or log_dir or lease_seconds is not None):
-        raise SpecError(
-            "--in-process", "with --workers/--state/--logs", "either one or the other"
-        )
+        raise SpecError("--in-process", "with --workers/--state/--logs", "either one or the other")
     n = workers if workers is not None else (os.cpu_count() or 1)
     if not 1 <= n <= 256:
         raise SpecError("--workers", n, "an integer in [1, 256]")
@@ -442,7 +549,10 @@ def run(
         path = _run_in_process(spec, dest, compute)
     else:
         logs = Path(log_dir).absolute() if log_dir else None
-        path = _run_cluster(job, text, n, dest, state_dir, logs, lease_seconds, compute)
+        if early is not None and early[1].parent != dest.parent:
+            _discard(early)  # not where this certificate goes (cannot happen: a safeguard)
+            early = None
+        path = _run_cluster(job, text, n, dest, state_dir, logs, lease_seconds, compute, early)
     click.echo(str(path))
     click.echo(_summary(path))
     return 0
@@ -457,6 +567,7 @@ def _run_cluster(
     log_dir: Path | None,
     lease_seconds: float | None,
     compute: str | None,
+    prepared: tuple[Any, Path] | None = None,
 ) -> Path:
     import secrets
     import shutil
@@ -468,16 +579,21 @@ def _run_cluster(
     from bpicert.services.progress import follow_job
     from bpicert.shared.errors import TransportError
 
-    # beside the destination, so the finished certificate is moved by a rename
-    work = Path(tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent))
-    cluster = LocalCluster(
-        workers=n,
-        work_dir=work,
-        state_dir=Path(state_dir) if state_dir else None,
-        log_dir=log_dir,
-        lease_seconds=lease_seconds,
-        compute=compute,
-    )
+    if prepared is not None:  # the pool already warming up (_start_pool_early)
+        cluster, work = prepared
+    else:
+        # beside the destination, so the finished certificate is moved by a rename
+        work = Path(
+            tempfile.mkdtemp(prefix=f".bpicert-run-{secrets.token_hex(3)}-", dir=dest.parent)
+        )
+        cluster = LocalCluster(
+            workers=n,
+            work_dir=work,
+            state_dir=Path(state_dir) if state_dir else None,
+            log_dir=log_dir,
+            lease_seconds=lease_seconds,
+            compute=compute,
+        )
     ok = False
     try:
         with cluster:

@@ -1,0 +1,194 @@
+"""The embedded cluster's compute pool (services/pool.py), as a real process over real
+socket pairs: its servants compute what a worker would, byte for byte; a unit's failure
+comes back as the worker's own text; a servant that dies is a lost pool, not a hang; and
+the pool refuses to fork a process it cannot fork safely."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bpicert.services.cluster import daemon_argv
+from bpicert.services.pool import PoolClient, PoolLost, UnitError
+
+SPEC = """
+name = "pool-test"
+seed = 5
+fidelity = ["lfm"]
+controller = ["bpi", "pi"]
+
+[gains]
+saturate = true
+
+[envelope]
+rop = { uniform = ["50 ft/h", "300 ft/h"] }
+delay = { uniform = ["0 min", "6 min"] }
+
+[regions]
+rop = 2
+
+[certify]
+samples_per_cell = 40
+chunk = 16
+
+[lmi]
+notions = []
+"""
+
+
+class Pool:
+    """A pool process serving ``n`` socket pairs; the test holds the workers' ends."""
+
+    def __init__(self, tmp: Path, n: int, *args: str, env: dict[str, str] | None = None):
+        pairs = [socket.socketpair() for _ in range(n)]
+        fds = [b.fileno() for _, b in pairs]
+        self.log = tmp / "pool.log"
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen(
+                daemon_argv("pool", *[f"--fd={fd}" for fd in fds], *args),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                pass_fds=fds,
+                env={**os.environ, **(env or {})},
+            )
+        for _, b in pairs:
+            b.close()
+        self.clients = [PoolClient(os.dup(a.fileno())) for a, _ in pairs]
+        for a, _ in pairs:
+            a.close()
+
+    def events(self) -> list[dict]:
+        out = []
+        for line in self.log.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                out.append({"text": line})
+        return out
+
+    def servants(self) -> list[int]:
+        kids = []
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == self.proc.pid:
+                        kids.append(int(d.name))
+                except (OSError, ValueError, IndexError):
+                    pass
+        return kids
+
+    def close(self) -> int:
+        for c in self.clients:
+            c.close()
+        try:
+            return self.proc.wait(30)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+
+
+@pytest.fixture
+def spec_and_units():
+    from bpicert.shared.mc.spec import parse_spec
+    from bpicert.shared.mc.work import plan_units
+
+    spec = parse_spec(SPEC)
+    return spec, [u.unit_id for u in plan_units(spec)]
+
+
+def test_servants_compute_what_a_worker_computes(tmp_path, spec_and_units):
+    from bpicert.shared.mc.work import compute_unit
+
+    spec, units = spec_and_units
+    pool = Pool(tmp_path, 2)
+    try:
+        for i, unit in enumerate(units):
+            table = pool.clients[i % 2].compute("job-a", SPEC, unit)
+            here = compute_unit(spec, unit)
+            assert table.equals(here, check_metadata=True), unit
+        # the spec travels with a job's first unit only
+        assert set(pool.clients[0].has_spec) == {"job-a"}
+        ready = [e for e in pool.events() if e.get("event") == "ready"]
+        assert len(ready) == 1 and ready[0]["servants"] == 2
+    finally:
+        code = pool.close()
+    assert code == 0  # every worker closed its end: the servants and the pool end
+
+
+def test_a_units_failure_is_the_workers_text_and_a_lost_spec_is_sent_again(
+    tmp_path, spec_and_units
+):
+    from bpicert.shared.mc.work import compute_unit
+
+    spec, units = spec_and_units
+    pool = Pool(tmp_path, 1)
+    client = pool.clients[0]
+    try:
+        client.has_spec["job-b"] = None  # as if the servant had dropped the spec
+        assert client.compute("job-b", SPEC, units[0]).num_rows > 0
+        with pytest.raises(Exception) as here:
+            compute_unit(spec, "sim/c999/lfm/bpi/k00")
+        with pytest.raises(UnitError) as there:
+            client.compute("job-b", SPEC, "sim/c999/lfm/bpi/k00")
+        assert str(there.value) == f"{type(here.value).__name__}: {here.value}"
+        # and the servant carries on
+        assert client.compute("job-b", SPEC, units[1]).equals(compute_unit(spec, units[1]))
+    finally:
+        assert pool.close() == 0
+
+
+def test_a_servant_killed_is_a_lost_pool_and_its_sibling_carries_on(tmp_path, spec_and_units):
+    _, units = spec_and_units
+    pool = Pool(tmp_path, 2)
+    try:
+        pool.clients[0].compute("job-c", SPEC, units[0])  # both servants are up
+        pool.clients[1].compute("job-c", SPEC, units[0])
+        kids = pool.servants()
+        assert len(kids) == 2
+        os.kill(min(kids), signal.SIGKILL)
+        lost = 0
+        for c in pool.clients:
+            try:
+                c.compute("job-c", SPEC, units[1])
+            except PoolLost:
+                lost += 1
+        assert lost == 1
+    finally:
+        pool.close()
+
+
+def test_the_pool_refuses_to_fork_a_process_with_threads(tmp_path):
+    (tmp_path / "threaded_compute.py").write_text(
+        "import threading, time\n"
+        "threading.Thread(target=time.sleep, args=(60,), daemon=True).start()\n"
+        "def compute_unit(spec, unit_id):\n    raise AssertionError('never forked')\n"
+    )
+    env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    pool = Pool(tmp_path, 1, "--compute", "threaded_compute:compute_unit", env=env)
+    try:
+        with pytest.raises(PoolLost):
+            pool.clients[0].compute("job-d", SPEC, "sim/c000/lfm/bpi/k00")
+        assert pool.proc.wait(30) == 2
+        refused = [e for e in pool.events() if e.get("event") == "pool-refused"]
+        assert refused and "1 Python thread" in refused[0]["reason"]
+    finally:
+        pool.close()
+
+
+@pytest.mark.parametrize("args", [["--fd", "99"], ["--fd", "1"]])
+def test_a_descriptor_that_is_not_a_socket_is_refused(args):
+    t0 = time.monotonic()
+    res = subprocess.run(daemon_argv("pool", *args), capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        f"error: --fd: got {args[1]}; a socket descriptor this process inherited"
+    ]
+    assert time.monotonic() - t0 < 30
