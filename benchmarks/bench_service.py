@@ -11,7 +11,8 @@
   2`` against ``bpicert run --in-process``, end to end and job time (the summary
   line), alternating after a warm-up of each, with the CPU time of all their processes;
   and the job alone on a warm cluster against this process computing it, which is what
-  the service costs per unit without the one-off start-up. Target ≥ 85 % of two cores.
+  the service costs per unit without the one-off start-up; and the machine's own ceiling,
+  the same units split between two independent processes. Target ≥ 85 % of two cores.
 - **Start-up**: ``bpicert run`` from the command to the first lease and to the first
   result acknowledged (from the daemons' logs, ``--logs``), a small job, 3 runs.
 - **Lease rate**: 64 threads requesting one-unit leases straight from the coordinator.
@@ -98,6 +99,18 @@ def _cpu_seconds(pid: int) -> float:
         return float("nan")
 
 
+def _child_pids(pid: int) -> list[int]:
+    kids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    kids.append(int(d.name))
+            except (OSError, ValueError, IndexError):
+                continue
+    return kids
+
+
 class _Cluster:
     """An embedded cluster, connected and warmed up (imports and JIT in every worker)."""
 
@@ -152,7 +165,12 @@ class _Cluster:
         return job, time.perf_counter() - t0
 
     def cpu(self) -> dict[str, float]:
-        return {name: _cpu_seconds(p.pid) for name, p in self.cluster.procs.items()}
+        """CPU seconds of each daemon; the pool's include its servants' (its children,
+        where the workers' units are computed)."""
+        out = {name: _cpu_seconds(p.pid) for name, p in self.cluster.procs.items()}
+        if "pool" in self.cluster.procs:
+            out["pool"] += sum(map(_cpu_seconds, _child_pids(self.cluster.procs["pool"].pid)))
+        return out
 
 
 def _in_process_rate(units: int) -> float:
@@ -223,8 +241,7 @@ class _OperatorProbe:
 
 def units_per_second(sizes: tuple[int, ...]) -> None:
     print(
-        "one-sample LFM units (20-min horizon, chunk = 1), warm 2-worker cluster, "
-        "submit to done:",
+        "one-sample LFM units (20-min horizon, chunk = 1), warm 2-worker cluster, submit to done:",
         flush=True,
     )
     local = _in_process_rate(min(sizes[0], 2_000))
@@ -252,13 +269,15 @@ def units_per_second(sizes: tuple[int, ...]) -> None:
                 elapsed, job, before, after = min(runs, key=lambda r: r[0])
             rates[units] = job.units_done / elapsed
             per_unit = {k: (after[k] - before[k]) / job.units_done * 1e6 for k in after}
-            workers = sum(v for k, v in per_unit.items() if k.startswith("worker"))
+            # the workers' units are computed in the pool's servants
+            workers = sum(v for k, v in per_unit.items() if k.startswith("worker") or k == "pool")
             load = os.getloadavg()[0]
             print(
                 f"  {units:>9,} units: {elapsed:8.1f} s, {rates[units]:6.0f} units/s "
                 f"(cpu per unit: coordinator {per_unit['coordinator']:.0f} us, aggregator "
                 f"{per_unit['aggregator']:.0f} us, router {per_unit['router']:.0f} us, "
-                f"workers {workers:.0f} us; load {load:.1f})",
+                f"workers {workers:.0f} us of which their servants' computing "
+                f"{per_unit.get('pool', 0):.0f} us; load {load:.1f})",
                 flush=True,
             )
             if probe is not None:
@@ -293,7 +312,7 @@ def _bpicert_run(job: Path, out: Path, *args: str) -> tuple[float, float, float]
     return wall, float(m.group(1)) if m else float("nan"), cpu
 
 
-def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
+def efficiency(n_samples: int = 50_000, repeat: int = 3) -> None:
     per_cell = n_samples // 8  # 4 cells x 2 controllers
     with tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp:
         job = Path(tmp) / "cpu.toml"
@@ -324,6 +343,50 @@ def efficiency(n_samples: int = 50_000, repeat: int = 2) -> None:
         f"  efficiency of 2 workers: {w1 / (2 * w2):.0%} end to end, {j1 / (2 * j2):.0%} of "
         f"job time (target >= 85 % of two cores); the cluster's CPU is {c2 / c1:.2f}x the "
         f"in-process run's (independent of other load; load {os.getloadavg()[0]:.1f})",
+        flush=True,
+    )
+
+
+_HALF = """
+import sys, time
+from bpicert.shared.mc.pipeline import compute_unit, parse_spec, plan_units
+spec = parse_spec(open(sys.argv[1]).read())
+units = [u.unit_id for u in plan_units(spec)]
+part, of, start = int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+compute_unit(spec, units[0])
+time.sleep(max(0.0, start - time.time()))
+t0 = time.perf_counter()
+for u in units[part::of]:
+    compute_unit(spec, u)
+print(time.perf_counter() - t0)
+"""
+
+
+def two_core_ceiling(n_samples: int = 50_000, repeat: int = 2) -> None:
+    """What this machine's two cores give two independent processes: the job's units
+    computed by one warm process alone, then split between two warm processes started
+    together (no service at all). Above this no 2-worker figure can go."""
+    with tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp:
+        job = Path(tmp) / "cpu.toml"
+        job.write_text(CPU_JOB.format(n=n_samples // 8))
+        ratios = []
+        for _ in range(repeat):
+
+            def halves(of: int) -> list[float]:
+                start = time.time() + 3.0  # after both have imported and warmed up
+                argv = [sys.executable, "-c", _HALF, str(job)]
+                procs = [
+                    subprocess.Popen([*argv, str(k), str(of), str(start)], stdout=subprocess.PIPE)
+                    for k in range(of)
+                ]
+                return [float(p.communicate()[0]) for p in procs]
+
+            (alone,) = halves(1)
+            ratios.append(alone / (2 * max(halves(2))))
+    print(
+        f"  this machine's ceiling: the same units split between two independent warm "
+        f"processes run at {max(ratios):.0%} of two cores (best of {repeat}; load "
+        f"{os.getloadavg()[0]:.1f})",
         flush=True,
     )
 
@@ -459,6 +522,7 @@ def main() -> None:
     startup()
     efficiency()
     efficiency_warm()
+    two_core_ceiling()
     lease_rate()
     units_per_second(_sizes())
 
