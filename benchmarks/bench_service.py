@@ -369,7 +369,7 @@ def two_core_ceiling(n_samples: int = 50_000, repeat: int = 2) -> None:
     with tempfile.TemporaryDirectory(prefix="bpicert-bench-") as tmp:
         job = Path(tmp) / "cpu.toml"
         job.write_text(CPU_JOB.format(n=n_samples // 8))
-        ratios = []
+        alone_s, pair_s = [], []
         for _ in range(repeat):
 
             def halves(of: int) -> list[float]:
@@ -381,11 +381,12 @@ def two_core_ceiling(n_samples: int = 50_000, repeat: int = 2) -> None:
                 ]
                 return [float(p.communicate()[0]) for p in procs]
 
-            (alone,) = halves(1)
-            ratios.append(alone / (2 * max(halves(2))))
+            alone_s += halves(1)
+            pair_s.append(max(halves(2)))  # the pair is done when its slower one is
     print(
-        f"  this machine's ceiling: the same units split between two independent warm "
-        f"processes run at {max(ratios):.0%} of two cores (best of {repeat}; load "
+        f"  this machine's ceiling: the units in one warm process {min(alone_s):.2f} s, "
+        f"split between two started together {min(pair_s):.2f} s -> "
+        f"{min(alone_s) / (2 * min(pair_s)):.0%} of two cores (best of {repeat} each; load "
         f"{os.getloadavg()[0]:.1f})",
         flush=True,
     )

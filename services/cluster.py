@@ -87,6 +87,8 @@ class LocalCluster:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         #: the workers' ends of their socket pairs to the pool, until they are spawned
         self._pool_ends: list[socket.socket] = []
+        #: the log files and directory this cluster created, in order (see discard)
+        self._made: list[Path] = []
         self._logs: list[IO[bytes]] = []
         self.stopping = False
         #: set when the job is done: the cluster may then stop all at once
@@ -97,8 +99,13 @@ class LocalCluster:
         return f"tcp/127.0.0.1:{self.port}"
 
     def _spawn(self, name: str, args: Sequence[str], fds: Sequence[int] = ()) -> None:
+        missing = [d for d in (self.log_dir, *self.log_dir.parents) if not d.exists()]
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_dir / f"{name}.log", "ab")
+        self._made.extend(reversed(missing))  # outermost first: discard removes innermost first
+        path = self.log_dir / f"{name}.log"
+        if not path.exists():
+            self._made.append(path)
+        log = open(path, "ab")
         self._logs.append(log)
         env = dict(os.environ, **{PDEATHSIG_ENV: str(os.getpid())})
         self.procs[name] = subprocess.Popen(
@@ -238,6 +245,17 @@ class LocalCluster:
         for log in self._logs:
             log.close()
         return {n: p.returncode for n, p in self.procs.items()}
+
+    def discard(self) -> None:
+        """Stop everything and remove the logs this cluster created (a run refused
+        after :meth:`start_pool`, before anything of the job began)."""
+        self.stop(timeout=2.0)
+        for path in reversed(self._made):
+            try:
+                path.rmdir() if path.is_dir() else path.unlink()
+            except OSError:
+                pass
+        self._made.clear()
 
     def __enter__(self) -> LocalCluster:
         try:

@@ -7,11 +7,12 @@ them once, then forks one *servant* per worker. A worker keeps its own session, 
 renewals and results, exactly as before; only the unit's computation happens in its
 servant, over a socket pair the embedded cluster made for the two of them:
 
-- request: one frame of versioned JSON, ``{"v": 1, "job_id", "unit_id", "spec"}`` — the
-  spec's TOML text, sent with a job's first unit only (``null`` after; a servant that no
-  longer has it answers ``need-spec``);
-- answer: one frame of JSON (``{"v": 1, "ok": true}``, or ``"ok": false`` with the unit's
-  error text), then, when ok, one frame of the unit's table as an Arrow IPC stream.
+- request: one frame of versioned JSON, ``{"v": 1, "job_id", "units": [...], "spec"}`` —
+  up to 256 units of one job, and the spec's TOML text with a job's first request only
+  (``null`` after; a servant that no longer has it answers ``need-spec``, once);
+- answers, one per unit in order: a frame of JSON (``{"v": 1, "ok": true, "s": seconds}``,
+  or ``"ok": false`` with the unit's error text), then, when ok, a frame of the unit's
+  table as an Arrow IPC stream.
 
 Frames are an 8-byte big-endian length and the bytes, size-limited on both ends; nothing
 is pickled. The fork is safe because the pool never imports zenoh and runs no thread
@@ -29,12 +30,19 @@ import stat
 import struct
 import sys
 import threading
+import time
 from collections import OrderedDict
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 from bpicert.services.config import die_with_parent
 from bpicert.services.logs import Log
-from bpicert.services.messages import MAX_ERROR_CHARS, MAX_RESULT_BYTES, MAX_SPEC_BYTES
+from bpicert.services.messages import (
+    MAX_ERROR_CHARS,
+    MAX_RESULT_BYTES,
+    MAX_SPEC_BYTES,
+    encode_table,
+)
 from bpicert.shared.errors import SpecError
 
 if TYPE_CHECKING:
@@ -45,88 +53,139 @@ __all__ = ["PoolClient", "PoolLost", "UnitError", "run_pool"]
 VERSION = 1
 _LEN = struct.Struct(">Q")
 #: a request: ids and a spec text, as JSON
-MAX_REQUEST_BYTES = 2 * MAX_SPEC_BYTES + (64 << 10)
+MAX_REQUEST_BYTES = 2 * MAX_SPEC_BYTES + (256 << 10)
 #: the JSON answer before a table
 MAX_ANSWER_BYTES = 4 * MAX_ERROR_CHARS + 1024
 #: specs a servant keeps parsed (a worker's jobs at once: one, rarely a few)
 SPECS_KEPT = 32
+#: units in one request (a worker asks for about 10 ms of tiny units at once)
+MAX_UNITS_PER_REQUEST = 256
 
 
 class PoolLost(Exception):
-    """The servant is gone (killed, crashed, or the pool stopped) or spoke out of turn."""
+    """The servant is gone (killed, crashed, or the pool stopped) or spoke out of turn.
+
+    ``partial`` holds what it answered, in order, before it went: the unit after them is
+    the one it was computing."""
+
+    def __init__(self, text: str, partial: list[Computed | UnitError] | None = None) -> None:
+        super().__init__(text)
+        self.partial: list[Computed | UnitError] = partial or []
 
 
 class UnitError(Exception):
     """The unit's computation raised in the servant; the text is the servant's."""
 
 
-def _send(sock: socket.socket, payload: bytes) -> None:
-    sock.sendall(_LEN.pack(len(payload)) + payload)
+@dataclass(frozen=True)
+class Computed:
+    table: pa.Table
+    #: the servant's compute time of the unit
+    seconds: float
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    buf = bytearray(n)
-    view = memoryview(buf)
-    got = 0
-    while got < n:
-        k = sock.recv_into(view[got:], n - got)
-        if k == 0:
-            raise EOFError
-        got += k
-    return bytes(buf)
+def _frame(payload: bytes) -> bytes:
+    return _LEN.pack(len(payload)) + payload
 
 
-def _recv(sock: socket.socket, limit: int) -> bytes:
-    (n,) = _LEN.unpack(_recv_exact(sock, _LEN.size))
+def _read_exact(rfile: BinaryIO, n: int) -> bytes:
+    data = rfile.read(n)
+    if data is None or len(data) < n:
+        raise EOFError
+    return data
+
+
+def _recv(rfile: BinaryIO, limit: int) -> bytes:
+    """One frame from a buffered reader of the socket (a frame is then one system call
+    or two, not four: what a one-sample unit's round trip is made of)."""
+    (n,) = _LEN.unpack(_read_exact(rfile, _LEN.size))
     if n > limit:
         raise ValueError(f"frame of {n} bytes, over the limit of {limit}")
-    return _recv_exact(sock, n)
+    return _read_exact(rfile, n)
 
 
 # -- the worker's side ---------------------------------------------------------------------
 class PoolClient:
-    """A worker's end of its socket pair: ``compute(job_id, spec_text, unit_id)``.
+    """A worker's end of its socket pair: ``compute_many(job_id, spec_text, unit_ids)``.
 
-    Raises :class:`UnitError` when the unit failed (the worker reports it as any unit's
-    failure) and :class:`PoolLost` when there is no servant to answer (the worker then
-    computes the units itself)."""
+    Several units of one job go in one request (one-sample units would otherwise pay a
+    round trip each, about as much as their computation): each comes back in order, as
+    a :class:`Computed` or as the :class:`UnitError` of a unit that raised (the worker
+    reports it as any unit's failure). :class:`PoolLost` when there is no servant to
+    answer (the worker then computes the units itself)."""
 
     def __init__(self, fd: int) -> None:
         self.sock = socket.socket(fileno=fd)
+        self.rfile = self.sock.makefile("rb")
         self.has_spec: OrderedDict[str, None] = OrderedDict()
+        #: answers received: 0 means the servant never served (a pool that refused)
+        self.answered = 0
 
     def compute(self, job_id: str, spec_text: str, unit_id: str) -> pa.Table:
-        answer = self._ask(job_id, unit_id, None if job_id in self.has_spec else spec_text)
-        if answer.get("error") == "need-spec":
-            answer = self._ask(job_id, unit_id, spec_text)
-        if answer.get("ok") is not True:
-            raise UnitError(
-                str(answer.get("error", "the servant gave no reason"))[:MAX_ERROR_CHARS]
-            )
+        """One unit's table (raises its :class:`UnitError`)."""
+        (out,) = self.compute_many(job_id, spec_text, [unit_id])
+        if isinstance(out, UnitError):
+            raise out
+        return out.table
+
+    def compute_many(
+        self, job_id: str, spec_text: str, unit_ids: list[str]
+    ) -> list[Computed | UnitError]:
+        spec = None if job_id in self.has_spec else spec_text
+        self._ask(job_id, unit_ids, spec)
+        answer = self._answer(unit_ids[0], [])
+        if answer.get("error") == "need-spec":  # the servant had let the spec go
+            self._ask(job_id, unit_ids, spec_text)
+            answer = self._answer(unit_ids[0], [])
         self.has_spec[job_id] = None
         self.has_spec.move_to_end(job_id)
         while len(self.has_spec) > SPECS_KEPT:
             self.has_spec.popitem(last=False)
-        import pyarrow as pa
+        out: list[Computed | UnitError] = []
+        for k, unit_id in enumerate(unit_ids):
+            if k:
+                answer = self._answer(unit_id, out)
+            if answer.get("ok") is True:
+                out.append(Computed(self._table(unit_id, out), float(answer.get("s", 0.0))))
+            else:
+                text = str(answer.get("error", "the servant gave no reason"))
+                out.append(UnitError(text[:MAX_ERROR_CHARS]))
+        return out
 
+    def _ask(self, job_id: str, unit_ids: list[str], spec: str | None) -> None:
+        req = {"v": VERSION, "job_id": job_id, "units": unit_ids, "spec": spec}
         try:
-            data = _recv(self.sock, MAX_RESULT_BYTES)
-            return pa.ipc.open_stream(pa.py_buffer(data)).read_all()
-        except (OSError, EOFError, ValueError, pa.ArrowInvalid) as exc:
-            raise PoolLost(f"the table of {unit_id}: {exc or type(exc).__name__}") from exc
+            self.sock.sendall(_frame(json.dumps(req).encode()))
+        except OSError as exc:
+            raise PoolLost(f"no servant to ask for {unit_ids[0]}: {exc}") from exc
 
-    def _ask(self, job_id: str, unit_id: str, spec: str | None) -> dict[str, Any]:
-        req = {"v": VERSION, "job_id": job_id, "unit_id": unit_id, "spec": spec}
+    def _answer(self, unit_id: str, partial: list[Computed | UnitError]) -> dict[str, Any]:
         try:
-            _send(self.sock, json.dumps(req).encode())
-            answer = json.loads(_recv(self.sock, MAX_ANSWER_BYTES))
+            answer = json.loads(_recv(self.rfile, MAX_ANSWER_BYTES))
         except (OSError, EOFError, ValueError) as exc:
-            raise PoolLost(f"no answer for {unit_id}: {exc or type(exc).__name__}") from exc
+            text = f"no answer for {unit_id}: {exc or type(exc).__name__}"
+            raise PoolLost(text, partial) from exc
         if not isinstance(answer, dict) or answer.get("v") != VERSION:
-            raise PoolLost(f"an answer the worker does not read: {str(answer)[:200]}")
+            raise PoolLost(f"an answer the worker does not read: {str(answer)[:200]}", partial)
+        self.answered += 1
         return answer
 
+    def _table(self, unit_id: str, partial: list[Computed | UnitError]) -> pa.Table:
+        import pyarrow as pa
+
+        # the servant is this worker's own computation in a forked process: its table is
+        # trusted as the computation's was in process (and validated, as every result,
+        # by the aggregator); the frame's size limit bounds it, uncompressed
+        try:
+            data = _recv(self.rfile, MAX_RESULT_BYTES)
+            with pa.ipc.open_stream(pa.py_buffer(data)) as reader:
+                return reader.read_all()
+        except (OSError, EOFError, ValueError, pa.ArrowException) as exc:
+            text = f"the table of {unit_id}: {exc or type(exc).__name__}"
+            raise PoolLost(text, partial) from exc
+
     def close(self) -> None:
+        self.rfile.close()
         self.sock.close()
 
 
@@ -135,18 +194,22 @@ def _serve(sock: socket.socket, fn: Any, parse: Any) -> int:
     """A servant: answer requests until the worker closes its end (0), or until it sends
     something that is not a request (1: the worker sees the pool lost)."""
     specs: OrderedDict[str, Any] = OrderedDict()
+    rfile = sock.makefile("rb")
     while True:
         try:
-            req = json.loads(_recv(sock, MAX_REQUEST_BYTES))
+            req = json.loads(_recv(rfile, MAX_REQUEST_BYTES))
         except EOFError:
             return 0
         except ValueError:
             return 1
+        units = req.get("units") if isinstance(req, dict) else None
         if not (
             isinstance(req, dict)
             and req.get("v") == VERSION
             and isinstance(req.get("job_id"), str)
-            and isinstance(req.get("unit_id"), str)
+            and isinstance(units, list)
+            and 1 <= len(units) <= MAX_UNITS_PER_REQUEST
+            and all(isinstance(u, str) for u in units)
             and (req.get("spec") is None or isinstance(req.get("spec"), str))
         ):
             return 1
@@ -154,26 +217,31 @@ def _serve(sock: socket.socket, fn: Any, parse: Any) -> int:
         try:
             if text is not None:
                 specs[job_id] = parse(text, source=f"job {job_id}")
-            spec = specs.get(job_id)
-            if spec is None:
-                _send(sock, json.dumps({"v": VERSION, "ok": False, "error": "need-spec"}).encode())
-                continue
-            specs.move_to_end(job_id)
-            while len(specs) > SPECS_KEPT:
-                specs.popitem(last=False)
-            table = fn(spec, req["unit_id"])
-            import pyarrow as pa
-
-            sink = pa.BufferOutputStream()
-            with pa.ipc.new_stream(sink, table.schema) as w:
-                w.write_table(table)
-            data = sink.getvalue().to_pybytes()
-        except Exception as exc:  # the unit's own failure, reported as the worker would
-            text = f"{type(exc).__name__}: {exc}"[:MAX_ERROR_CHARS]
-            _send(sock, json.dumps({"v": VERSION, "ok": False, "error": text}).encode())
+        except Exception as exc:  # every unit of the request fails as the spec did
+            error = _answer(False, f"{type(exc).__name__}: {exc}"[:MAX_ERROR_CHARS])
+            sock.sendall(b"".join(_frame(error) for _ in units))
             continue
-        _send(sock, json.dumps({"v": VERSION, "ok": True}).encode())
-        _send(sock, data)
+        spec = specs.get(job_id)
+        if spec is None:
+            sock.sendall(_frame(_answer(False, "need-spec")))
+            continue
+        specs.move_to_end(job_id)
+        while len(specs) > SPECS_KEPT:
+            specs.popitem(last=False)
+        for unit_id in units:
+            t0 = time.monotonic()
+            try:
+                data = encode_table(fn(spec, unit_id))
+            except Exception as exc:  # the unit's own failure, reported as the worker would
+                error = f"{type(exc).__name__}: {exc}"[:MAX_ERROR_CHARS]
+                sock.sendall(_frame(_answer(False, error)))
+                continue
+            ok = json.dumps({"v": VERSION, "ok": True, "s": round(time.monotonic() - t0, 6)})
+            sock.sendall(_frame(ok.encode()) + _frame(data))  # one system call for both
+
+
+def _answer(ok: bool, error: str) -> bytes:
+    return json.dumps({"v": VERSION, "ok": ok, "error": error}).encode()
 
 
 def _servant(fd: int, others: list[int], fn: Any, parse: Any) -> int:

@@ -101,6 +101,10 @@ class WorkerOptions:
 
 #: results that go out at once without waiting for send_delay
 SEND_BATCH = 256
+#: units of a job asked of the pool's servant at once: about this much work (tiny units
+#: would otherwise pay a round trip to the servant each), at most POOL_BATCH_MAX units
+POOL_BATCH_S = 0.01
+POOL_BATCH_MAX = 64
 
 
 def load_compute(target: str) -> Callable[[Any, str], Any]:
@@ -488,7 +492,10 @@ class Worker:
                     self.lease_cv.notify()  # long units: lease now, not ahead
                 self.unit_cv.wait(0.5)
 
-    def _compute_one(self, g: m.Grant) -> None:
+    def _compute_next(self, g: m.Grant) -> None:
+        """Compute ``g`` — in this process, or in the pool's servant with the units of its
+        job leased right behind it when they are tiny (one request for about
+        ``POOL_BATCH_S`` of them)."""
         if self.compute is None:
             try:
                 self.compute = self._load()
@@ -496,18 +503,73 @@ class Worker:
                 self._release(g, None)  # not the unit's fault: hand it back and stop
                 self.stop.set()
                 raise
+        if isinstance(self.compute, PoolClient):
+            self._compute_in_pool([g, *self._more_of(g)])
+        else:
+            self._compute_here(g)
+
+    def _compute_here(self, g: m.Grant) -> None:
+        assert self.compute is not None and not isinstance(self.compute, PoolClient)
         t0 = time.monotonic()
         try:
-            table = self._compute_table(g)
-        except PoolLost as exc:
-            self._pool_lost(g, exc)
-            return
+            table = self.compute(self._spec(g.job_id), g.unit_id)
         except Exception as exc:  # the unit's own failure: reported, counted, never fatal
-            text = str(exc) if isinstance(exc, UnitError) else f"{type(exc).__name__}: {exc}"
-            self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
-            self._release(g, text)
+            self._failed(g, f"{type(exc).__name__}: {exc}")
             return
-        seconds = time.monotonic() - t0
+        self._computed(g, table, time.monotonic() - t0)
+
+    def _more_of(self, g: m.Grant) -> list[m.Grant]:
+        """Units of g's job leased ahead right behind it, to go with it to the pool."""
+        per_unit = self.per_unit_of.get(g.job_id, 0.0)
+        if per_unit <= 0 or per_unit * 2 > POOL_BATCH_S:
+            return []
+        room = min(POOL_BATCH_MAX, int(POOL_BATCH_S / per_unit)) - 1
+        more: list[m.Grant] = []
+        with self.cond:
+            while self.ahead and len(more) < room and self.ahead[0].job_id == g.job_id:
+                x = self.ahead.popleft()
+                if x.lease_id in self.revoked:  # reassigned before we started it
+                    self.held.pop(x.lease_id, None)
+                    self.revoked.discard(x.lease_id)
+                    continue
+                more.append(x)
+            if more and self._want() > 0:
+                self.lease_cv.notify()
+        return more
+
+    def _compute_in_pool(self, grants: list[m.Grant]) -> None:
+        assert isinstance(self.compute, PoolClient)
+        job_id = grants[0].job_id
+        text = self.spec_texts.get(job_id)
+        if text is None:
+            err = SpecError("job_id", job_id, "a job whose spec came with the lease")
+            for g in grants:
+                self._failed(g, f"{type(err).__name__}: {err}")
+            return
+        lost: PoolLost | None = None
+        try:
+            outs = self.compute.compute_many(job_id, text, [g.unit_id for g in grants])
+        except PoolLost as exc:
+            outs, lost = exc.partial, exc
+        for g, out in zip(grants, outs, strict=False):  # outs: those answered
+            if isinstance(out, UnitError):
+                self._failed(g, str(out))
+            else:
+                self._computed(g, out.table, out.seconds)
+        if lost is not None:
+            rest = grants[len(outs) :]
+            self._pool_lost(rest[0], lost)  # the one it was computing
+            for g in rest[1:]:  # not started: handed back, no failure counted
+                self.log.info(
+                    "handing-back", job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id
+                )
+                self._release(g, None)
+
+    def _failed(self, g: m.Grant, text: str) -> None:
+        self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
+        self._release(g, text)
+
+    def _computed(self, g: m.Grant, table: Any, seconds: float) -> None:
         with self.cond:
             if self.cold:  # seeded with it, the estimate stopped leasing ahead for units
                 self.cold = False
@@ -532,30 +594,21 @@ class Worker:
             if len(self.outbox) == 1 or len(self.outbox) >= SEND_BATCH:
                 self.send_cv.notify()
 
-    def _compute_table(self, g: m.Grant) -> Any:
-        if isinstance(self.compute, PoolClient):
-            text = self.spec_texts.get(g.job_id)
-            if text is None:
-                raise SpecError("job_id", g.job_id, "a job whose spec came with the lease")
-            return self.compute.compute(g.job_id, text, g.unit_id)
-        assert self.compute is not None
-        return self.compute(self._spec(g.job_id), g.unit_id)
-
     def _pool_lost(self, g: m.Grant, exc: PoolLost) -> None:
         """The servant died under the unit (the unit may have killed it) or the pool was
         stopped: a failed attempt, unless this worker is stopping too; later units are
-        computed here, in this process."""
+        computed here, in this process. A pool that never answered (it refused to fork,
+        say) is not the unit's fault: the unit is handed back."""
         assert isinstance(self.compute, PoolClient)
+        answered = self.compute.answered
         self.compute.close()
         self.compute = None
         self._load = lambda: _load_here(self.options.compute, self.log)
-        if self.stop.is_set():
-            self.log.info("pool-gone", unit_id=g.unit_id, error=str(exc)[:300])
+        if self.stop.is_set() or not answered:  # stopping, or a pool that never served
+            self.log.warning("pool-gone", unit_id=g.unit_id, error=str(exc)[:300])
             self._release(g, None)
             return
-        text = f"the compute pool's process ended during the unit ({exc})"
-        self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
-        self._release(g, text)
+        self._failed(g, f"the compute pool's process ended during the unit ({exc})")
 
     def _hand_back(self) -> None:
         """Draining: every unit leased ahead goes back to the queue, no failure counted."""
@@ -582,7 +635,7 @@ class Worker:
                 g = self._next_unit()
                 if g is None:
                     break
-                self._compute_one(g)
+                self._compute_next(g)
         finally:
             threads[1].join(timeout=5)  # no more leases once stopping
             self._hand_back()
@@ -595,8 +648,6 @@ class Worker:
             undeclare_quietly(wake_sub)
             undeclare_quietly(token)
             self.log.info("stopped", units=self.done, idle_polls=self.idle_polls, wakes=self.wakes)
-
-
 
 
 #: one sample per controller of the default LFM (saturated), 20 minutes: computed once at
@@ -658,13 +709,13 @@ class _Importer(threading.Thread):
 
     def run(self) -> None:
         try:
-            if self.pool_fd is not None:
-                self.fn = PoolClient(self.pool_fd)
-                import pyarrow
+            # with a pool there is nothing to import but the sender's pyarrow
+            self.fn = PoolClient(self.pool_fd) if self.pool_fd is not None else None
+            import pyarrow  # noqa: F401  (the sender's)
 
+            if self.fn is not None:
                 return
             self.fn = load_compute(self.target)
-            import pyarrow  # noqa: F401
         except BaseException as exc:
             self.error = exc
             return

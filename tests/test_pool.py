@@ -192,3 +192,23 @@ def test_a_descriptor_that_is_not_a_socket_is_refused(args):
         f"error: --fd: got {args[1]}; a socket descriptor this process inherited"
     ]
     assert time.monotonic() - t0 < 30
+
+
+@pytest.mark.parametrize("bad", ["unknown-key", "missing-file"])
+def test_a_refused_spec_leaves_nothing_of_the_pool_started_before_it(tmp_path, bad):
+    """`bpicert run` starts the pool before it reads the spec: a refused spec stops it
+    and removes what it made, the work directory and the logs --logs asked for."""
+    job = tmp_path / "job.toml"
+    if bad == "unknown-key":
+        job.write_text('name = "x"\nseed = 1\nbogus = 1\n')
+    before = sorted(p.name for p in tmp_path.iterdir())
+    argv = ["run", str(job), "--workers", "2", "--out", str(tmp_path / "cert")]
+    res = subprocess.run(
+        daemon_argv(*argv, "--logs", str(tmp_path / "a" / "logs")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr and res.stderr.startswith("error: ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before

@@ -214,8 +214,9 @@ def test_run_stops_everything(procs, tmp_path, job_spec, how):
             os.kill(pid, signal.SIGKILL)
 
 
-def test_run_survives_its_pool_dying(procs, tmp_path, job_spec, reference_certificate,
-                                    identical_certificates):
+def test_run_survives_its_pool_dying(
+    procs, tmp_path, job_spec, reference_certificate, identical_certificates
+):
     """The compute pool killed under way (its servants die with it): each worker's unit in
     flight is a failed attempt, re-queued; the workers compute the rest themselves; the
     certificate is the reference's."""
@@ -242,6 +243,36 @@ def test_run_survives_its_pool_dying(procs, tmp_path, job_spec, reference_certif
         assert len(failed) <= 2  # at most the unit each worker had in its servant
     finally:
         run.close()
+
+
+def test_a_pool_that_refuses_to_fork_costs_no_attempt(
+    procs, tmp_path, job_spec, reference_certificate, identical_certificates
+):
+    """A --compute target that starts a thread cannot be forked: the pool refuses, the
+    workers compute themselves, no unit is charged a failure, the certificate is the
+    reference's."""
+    (tmp_path / "threaded_svc.py").write_text(
+        "import threading, time\n"
+        "threading.Thread(target=time.sleep, args=(600,), daemon=True).start()\n"
+        "from svc_test_compute import compute_unit  # noqa: E402,F401\n"
+    )
+    env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), procs.env["PYTHONPATH"]])}
+    out, logs = tmp_path / "cert", tmp_path / "run-logs"
+    argv = ["run", str(job_spec), "--workers", "2", "--out", str(out), "--logs", str(logs)]
+    res = procs.run(*argv, "--compute", "threaded_svc:compute_unit", env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    identical_certificates(out, reference_certificate)
+    events = [json.loads(line) for line in (logs / "pool.log").read_text().splitlines()]
+    assert [e["event"] for e in events] == ["pool-refused"]
+    assert "1 Python thread" in events[0]["reason"]
+    worker_events = [
+        json.loads(line)["event"]
+        for w in ("worker-0", "worker-1")
+        for line in (logs / f"{w}.log").read_text().splitlines()
+        if line.startswith("{")
+    ]
+    assert "unit-failed" not in worker_events
+    assert "pool-gone" in worker_events
 
 
 def test_single_worker_run_equals_in_process_pipeline(job_spec, reference_certificate):

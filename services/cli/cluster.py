@@ -505,7 +505,7 @@ def _discard(prepared: tuple[Any, Path]) -> None:
     import shutil
 
     cluster, work = prepared
-    cluster.stop(timeout=2.0)
+    cluster.discard()  # its processes, and its logs when --logs put them elsewhere
     shutil.rmtree(work, ignore_errors=True)
 
 
