@@ -3,7 +3,7 @@
 Each ``benchmarks/bench_<name>.py`` defines ``main() -> None`` that prints its figures,
 always as a ratio to a baseline measured in the same run (never a timed assertion).
 ``--sizes`` chooses the job sizes (units) of the service's units/s figure, e.g.
-``--sizes 1e3,1e4,1e5`` (default 1e3,1e4,1e5,1e6: the 1e6 job takes about 15 minutes).
+``--sizes 1e3,1e4,1e5`` (default 1e3,1e4,1e5,1e6: the 1e6 job takes about 18 minutes).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@
 - **Lease rate**: 64 threads requesting one-unit leases straight from the coordinator.
 
 ``python -m benchmarks service [--sizes 1e3,1e4,1e5]`` (default 1e3,1e4,1e5,1e6; the
-10⁶-unit job takes about 15 minutes on 2 cores). Every figure is measured in this run.
+10⁶-unit job takes about 18 minutes on 2 cores). Every figure is measured in this run.
 """
 
 from __future__ import annotations

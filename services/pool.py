@@ -16,8 +16,8 @@ servant, over a socket pair the embedded cluster made for the two of them:
 
 Frames are an 8-byte big-endian length and the bytes, size-limited on both ends; nothing
 is pickled. The fork is safe because the pool never imports zenoh and runs no thread
-other than its main one when it forks (checked; otherwise it refuses and the workers
-compute themselves, see :class:`PoolLost`).
+but its main one and pyarrow's jemalloc purger when it forks (checked; otherwise it
+refuses, and the workers compute themselves: see :class:`PoolLost`).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from bpicert.shared.errors import SpecError
 if TYPE_CHECKING:
     import pyarrow as pa
 
-__all__ = ["PoolClient", "PoolLost", "UnitError", "run_pool"]
+__all__ = ["Computed", "PoolClient", "PoolLost", "UnitError", "run_pool"]
 
 VERSION = 1
 _LEN = struct.Struct(">Q")

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -212,3 +213,44 @@ def test_a_refused_spec_leaves_nothing_of_the_pool_started_before_it(tmp_path, b
     assert res.returncode == 2, res.stderr
     assert "Traceback" not in res.stderr and res.stderr.startswith("error: ")
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_a_request_of_several_units_answers_each_in_order(tmp_path, spec_and_units):
+    from bpicert.shared.mc.work import compute_unit
+
+    spec, units = spec_and_units
+    pool = Pool(tmp_path, 1)
+    try:
+        ids = [units[0], "sim/c999/lfm/bpi/k00", units[1], units[2]]
+        outs = pool.clients[0].compute_many("job-e", SPEC, ids)
+        assert [type(o).__name__ for o in outs] == ["Computed", "UnitError", "Computed", "Computed"]
+        for unit, out in zip(ids, outs, strict=True):
+            if unit in units:
+                assert out.table.equals(compute_unit(spec, unit)) and out.seconds > 0
+    finally:
+        assert pool.close() == 0
+
+
+def test_a_servant_killed_mid_request_says_which_units_it_answered(tmp_path, spec_and_units):
+    """What came back before the servant died is kept; the worker charges the next unit
+    (the one it was computing) and hands the others back."""
+    _, units = spec_and_units
+    (tmp_path / "slow_compute.py").write_text(
+        "import time\nfrom bpicert.shared.mc import work\n"
+        "def compute_unit(spec, unit_id):\n    time.sleep(1.0)\n"
+        "    return work.compute_unit(spec, unit_id)\n"
+    )
+    env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    pool = Pool(tmp_path, 1, "--compute", "slow_compute:compute_unit", env=env)
+    try:
+        client = pool.clients[0]
+        client.compute("job-f", SPEC, units[0])  # the servant is up and has the spec
+        (servant,) = pool.servants()
+        killer = threading.Timer(2.5, os.kill, (servant, signal.SIGKILL))
+        killer.start()
+        with pytest.raises(PoolLost) as lost:
+            client.compute_many("job-f", SPEC, units[1:5])
+        killer.join()
+        assert [type(o).__name__ for o in lost.value.partial] == ["Computed", "Computed"]
+    finally:
+        pool.close()
