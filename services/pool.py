@@ -189,6 +189,16 @@ class PoolClient:
         self.sock.close()
 
 
+def check_socket_fd(flag: str, fd: int) -> None:
+    """Refuse (SpecError naming ``flag``) a descriptor that is not an inherited socket."""
+    try:
+        is_socket = stat.S_ISSOCK(os.fstat(fd).st_mode)
+    except OSError:
+        is_socket = False
+    if not is_socket:
+        raise SpecError(flag, fd, "a socket descriptor this process inherited")
+
+
 # -- the pool's side -----------------------------------------------------------------------
 def _serve(sock: socket.socket, fn: Any, parse: Any) -> int:
     """A servant: answer requests until the worker closes its end (0), or until it sends
@@ -306,12 +316,7 @@ def run_pool(fds: list[int], compute: str) -> int:
     from bpicert.shared.mc.spec import parse_spec
 
     for fd in fds:
-        try:
-            is_socket = stat.S_ISSOCK(os.fstat(fd).st_mode)
-        except OSError:
-            is_socket = False
-        if not is_socket:
-            raise SpecError("--fd", fd, "a socket descriptor this process inherited")
+        check_socket_fd("--fd", fd)
     die_with_parent()
     log = Log("pool")
     stopping: list[int] = []

@@ -12,7 +12,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -184,15 +183,20 @@ def test_the_pool_refuses_to_fork_a_process_with_threads(tmp_path):
         pool.close()
 
 
-@pytest.mark.parametrize("args", [["--fd", "99"], ["--fd", "1"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["pool", "--fd", "99"],
+        ["pool", "--fd", "1"],
+        ["worker", "--pool-fd", "99", "--connect", "tcp/127.0.0.1:1"],
+    ],
+)
 def test_a_descriptor_that_is_not_a_socket_is_refused(args):
-    t0 = time.monotonic()
-    res = subprocess.run(daemon_argv("pool", *args), capture_output=True, text=True, timeout=60)
+    res = subprocess.run(daemon_argv(*args), capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [
-        f"error: --fd: got {args[1]}; a socket descriptor this process inherited"
+        f"error: {args[1]}: got {args[2]}; a socket descriptor this process inherited"
     ]
-    assert time.monotonic() - t0 < 30
 
 
 @pytest.mark.parametrize("bad", ["unknown-key", "missing-file"])

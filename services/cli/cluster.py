@@ -213,16 +213,11 @@ def worker(
     if not 1 <= max_units <= 1024:
         raise SpecError("--max-units", max_units, "an integer in [1, 1024]")
     if pool_fd is not None:
-        import stat
+        from bpicert.services.pool import check_socket_fd
 
         if concurrency != 1:
             raise SpecError("--pool-fd", pool_fd, "a single worker process (--concurrency 1)")
-        try:
-            is_socket = stat.S_ISSOCK(os.fstat(pool_fd).st_mode)
-        except OSError:
-            is_socket = False
-        if not is_socket:
-            raise SpecError("--pool-fd", pool_fd, "a socket descriptor this process inherited")
+        check_socket_fd("--pool-fd", pool_fd)
     opts = WorkerOptions(
         concurrency=concurrency,
         compute=compute or DEFAULT_COMPUTE,
