@@ -438,6 +438,12 @@ def run(
     single_threaded_numerics()  # as in every worker: the same numerics, no idle BLAS pool
     early = None
     if not in_process:
+        import signal
+
+        def on_term(signum: int, _frame: Any) -> None:
+            raise KeyboardInterrupt  # so that the pool started below is stopped, and removed
+
+        signal.signal(signal.SIGTERM, on_term)
         early = _start_pool_early(workers, out, state_dir, log_dir, lease_seconds, compute)
     try:
         return _run(
