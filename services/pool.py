@@ -54,8 +54,9 @@ VERSION = 1
 _LEN = struct.Struct(">Q")
 #: a request: ids and a spec text, as JSON
 MAX_REQUEST_BYTES = 2 * MAX_SPEC_BYTES + (256 << 10)
-#: the JSON answer before a table
-MAX_ANSWER_BYTES = 4 * MAX_ERROR_CHARS + 1024
+#: the JSON answer before a table: an error text of MAX_ERROR_CHARS characters, each
+#: escaped by json.dumps into at most 6 bytes (\uXXXX), and the rest
+MAX_ANSWER_BYTES = 6 * MAX_ERROR_CHARS + 1024
 #: specs a servant keeps parsed (a worker's jobs at once: one, rarely a few)
 SPECS_KEPT = 32
 #: units in one request (a worker asks for about 10 ms of tiny units at once)

@@ -145,6 +145,22 @@ def test_a_units_failure_is_the_workers_text_and_a_lost_spec_is_sent_again(
         assert pool.close() == 0
 
 
+def test_the_longest_error_text_comes_back_whole(tmp_path):
+    (tmp_path / "raising_compute.py").write_text(
+        "def compute_unit(spec, unit_id):\n    raise ValueError('\u00e9' * 100_000)\n"
+    )
+    env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    pool = Pool(tmp_path, 1, "--compute", "raising_compute:compute_unit", env=env)
+    try:
+        with pytest.raises(UnitError) as err:
+            pool.clients[0].compute("job-g", SPEC, "sim/c000/lfm/bpi/k00")
+        from bpicert.services.messages import MAX_ERROR_CHARS
+
+        assert str(err.value) == ("ValueError: " + "\u00e9" * 100_000)[:MAX_ERROR_CHARS]
+    finally:
+        assert pool.close() == 0
+
+
 def test_a_servant_killed_is_a_lost_pool_and_its_sibling_carries_on(tmp_path, spec_and_units):
     _, units = spec_and_units
     pool = Pool(tmp_path, 2)
