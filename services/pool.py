@@ -356,16 +356,11 @@ def run_pool(fds: list[int], compute: str) -> int:
         os.close(fd)
     log.info("ready", servants=len(children), compute=compute)
     codes = []
-    for pid in children:
-        while True:
-            try:
-                _, status = os.waitpid(pid, 0)
-                break
-            except ChildProcessError:
-                status = 0
-                break
-            except InterruptedError:
-                continue
+    for pid in children:  # (a signal does not interrupt the wait: PEP 475)
+        try:
+            _, status = os.waitpid(pid, 0)
+        except ChildProcessError:  # already reaped
+            status = 0
         codes.append(os.waitstatus_to_exitcode(status))
     log.info("stopped", codes=codes)
     bad = [c for c in codes if c not in (0, -signal.SIGTERM, -signal.SIGKILL)]

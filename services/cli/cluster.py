@@ -433,26 +433,58 @@ def run(
     compute: str | None,
 ) -> int:
     """Run JOB.toml on an embedded local cluster and write its certificate."""
+    import signal
+
     from bpicert.services.daemon import single_threaded_numerics
+    from bpicert.shared.errors import SpecError
 
     single_threaded_numerics()  # as in every worker: the same numerics, no idle BLAS pool
     early = None
     if not in_process:
-        import signal
-
-        def on_term(signum: int, _frame: Any) -> None:
-            raise KeyboardInterrupt  # so that the pool started below is stopped, and removed
-
-        signal.signal(signal.SIGTERM, on_term)
+        signal.signal(signal.SIGTERM, _interrupt)  # so that the pool started next is removed
         early = _start_pool_early(workers, out, state_dir, log_dir, lease_seconds, compute)
     try:
-        return _run(
-            job, workers, in_process, out, state_dir, log_dir, lease_seconds, compute, early
-        )
+        spec, text = _read_spec(job)
+        if in_process and (
+            workers is not None or state_dir or log_dir or lease_seconds is not None
+        ):
+            raise SpecError(
+                "--in-process", "with --workers/--state/--logs", "either one or the other"
+            )
+        n = workers if workers is not None else (os.cpu_count() or 1)
+        if not 1 <= n <= 256:
+            raise SpecError("--workers", n, "an integer in [1, 256]")
+        dest = Path(out) if out else Path("certificates") / spec.name
+        dest = dest.absolute()
+        from bpicert.shared.files import check_output_dir
+
+        check_output_dir("--out", dest.parent, shown=out or dest)
+        if state_dir is not None:
+            check_output_dir("--state", state_dir)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if dest.exists() and not (dest / "job.toml").is_file():
+            raise SpecError("--out", str(dest), "a new path or an existing certificate to replace")
+        signal.signal(signal.SIGTERM, _interrupt)
+        if in_process:
+            path = _run_in_process(spec, dest, compute)
+        else:
+            logs = Path(log_dir).absolute() if log_dir else None
+            if early is not None and early[1].parent != dest.parent:
+                _discard(early)  # not where this certificate goes (cannot happen: a safeguard)
+                early = None
+            path = _run_cluster(job, text, n, dest, state_dir, logs, lease_seconds, compute, early)
     except BaseException:
         if early is not None and early[0].procs and not early[0].stopping:
             _discard(early)  # refused before the cluster started: nothing of it is left
         raise
+    click.echo(str(path))
+    click.echo(_summary(path))
+    return 0
+
+
+def _interrupt(signum: int, _frame: Any) -> None:
+    """SIGTERM as ^C: the run stops its cluster and removes what it made."""
+    raise KeyboardInterrupt
 
 
 def _start_pool_early(
@@ -508,55 +540,6 @@ def _discard(prepared: tuple[Any, Path]) -> None:
     cluster, work = prepared
     cluster.discard()  # its processes, and its logs when --logs put them elsewhere
     shutil.rmtree(work, ignore_errors=True)
-
-
-def _run(
-    job: str,
-    workers: int | None,
-    in_process: bool,
-    out: str | None,
-    state_dir: str | None,
-    log_dir: str | None,
-    lease_seconds: float | None,
-    compute: str | None,
-    early: tuple[Any, Path] | None,
-) -> int:
-    import signal
-
-    from bpicert.shared.errors import SpecError
-
-    spec, text = _read_spec(job)
-    if in_process and (workers is not None or state_dir or log_dir or lease_seconds is not None):
-        raise SpecError("--in-process", "with --workers/--state/--logs", "either one or the other")
-    n = workers if workers is not None else (os.cpu_count() or 1)
-    if not 1 <= n <= 256:
-        raise SpecError("--workers", n, "an integer in [1, 256]")
-    dest = Path(out) if out else Path("certificates") / spec.name
-    dest = dest.absolute()
-    from bpicert.shared.files import check_output_dir
-
-    check_output_dir("--out", dest.parent, shown=out or dest)
-    if state_dir is not None:
-        check_output_dir("--state", state_dir)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    if dest.exists() and not (dest / "job.toml").is_file():
-        raise SpecError("--out", str(dest), "a new path or an existing certificate to replace")
-
-    def on_term(signum: int, _frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
-    if in_process:
-        path = _run_in_process(spec, dest, compute)
-    else:
-        logs = Path(log_dir).absolute() if log_dir else None
-        if early is not None and early[1].parent != dest.parent:
-            _discard(early)  # not where this certificate goes (cannot happen: a safeguard)
-            early = None
-        path = _run_cluster(job, text, n, dest, state_dir, logs, lease_seconds, compute, early)
-    click.echo(str(path))
-    click.echo(_summary(path))
-    return 0
 
 
 def _run_cluster(
