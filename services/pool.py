@@ -7,12 +7,19 @@ them once, then forks one *servant* per worker. A worker keeps its own session, 
 renewals and results, exactly as before; only the unit's computation happens in its
 servant, over a socket pair the embedded cluster made for the two of them:
 
-- request: one frame of versioned JSON, ``{"v": 1, "job_id", "units": [...], "spec"}`` —
+- request: one frame of versioned JSON, ``{"v": 2, "job_id", "units": [...], "spec"}`` —
   up to 256 units of one job, and the spec's TOML text with a job's first request only
   (``null`` after; a servant that no longer has it answers ``need-spec``, once);
-- answers, one per unit in order: a frame of JSON (``{"v": 1, "ok": true, "s": seconds}``,
-  or ``"ok": false`` with the unit's error text), then, when ok, a frame of the unit's
-  table as an Arrow IPC stream.
+- answers: one frame of JSON per unit, in order, as each is computed —
+  ``{"v": 2, "ok": true, "s": seconds, "rows": n, "part": k}``, or ``"ok": false`` with
+  the unit's error text — then, after the last, the computed units' tables as Arrow IPC
+  streams: one stream (part) per run of consecutive units with one schema, ``part``
+  counting from 0 (one part, nearly always).
+
+The worker forwards each part to the aggregator as it came, one result part of the
+message it sends: it never decodes a table nor imports pyarrow (a quarter of a second
+of CPU at its start, and a concatenation and an encoding per unit, saved). A request's
+tiny units thus travel as one stream, as the worker's own batches did.
 
 Frames are an 8-byte big-endian length and the bytes, size-limited on both ends; nothing
 is pickled. The fork is safe because the pool never imports zenoh and runs no thread
@@ -48,9 +55,9 @@ from bpicert.shared.errors import SpecError
 if TYPE_CHECKING:
     import pyarrow as pa
 
-__all__ = ["Computed", "PoolClient", "PoolLost", "UnitError", "run_pool"]
+__all__ = ["Answer", "Computed", "PoolClient", "PoolLost", "UnitError", "run_pool"]
 
-VERSION = 1
+VERSION = 2
 _LEN = struct.Struct(">Q")
 #: a request: ids and a spec text, as JSON
 MAX_REQUEST_BYTES = 2 * MAX_SPEC_BYTES + (256 << 10)
@@ -66,8 +73,9 @@ MAX_UNITS_PER_REQUEST = 256
 class PoolLost(Exception):
     """The servant is gone (killed, crashed, or the pool stopped) or spoke out of turn.
 
-    ``partial`` holds what it answered, in order, before it went: the unit after them is
-    the one it was computing."""
+    ``partial`` holds the units it answered, in order, before it went: the unit after
+    them is the one it was computing (none if it answered every unit). Their tables
+    never came: a computed unit there is to be handed back, not charged."""
 
     def __init__(self, text: str, partial: list[Computed | UnitError] | None = None) -> None:
         super().__init__(text)
@@ -80,9 +88,27 @@ class UnitError(Exception):
 
 @dataclass(frozen=True)
 class Computed:
-    table: pa.Table
+    #: the unit's rows in its part
+    rows: int
     #: the servant's compute time of the unit
     seconds: float
+    #: which of the request's parts holds its rows (after the rows of the units before it)
+    part: int
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A request's answer: each unit's outcome in order, and the parts, the computed
+    units' rows as Arrow IPC streams (bytes, as the servant encoded them)."""
+
+    outs: list[Computed | UnitError]
+    parts: list[bytes]
+
+    def tables(self) -> list[pa.Table]:
+        """The parts decoded, validated as the aggregator does (tests, :meth:`compute`)."""
+        from bpicert.services.messages import decode_table
+
+        return [decode_table(data) for data in self.parts]
 
 
 def _frame(payload: bytes) -> bytes:
@@ -124,14 +150,14 @@ class PoolClient:
 
     def compute(self, job_id: str, spec_text: str, unit_id: str) -> pa.Table:
         """One unit's table (raises its :class:`UnitError`)."""
-        (out,) = self.compute_many(job_id, spec_text, [unit_id])
+        answer = self.compute_many(job_id, spec_text, [unit_id])
+        (out,) = answer.outs
         if isinstance(out, UnitError):
             raise out
-        return out.table
+        (table,) = answer.tables()
+        return table
 
-    def compute_many(
-        self, job_id: str, spec_text: str, unit_ids: list[str]
-    ) -> list[Computed | UnitError]:
+    def compute_many(self, job_id: str, spec_text: str, unit_ids: list[str]) -> Answer:
         spec = None if job_id in self.has_spec else spec_text
         self._ask(job_id, unit_ids, spec)
         answer = self._answer(unit_ids[0], [])
@@ -143,15 +169,42 @@ class PoolClient:
         while len(self.has_spec) > SPECS_KEPT:
             self.has_spec.popitem(last=False)
         out: list[Computed | UnitError] = []
+        last = -1  # the part of the last unit computed
         for k, unit_id in enumerate(unit_ids):
             if k:
                 answer = self._answer(unit_id, out)
             if answer.get("ok") is True:
-                out.append(Computed(self._table(unit_id, out), float(answer.get("s", 0.0))))
+                computed = self._computed(unit_id, answer, last, out)
+                last = computed.part
+                out.append(computed)
             else:
                 text = str(answer.get("error", "the servant gave no reason"))
                 out.append(UnitError(text[:MAX_ERROR_CHARS]))
-        return out
+        parts = []
+        for _ in range(last + 1):
+            try:  # the servant is this worker's own computation in a forked process: its
+                # parts go on as they came, validated (as every result) by the aggregator
+                parts.append(_recv(self.rfile, MAX_RESULT_BYTES))
+            except (OSError, EOFError, ValueError) as exc:
+                text = f"the tables of {unit_ids[0]}...: {exc or type(exc).__name__}"
+                raise PoolLost(text, out) from exc
+        return Answer(out, parts)
+
+    @staticmethod
+    def _computed(
+        unit_id: str, answer: dict[str, Any], last: int, partial: list[Computed | UnitError]
+    ) -> Computed:
+        """A unit's ok answer, checked: its part is the last unit's or the next one."""
+        rows, part, s = answer.get("rows"), answer.get("part"), answer.get("s", 0.0)
+        if not (
+            type(rows) is int
+            and rows >= 0
+            and type(part) is int
+            and max(last, 0) <= part <= last + 1
+            and isinstance(s, (int, float))
+        ):
+            raise PoolLost(f"an answer for {unit_id} the worker does not read: {answer}", partial)
+        return Computed(rows, float(s), part)
 
     def _ask(self, job_id: str, unit_ids: list[str], spec: str | None) -> None:
         req = {"v": VERSION, "job_id": job_id, "units": unit_ids, "spec": spec}
@@ -170,20 +223,6 @@ class PoolClient:
             raise PoolLost(f"an answer the worker does not read: {str(answer)[:200]}", partial)
         self.answered += 1
         return answer
-
-    def _table(self, unit_id: str, partial: list[Computed | UnitError]) -> pa.Table:
-        import pyarrow as pa
-
-        # the servant is this worker's own computation in a forked process: its table is
-        # trusted as the computation's was in process (and validated, as every result,
-        # by the aggregator); the frame's size limit bounds it, uncompressed
-        try:
-            data = _recv(self.rfile, MAX_RESULT_BYTES)
-            with pa.ipc.open_stream(pa.py_buffer(data)) as reader:
-                return reader.read_all()
-        except (OSError, EOFError, ValueError, pa.ArrowException) as exc:
-            text = f"the table of {unit_id}: {exc or type(exc).__name__}"
-            raise PoolLost(text, partial) from exc
 
     def close(self) -> None:
         self.rfile.close()
@@ -239,16 +278,35 @@ def _serve(sock: socket.socket, fn: Any, parse: Any) -> int:
         specs.move_to_end(job_id)
         while len(specs) > SPECS_KEPT:
             specs.popitem(last=False)
+        parts: list[list[Any]] = []  # the computed units' tables, a list per part
         for unit_id in units:
             t0 = time.monotonic()
             try:
-                data = encode_table(fn(spec, unit_id))
+                table = fn(spec, unit_id)
+                rows = table.num_rows
             except Exception as exc:  # the unit's own failure, reported as the worker would
                 error = f"{type(exc).__name__}: {exc}"[:MAX_ERROR_CHARS]
                 sock.sendall(_frame(_answer(False, error)))
                 continue
-            ok = json.dumps({"v": VERSION, "ok": True, "s": round(time.monotonic() - t0, 6)})
-            sock.sendall(_frame(ok.encode()) + _frame(data))  # one system call for both
+            if parts and parts[-1][-1].schema.equals(table.schema):
+                parts[-1].append(table)
+            else:  # a part per run of one schema (a job's sim and LMI units differ)
+                parts.append([table])
+            s = round(time.monotonic() - t0, 6)
+            ok = {"v": VERSION, "ok": True, "s": s, "rows": rows, "part": len(parts) - 1}
+            sock.sendall(_frame(json.dumps(ok).encode()))
+        for tables in parts:
+            # one record batch: a batch per unit would carry its own metadata (1-2 kB)
+            # and cost the aggregator a decode each
+            sock.sendall(_frame(encode_table(_concat(tables))))
+
+
+def _concat(tables: list[Any]) -> Any:
+    if len(tables) == 1:
+        return tables[0]
+    import pyarrow as pa
+
+    return pa.concat_tables(tables).combine_chunks()
 
 
 def _answer(ok: bool, error: str) -> bytes:

@@ -57,7 +57,7 @@ from bpicert.services.daemon import (
     undeclare_quietly,
 )
 from bpicert.services.logs import Log
-from bpicert.services.pool import PoolClient, PoolLost, UnitError
+from bpicert.services.pool import Computed, PoolClient, PoolLost, UnitError
 from bpicert.services.rpc import Rejected, Unavailable, request
 from bpicert.shared.errors import SpecError
 
@@ -101,6 +101,9 @@ class WorkerOptions:
 
 #: results that go out at once without waiting for send_delay
 SEND_BATCH = 256
+#: the Arrow bytes of one result message, at most (half the aggregator's limit: what a
+#: backlog of large units after an outage is cut into, with room for the IPC framing)
+SEND_BYTES = m.MAX_RESULT_BYTES // 2
 #: units of a job asked of the pool's servant at once: about this much work (tiny units
 #: would otherwise pay a round trip to the servant each), at most POOL_BATCH_MAX units
 POOL_BATCH_S = 0.01
@@ -128,8 +131,21 @@ def _worker_id() -> str:
 
 @dataclass
 class _Result:
-    grant: m.Grant
-    table: Any
+    """Computed units on their way to the aggregator: a unit's table computed in this
+    process, or the units of one part from the pool's servant, as its Arrow IPC stream."""
+
+    grants: tuple[m.Grant, ...]
+    rows: tuple[int, ...]
+    table: Any = None
+    data: bytes | None = None
+
+    @property
+    def size(self) -> int:
+        return len(self.data) if self.data is not None else int(self.table.nbytes)
+
+
+def _grants(results: list[_Result]) -> list[m.Grant]:
+    return [g for r in results for g in r.grants]
 
 
 class Worker:
@@ -339,9 +355,16 @@ class Worker:
                 if left <= 0:
                     break
                 self.send_cv.wait(left)
-            batch = []
-            while self.outbox and len(batch) < m.MAX_UNITS_PER_MESSAGE:
+            batch: list[_Result] = []
+            units = size = 0
+            while self.outbox:
+                r = self.outbox[0]
+                if batch and (
+                    units + len(r.grants) > m.MAX_UNITS_PER_MESSAGE or size + r.size > SEND_BYTES
+                ):
+                    break
                 batch.append(self.outbox.popleft())
+                units, size = units + len(r.grants), size + r.size
             self.sending = True
             self.unit_cv.notify()  # room in the outbox
             return batch
@@ -357,51 +380,54 @@ class Worker:
                 finally:
                     with self.cond:
                         self.sending = False
-                        for r in batch:  # whatever happened, these leases are not ours now
-                            self.held.pop(r.grant.lease_id, None)
-                            self.revoked.discard(r.grant.lease_id)
+                        for g in _grants(batch):  # whatever happened, not ours now
+                            self.held.pop(g.lease_id, None)
+                            self.revoked.discard(g.lease_id)
         finally:
             self.sender_done.set()
 
     def _encode(self, batch: list[_Result]) -> tuple[bytes, bytes, list[_Result]]:
-        """Payload and header: consecutive results of one job with one schema share an
-        Arrow IPC stream. Results that cannot be encoded are released with the error."""
-        import pyarrow as pa
-
+        """Payload and header: consecutive tables of one job with one schema share an
+        Arrow IPC stream, a part from the pool goes as it came. Results that cannot be
+        encoded are released with the error."""
         parts: list[tuple[str, list[_Result]]] = []
         for r in batch:
+            job_id = r.grants[0].job_id
             last = parts[-1] if parts else None
             if (
-                last is not None
-                and last[0] == r.grant.job_id
+                r.table is not None
+                and last is not None
+                and last[0] == job_id
+                and last[1][0].table is not None
                 and last[1][0].table.schema.equals(r.table.schema)
             ):
                 last[1].append(r)
             else:
-                parts.append((r.grant.job_id, [r]))
+                parts.append((job_id, [r]))
         payloads, headers, sent = [], [], []
         for job_id, results in parts:
-            try:
-                # one record batch: a batch per unit would carry its own metadata (1-2 kB)
-                # and cost the aggregator a decode each
-                table = pa.concat_tables([r.table for r in results]).combine_chunks()
-                data = m.encode_table(table)
-            except Exception as exc:  # the units' own failure: reported, never fatal
-                for r in results:
-                    self._release(r.grant, f"result not encodable: {type(exc).__name__}: {exc}")
-                continue
+            data = results[0].data
+            if data is None:
+                try:
+                    import pyarrow as pa
+
+                    # one record batch: a batch per unit would carry its own metadata
+                    # (1-2 kB) and cost the aggregator a decode each
+                    table = pa.concat_tables([r.table for r in results]).combine_chunks()
+                    data = m.encode_table(table)
+                except Exception as exc:  # the units' own failure: reported, never fatal
+                    for g in _grants(results):
+                        self._release(g, f"result not encodable: {type(exc).__name__}: {exc}")
+                    continue
             payloads.append(data)
+            units = [(g, n) for r in results for g, n in zip(r.grants, r.rows, strict=True)]
             headers.append(
                 m.ResultPart(
                     job_id=job_id,
                     size=len(data),
                     units=tuple(
-                        m.ResultUnit(
-                            unit_id=r.grant.unit_id,
-                            lease_id=r.grant.lease_id,
-                            rows=r.table.num_rows,
-                        )
-                        for r in results
+                        m.ResultUnit(unit_id=g.unit_id, lease_id=g.lease_id, rows=n)
+                        for g, n in units
                     ),
                 )
             )
@@ -426,28 +452,28 @@ class Worker:
                     attachment=header,
                     timeout=self.options.result_timeout,
                 )
-                self.done += len(sent)
+                self.done += len(_grants(sent))
                 self.log.info(
                     "results-acked",
-                    units=[[r.grant.unit_id, r.grant.lease_id] for r in sent],
+                    units=[[g.unit_id, g.lease_id] for g in _grants(sent)],
                     duplicates=ack.duplicates,
                     bytes=len(payload),
                 )
                 return
             except Rejected as exc:
                 self.log.error("result-rejected", error=str(exc)[:500])
-                for r in sent:
-                    self._release(r.grant, f"aggregator rejected the result: {exc}")
+                for g in _grants(sent):
+                    self._release(g, f"aggregator rejected the result: {exc}")
                 return
             except Unavailable:
                 with self.cond:
-                    live = [r for r in sent if r.grant.lease_id not in self.revoked]
+                    live = [g for g in _grants(sent) if g.lease_id not in self.revoked]
                 waited = time.monotonic() - t_send
                 if not live or (self.stop.is_set() and waited > 5.0) or waited > 600.0:
                     # someone else has (or will get) these units; results are deterministic
                     self.log.warning("result-abandoned", units=len(sent), waited_s=round(waited, 1))
-                    for r in live:
-                        self._release(r.grant, None)
+                    for g in live:
+                        self._release(g, None)
                     return
                 self.log.warning("aggregator-unreachable", retry_s=round(delay, 2))
                 time.sleep(delay)
@@ -548,28 +574,38 @@ class Worker:
             return
         lost: PoolLost | None = None
         try:
-            outs = self.compute.compute_many(job_id, text, [g.unit_id for g in grants])
+            answer = self.compute.compute_many(job_id, text, [g.unit_id for g in grants])
+            outs, parts = answer.outs, answer.parts
         except PoolLost as exc:
-            outs, lost = exc.partial, exc
+            outs, parts, lost = exc.partial, [], exc
+        members: list[list[tuple[m.Grant, Computed]]] = [[] for _ in parts]
         for g, out in zip(grants, outs, strict=False):  # outs: those answered
             if isinstance(out, UnitError):
                 self._failed(g, str(out))
-            else:
-                self._computed(g, out.table, out.seconds)
+            elif lost is None:
+                self._note(g, out.rows, out.seconds)
+                members[out.part].append((g, out))
+            else:  # computed, but its table never came: not the unit's fault
+                self._give_back(g)
+        for data, units in zip(parts, members, strict=True):
+            grants_, rows = tuple(g for g, _ in units), tuple(c.rows for _, c in units)
+            self._queue(_Result(grants_, rows, data=data))
         if lost is not None:
             rest = grants[len(outs) :]
-            self._pool_lost(rest[0], lost)  # the one it was computing
+            self._pool_lost(rest[0] if rest else None, lost)  # the one it was computing
             for g in rest[1:]:  # not started: handed back, no failure counted
-                self.log.info(
-                    "handing-back", job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id
-                )
-                self._release(g, None)
+                self._give_back(g)
 
     def _failed(self, g: m.Grant, text: str) -> None:
         self.log.error("unit-failed", job_id=g.job_id, unit_id=g.unit_id, error=text[:500])
         self._release(g, text)
 
     def _computed(self, g: m.Grant, table: Any, seconds: float) -> None:
+        self._note(g, table.num_rows, seconds)
+        self._queue(_Result((g,), (table.num_rows,), table=table))
+
+    def _note(self, g: m.Grant, rows: int, seconds: float) -> None:
+        """A unit computed: its time in the job's estimate, and the log's line."""
         with self.cond:
             if self.cold:  # seeded with it, the estimate stopped leasing ahead for units
                 self.cold = False
@@ -583,32 +619,41 @@ class Worker:
             job_id=g.job_id,
             unit_id=g.unit_id,
             lease_id=g.lease_id,
-            rows=table.num_rows,
+            rows=rows,
             seconds=round(seconds, 4),
         )
+
+    def _queue(self, r: _Result) -> None:
         with self.cond:
             while len(self.outbox) >= self.options.max_outbox:
                 self.unit_cv.wait(0.5)  # the sender is behind: wait instead of piling up
-            self.outbox.append(_Result(g, table))
+            self.outbox.append(r)
             # the sender sleeps until its first result, then gathers for send_delay
             if len(self.outbox) == 1 or len(self.outbox) >= SEND_BATCH:
                 self.send_cv.notify()
 
-    def _pool_lost(self, g: m.Grant, exc: PoolLost) -> None:
-        """The servant died under the unit (the unit may have killed it) or the pool was
-        stopped: a failed attempt, unless this worker is stopping too; later units are
-        computed here, in this process. A pool that never answered (it refused to fork,
-        say) is not the unit's fault: the unit is handed back."""
+    def _pool_lost(self, g: m.Grant | None, exc: PoolLost) -> None:
+        """The servant died under unit ``g`` (the unit may have killed it; ``None``: it
+        had answered every unit, and died sending their tables) or the pool was stopped:
+        a failed attempt, unless this worker is stopping too; later units are computed
+        here, in this process. A pool that never answered (it refused to fork, say) is
+        not the unit's fault: the unit is handed back."""
         assert isinstance(self.compute, PoolClient)
         answered = self.compute.answered
         self.compute.close()
         self.compute = None
         self._load = lambda: _load_here(self.options.compute, self.log)
-        if self.stop.is_set() or not answered:  # stopping, or a pool that never served
-            self.log.warning("pool-gone", unit_id=g.unit_id, error=str(exc)[:300])
-            self._release(g, None)
+        if g is None or self.stop.is_set() or not answered:  # stopping, or never served
+            self.log.warning("pool-gone", unit_id=g and g.unit_id, error=str(exc)[:300])
+            if g is not None:
+                self._release(g, None)
             return
         self._failed(g, f"the compute pool's process ended during the unit ({exc})")
+
+    def _give_back(self, g: m.Grant) -> None:
+        """A unit leased and not computed here: back to the queue, no failure counted."""
+        self.log.info("handing-back", job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id)
+        self._release(g, None)
 
     def _hand_back(self) -> None:
         """Draining: every unit leased ahead goes back to the queue, no failure counted."""
@@ -616,8 +661,7 @@ class Worker:
             back = list(self.ahead)
             self.ahead.clear()
         for g in back:
-            self.log.info("handing-back", job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id)
-            self._release(g, None)
+            self._give_back(g)
 
     def run(self) -> None:
         token = self.session.liveliness().declare_token(self.keys.worker_token(self.worker_id))
@@ -696,7 +740,7 @@ def _load_here(target: str, log: Log) -> Callable[[Any, str], Any]:
 class _Importer(threading.Thread):
     """Imports the compute target while the session opens: a fresh worker's numerical
     stack takes longer to import than reaching the router and the first lease. With a
-    pool, there is nothing to import but the sender's pyarrow."""
+    pool there is nothing to import: the servant's parts go on as they came."""
 
     def __init__(self, target: str, log: Log, pool_fd: int | None = None) -> None:
         super().__init__(name="import", daemon=True)
@@ -709,11 +753,8 @@ class _Importer(threading.Thread):
 
     def run(self) -> None:
         try:
-            # with a pool there is nothing to import but the sender's pyarrow
-            self.fn = PoolClient(self.pool_fd) if self.pool_fd is not None else None
-            import pyarrow  # noqa: F401  (the sender's)
-
-            if self.fn is not None:
+            if self.pool_fd is not None:
+                self.fn = PoolClient(self.pool_fd)
                 return
             self.fn = load_compute(self.target)
         except BaseException as exc:

@@ -236,24 +236,60 @@ def test_a_refused_spec_leaves_nothing_of_the_pool_started_before_it(tmp_path, b
 
 
 def test_a_request_of_several_units_answers_each_in_order(tmp_path, spec_and_units):
+    """Each unit's outcome in order; the computed units' rows, in that order, as one
+    Arrow IPC stream (the part the worker forwards as it came)."""
+    import pyarrow as pa
+
     from bpicert.shared.mc.work import compute_unit
 
     spec, units = spec_and_units
     pool = Pool(tmp_path, 1)
     try:
         ids = [units[0], "sim/c999/lfm/bpi/k00", units[1], units[2]]
-        outs = pool.clients[0].compute_many("job-e", SPEC, ids)
-        assert [type(o).__name__ for o in outs] == ["Computed", "UnitError", "Computed", "Computed"]
-        for unit, out in zip(ids, outs, strict=True):
-            if unit in units:
-                assert out.table.equals(compute_unit(spec, unit)) and out.seconds > 0
+        answer = pool.clients[0].compute_many("job-e", SPEC, ids)
+        kinds = [type(o).__name__ for o in answer.outs]
+        assert kinds == ["Computed", "UnitError", "Computed", "Computed"]
+        here = [compute_unit(spec, u) for u in (units[0], units[1], units[2])]
+        computed = [o for o in answer.outs if type(o).__name__ == "Computed"]
+        assert [o.rows for o in computed] == [t.num_rows for t in here]
+        assert [o.part for o in computed] == [0, 0, 0] and all(o.seconds > 0 for o in computed)
+        (table,) = answer.tables()
+        assert table.equals(pa.concat_tables(here))
+    finally:
+        assert pool.close() == 0
+
+
+def test_units_of_two_schemas_come_back_as_two_parts(tmp_path, spec_and_units):
+    """A run of units with one schema is one part; a unit whose table has another schema
+    (a job's LMI units beside its simulations) starts the next."""
+    from bpicert.shared.mc.work import compute_unit
+
+    spec, units = spec_and_units
+    (tmp_path / "two_schemas.py").write_text(
+        "from bpicert.shared.mc import work\n"
+        "def compute_unit(spec, unit_id):\n"
+        "    t = work.compute_unit(spec, unit_id)\n"
+        "    return t.select(['sample']) if unit_id.endswith('k01') else t\n"
+    )
+    env = {"PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    pool = Pool(tmp_path, 1, "--compute", "two_schemas:compute_unit", env=env)
+    try:
+        ids = [u for u in units if "/bpi/" in u][:3]
+        assert [u[-3:] for u in ids] == ["k00", "k01", "k02"]
+        answer = pool.clients[0].compute_many("job-h", SPEC, ids)
+        assert [o.part for o in answer.outs] == [0, 1, 2]
+        first, second, third = answer.tables()
+        assert first.equals(compute_unit(spec, ids[0]))
+        assert second.equals(compute_unit(spec, ids[1]).select(["sample"]))
+        assert third.equals(compute_unit(spec, ids[2]))
     finally:
         assert pool.close() == 0
 
 
 def test_a_servant_killed_mid_request_says_which_units_it_answered(tmp_path, spec_and_units):
-    """What came back before the servant died is kept; the worker charges the next unit
-    (the one it was computing) and hands the others back."""
+    """The units answered before the servant died are known (their tables, sent after
+    the request's last unit, never came): the worker charges the next unit (the one it
+    was computing) and hands the others back."""
     _, units = spec_and_units
     (tmp_path / "slow_compute.py").write_text(
         "import time\nfrom bpicert.shared.mc import work\n"

@@ -191,6 +191,9 @@ def test_run_stops_everything(procs, tmp_path, job_spec, how):
         (pool,) = [p for p, cmd in kids.items() if " pool " in cmd]
         servants = _children(pool)
         assert len(servants) == 2  # one per worker, forked from the warm pool
+        # a worker forwards its servant's Arrow bytes as they came: no pyarrow of its own
+        for w in (p for p, cmd in kids.items() if " worker " in cmd):
+            assert "pyarrow" not in Path(f"/proc/{w}/maps").read_text(), kids[w]
         kids.update(servants)
         if how == "ctrl-c":
             proc.send_signal(signal.SIGINT)
