@@ -108,10 +108,12 @@ def _nice_this_thread() -> None:
 
 
 def _warm_imports() -> None:
-    """Import what a merge needs (the pipeline, scipy.special's Beta⁻¹, parquet) ahead of
-    the first job's completion: otherwise paid between the last result and the
-    certificate of every fresh daemon's first job (``bpicert run`` has only that one).
+    """Import what a merge needs (the pipeline, scipy.special's Beta⁻¹, parquet, and
+    pandas, which pyarrow's ``to_numpy`` imports) ahead of the first job's completion:
+    otherwise paid between the last result and the certificate of every fresh daemon's
+    first job (``bpicert run`` has only that one). The serving thread needs none of it.
     """
+    import pandas  # noqa: F401
     import pyarrow.parquet  # noqa: F401
 
     import bpicert.shared.mc.pipeline  # noqa: F401
@@ -236,8 +238,9 @@ class Aggregator:
     ) -> None:
         """Tally the fresh results' samples and failures per cell (docs/service.md §3.4)."""
         if "passed" in table.column_names:
-            passed = table.column("passed").to_numpy(zero_copy_only=False)
-            self.cells.add(job_id, units, passed, fresh)
+            from bpicert.shared.mc.arrow import bools  # to_numpy would import pandas
+
+            self.cells.add(job_id, units, bools(table.column("passed")), fresh)
 
     def _recount_cells(self, job_id: str) -> None:
         """After a restart: the persisted results' counts, first result per unit (once)."""
@@ -321,7 +324,9 @@ class Aggregator:
         """Keep the pass/fail of the fresh sim units of one part (the lock is held)."""
         if "passed" not in table.column_names:
             return
-        passed = table.column("passed").to_numpy(zero_copy_only=False)
+        from bpicert.shared.mc.arrow import bools  # to_numpy would import pandas
+
+        passed = bools(table.column("passed"))
         rows = self.rows.setdefault(job_id, {})
         at = 0
         for u in units:

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -21,6 +21,7 @@ DTYPES = [np.float64, np.float32, np.int64, np.int32, np.int16, np.int8, np.uint
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @given(data=st.data())
+@settings(deadline=None)  # the first example's to_numpy imports pandas (0.2-0.3 s)
 def test_numeric_equals_pyarrow_array(dtype: type, data: st.DataObject) -> None:
     values = data.draw(hnp.arrays(dtype, st.integers(0, 70)))
     got, want = arrow.numeric(values), pa.array(values)
@@ -54,6 +55,35 @@ def test_repeated_equals_pyarrow_array(value: str, n: int) -> None:
     got = arrow.repeated(value, n)
     got.validate(full=True)
     assert got.equals(pa.array([value] * n, pa.string()))
+
+
+@given(st.lists(st.lists(st.booleans(), max_size=30), max_size=4), st.integers(0, 9))
+def test_bools_equal_to_numpy(chunks: list[list[bool]], cut: int) -> None:
+    column = pa.chunked_array([arrow.numeric(np.array(c, np.bool_)) for c in chunks], pa.bool_())
+    sliced = column.slice(min(cut, len(column)))  # chunks that start inside a byte
+    for col in (column, sliced, column.combine_chunks()):
+        got = arrow.bools(col)
+        assert got.dtype == np.bool_
+        assert got.tolist() == col.to_pylist()
+
+
+def test_bools_leaves_nulls_and_other_types_to_pyarrow() -> None:
+    with_null = pa.array([True, None, False])
+    assert arrow.bools(with_null).tolist() == with_null.to_numpy(zero_copy_only=False).tolist()
+    assert arrow.bools(pa.array([1, 0], pa.int8())).tolist() == [1, 0]
+
+
+def test_counting_a_results_failures_does_not_import_pandas() -> None:
+    # the aggregator counts each result's failures as it arrives (services/aggregator.py)
+    code = (
+        "import sys, numpy as np, pyarrow as pa\n"
+        "from bpicert.shared.mc import arrow\n"
+        "t = pa.table({'passed': arrow.numeric(np.array([True, False, True]))})\n"
+        "assert arrow.bools(t.column('passed').slice(1)).tolist() == [False, True]\n"
+        "print('pandas' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 def test_computing_a_unit_imports_neither_pandas_nor_scipy_stats() -> None:

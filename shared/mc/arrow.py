@@ -5,11 +5,15 @@ importing it (0.2-0.3 s of CPU, with pandas' own imports): every worker paid tha
 its first result, for columns that are plain numpy arrays and strings. Building the
 arrays from their buffers gives the same arrays (``tests/test_mc_arrow.py`` compares them
 with ``pyarrow.array``'s) without that import; anything else still goes to
-``pyarrow.array``.
+``pyarrow.array``. The way back is the same: ``to_numpy`` imports pandas too, so a
+boolean column without nulls is read from its bitmap (:func:`bools`; the aggregator's
+count of each result's failures).
 
 >>> import numpy as np
 >>> numeric(np.array([1.5, 2.0])).to_pylist(), strings(["a", None]).to_pylist()
 ([1.5, 2.0], ['a', None])
+>>> bools(pa.chunked_array([numeric(np.array([True, False])), numeric(np.array([True]))]))
+array([ True, False,  True])
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 import pyarrow as pa
 
-__all__ = ["numeric", "strings", "repeated"]
+__all__ = ["bools", "numeric", "strings", "repeated"]
 
 _TYPES = {
     np.dtype(np.float64): pa.float64(),
@@ -78,3 +82,21 @@ def repeated(value: str, n: int) -> pa.Array:
     return pa.Array.from_buffers(
         pa.string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data * n)]
     )
+
+
+def bools(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """A boolean column as a numpy array, read from its bitmaps when it has no nulls
+    (anything else: ``to_numpy``)."""
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    if column.type != pa.bool_() or column.null_count:
+        return column.to_numpy(zero_copy_only=False)
+    out = np.empty(len(column), np.bool_)
+    at = 0
+    for chunk in chunks:
+        n, offset = len(chunk), chunk.offset
+        if n:
+            bitmap = np.frombuffer(chunk.buffers()[1], np.uint8)
+            bits = np.unpackbits(bitmap, count=offset + n, bitorder="little")
+            out[at : at + n] = bits[offset:]
+        at += n
+    return out
