@@ -297,19 +297,41 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
+#: the line `bpicert run` prints once the job is submitted (or starts in process), and
+#: its summary line at the end: the job time is the time between the two
+_JOB_LINE = re.compile(r"^(in process: )?job \S+: \d+ units, \d+ samples$")
+_SUMMARY = re.compile(r": done, \d+/\d+ units, \d+ samples in ([\d.]+) s$")
+
+
 def _bpicert_run(job: Path, out: Path, *args: str) -> tuple[float, float, float]:
-    """Wall time of ``bpicert run``, the job time its summary line reports, and the CPU
-    time of the command and every process it started (they are all waited for)."""
+    """Wall time of ``bpicert run``, its job time and the CPU time of the command and
+    every process it started (they are all waited for).
+
+    The job time is what the summary line reports (job line to summary line), timed
+    here from the two lines' arrival on the pipe: the line's 0.1 s would round a 4 s job
+    by up to 1.2 %, more than the differences measured."""
     exe = str(Path(sys.executable).with_name("bpicert"))
     cpu0, t0 = _children_cpu(), time.perf_counter()
-    res = subprocess.run(
-        [exe, "run", str(job), "--out", str(out), *args], capture_output=True, text=True
+    proc = subprocess.Popen(
+        [exe, "run", str(job), "--out", str(out), *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )
+    assert proc.stderr is not None
+    lines, started, job_s = [], float("nan"), float("nan")
+    for line in proc.stderr:
+        now = time.perf_counter()
+        lines.append(line)
+        if _JOB_LINE.match(line.rstrip("\n")):
+            started = now
+        elif _SUMMARY.search(line.rstrip("\n")):
+            job_s = now - started
+    proc.wait()
     wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
-    if res.returncode != 0:
-        raise RuntimeError(res.stderr[-2000:])
-    m = re.search(r": done, \d+/\d+ units, \d+ samples in ([\d.]+) s$", res.stderr, re.M)
-    return wall, float(m.group(1)) if m else float("nan"), cpu
+    if proc.returncode != 0 or job_s != job_s:
+        raise RuntimeError("".join(lines)[-2000:])
+    return wall, job_s, cpu
 
 
 def efficiency(n_samples: int = 50_000, repeat: int = 3) -> None:
