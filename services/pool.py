@@ -422,4 +422,9 @@ def run_pool(fds: list[int], compute: str) -> int:
         codes.append(os.waitstatus_to_exitcode(status))
     log.info("stopped", codes=codes)
     bad = [c for c in codes if c not in (0, -signal.SIGTERM, -signal.SIGKILL)]
-    return 0 if stopping or not bad else max(abs(c) for c in bad)
+    code = 0 if stopping or not bad else max(abs(c) for c in bad)
+    # nothing here needs finalizing (the servants are gone, the log is written): tearing
+    # the numerical stack down would cost 0.2 s of CPU on `bpicert run`'s way out
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
