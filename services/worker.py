@@ -310,7 +310,9 @@ class Worker:
             if revoked:
                 self.log.warning("lease-revoked", lease_ids=revoked)
 
-    def _release(self, g: m.Grant, error: str | None) -> None:
+    def _release(self, g: m.Grant, error: str | None) -> bool:
+        """Tell the coordinator the lease is given up (``error``: the unit failed); False
+        if it did not answer (the lease's deadline returns the unit then)."""
         with self.cond:
             self.held.pop(g.lease_id, None)
             self.revoked.discard(g.lease_id)
@@ -324,16 +326,17 @@ class Worker:
         for _ in range(5):
             try:
                 request(self.session, self.keys.release, msg, m.Ack, timeout=2.0)
-                return
+                return True
             except Unavailable:
                 time.sleep(0.2)
             except Rejected as exc:
                 self.log.warning(
                     "release-rejected", job_id=g.job_id, unit_id=g.unit_id, error=str(exc)
                 )
-                return
+                return True
         # the lease deadline will return the unit anyway
         self.log.warning("release-undelivered", job_id=g.job_id, unit_id=g.unit_id)
+        return False
 
     # -- results (sender thread) ---------------------------------------------------------
     def _wake_all(self) -> None:
@@ -650,18 +653,28 @@ class Worker:
             return
         self._failed(g, f"the compute pool's process ended during the unit ({exc})")
 
-    def _give_back(self, g: m.Grant) -> None:
-        """A unit leased and not computed here: back to the queue, no failure counted."""
+    def _give_back(self, g: m.Grant) -> bool:
+        """A unit leased and not computed here: back to the queue, no failure counted
+        (False: the coordinator did not answer)."""
         self.log.info("handing-back", job_id=g.job_id, unit_id=g.unit_id, lease_id=g.lease_id)
-        self._release(g, None)
+        return self._release(g, None)
 
     def _hand_back(self) -> None:
-        """Draining: every unit leased ahead goes back to the queue, no failure counted."""
+        """Draining: every unit leased ahead goes back to the queue, no failure counted.
+        Once the coordinator does not answer, the rest are left to their lease deadline:
+        a second each would keep a worker holding 256 tiny units for minutes."""
         with self.cond:
             back = list(self.ahead)
             self.ahead.clear()
-        for g in back:
-            self._give_back(g)
+        for i, g in enumerate(back):
+            if not self._give_back(g):
+                rest = back[i + 1 :]
+                with self.cond:
+                    for x in rest:
+                        self.held.pop(x.lease_id, None)
+                if rest:
+                    self.log.warning("hand-back-abandoned", units=len(rest))
+                return
 
     def run(self) -> None:
         token = self.session.liveliness().declare_token(self.keys.worker_token(self.worker_id))

@@ -249,6 +249,64 @@ def test_sigterm_drains_a_worker(cluster, procs, job_spec, reference_certificate
     _assert_same_certificate(job.certificate, reference_certificate)
 
 
+TINY = """
+name = "drain-tiny"
+seed = 3
+fidelity = ["lfm"]
+controller = ["bpi"]
+
+[gains]
+saturate = true
+
+[envelope]
+rop = { uniform = ["50 ft/h", "300 ft/h"] }
+delay = { uniform = ["0 min", "6 min"] }
+
+[scenario]
+horizon = "20 min"
+
+[certify]
+samples_per_cell = 20000
+chunk = 1
+
+[lmi]
+notions = []
+"""
+
+
+def test_a_worker_draining_without_its_coordinator_stops_at_once(cluster, procs, tmp_path):
+    """SIGTERM to a worker holding many tiny units leased ahead, its coordinator gone:
+    the first hand-back that finds no coordinator ends the drain (the rest return at
+    their lease deadline), so it stops in seconds, not in a second per unit."""
+    job = tmp_path / "tiny.toml"
+    job.write_text(TINY)
+    _start(cluster, workers=1, lease="30")
+    cluster.submit(job)
+    wid = procs.wait_event("worker-0", "ready")["worker_id"]
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 60:
+        computed = sum(e["event"] == "unit-computed" for e in procs.events("worker-0"))
+        # warm (its estimate of a unit made), and holding 20 units: it keeps ~0.2 s ahead
+        if computed >= 20 and len(_leased_to(procs, wid)) - computed >= 20:
+            time.sleep(0.1)  # for the last lease's reply to reach it
+            break
+        time.sleep(0.02)
+    else:
+        raise AssertionError("the worker never held 20 units ahead")
+    # stopped while the coordinator goes, so that it cannot compute what it holds first
+    procs.signal("worker-0", signal.SIGSTOP)
+    procs.kill("coordinator")
+    procs.signal("worker-0", signal.SIGTERM)
+    t1 = time.monotonic()
+    procs.signal("worker-0", signal.SIGCONT)
+    assert procs.procs["worker-0"].wait(30) == 0
+    ev = procs.events("worker-0")
+    assert sum(e["event"] == "release-undelivered" for e in ev) == 1, [e["event"] for e in ev][-30:]
+    abandoned = [e for e in ev if e["event"] == "hand-back-abandoned"]
+    assert len(abandoned) == 1 and abandoned[0]["units"] >= 10, abandoned
+    assert time.monotonic() - t1 < 15
+
+
 def test_worker_concurrency_spawns_processes(cluster, procs, job_spec, reference_certificate):
     cluster.router()
     cluster.coordinator()
