@@ -295,10 +295,13 @@ def _serve(sock: socket.socket, fn: Any, parse: Any) -> int:
             s = round(time.monotonic() - t0, 6)
             ok = {"v": VERSION, "ok": True, "s": s, "rows": rows, "part": len(parts) - 1}
             sock.sendall(_frame(json.dumps(ok).encode()))
-        for tables in parts:
-            # one record batch: a batch per unit would carry its own metadata (1-2 kB)
-            # and cost the aggregator a decode each
-            sock.sendall(_frame(encode_table(_concat(tables))))
+        try:  # one record batch a part: a batch per unit would carry its own metadata
+            # (1-2 kB) and cost the aggregator a decode each
+            frames = [_frame(encode_table(_concat(tables))) for tables in parts]
+        except Exception:  # answered ok, not encodable: the worker sees the pool lost, hands
+            return 1  # the units back, computes them itself and reports what it meets
+        for frame in frames:
+            sock.sendall(frame)
 
 
 def _concat(tables: list[Any]) -> Any:

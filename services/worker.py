@@ -474,7 +474,8 @@ class Worker:
                 waited = time.monotonic() - t_send
                 if not live or (self.stop.is_set() and waited > 5.0) or waited > 600.0:
                     # someone else has (or will get) these units; results are deterministic
-                    self.log.warning("result-abandoned", units=len(sent), waited_s=round(waited, 1))
+                    n = len(_grants(sent))
+                    self.log.warning("result-abandoned", units=n, waited_s=round(waited, 1))
                     for g in live:
                         self._release(g, None)
                     return
@@ -591,8 +592,8 @@ class Worker:
             else:  # computed, but its table never came: not the unit's fault
                 self._give_back(g)
         for data, units in zip(parts, members, strict=True):
-            grants_, rows = tuple(g for g, _ in units), tuple(c.rows for _, c in units)
-            self._queue(_Result(grants_, rows, data=data))
+            held, rows = zip(*((g, c.rows) for g, c in units), strict=True)
+            self._queue(_Result(held, rows, data=data))
         if lost is not None:
             rest = grants[len(outs) :]
             self._pool_lost(rest[0] if rest else None, lost)  # the one it was computing
