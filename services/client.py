@@ -223,22 +223,36 @@ def wait_job(
     answer, ``check`` may raise to abort (dead daemon).
 
     Polling (rather than only the events) keeps this correct across a coordinator
-    restart, when progress events may be missed.
+    restart, when progress events may be missed; a progress event (published at once
+    when the state changes) ends the wait for the next poll, so a finished job is seen
+    in a round trip, not up to ``poll`` later.
     """
-    t0 = time.monotonic()
-    while True:
-        check()
-        try:
-            reply = status_reply(session, keys, job_id, timeout=2.0)
-        except TransportError as exc:
-            if isinstance(exc, Rejected):
-                raise
-            reply = None  # coordinator away for a moment (restart): keep waiting
-        if reply is not None:
-            (job,) = reply.jobs
-            on_update(job, reply.workers)
-            if job.state in FINAL_JOB_STATES:
-                return job
-        if timeout is not None and time.monotonic() - t0 > timeout:
-            raise TransportError(f"job {job_id} not finished within {timeout:g} s")
-        time.sleep(poll)
+    import threading
+
+    event = threading.Event()
+
+    def arrived(_sample: object) -> None:  # a Zenoh callback: set a flag, nothing more
+        event.set()
+
+    sub = session.declare_subscriber(keys.events(job_id), arrived)
+    try:
+        t0 = time.monotonic()
+        while True:
+            check()
+            event.clear()  # what arrives from here on is newer than this answer
+            try:
+                reply = status_reply(session, keys, job_id, timeout=2.0)
+            except TransportError as exc:
+                if isinstance(exc, Rejected):
+                    raise
+                reply = None  # coordinator away for a moment (restart): keep waiting
+            if reply is not None:
+                (job,) = reply.jobs
+                on_update(job, reply.workers)
+                if job.state in FINAL_JOB_STATES:
+                    return job
+            if timeout is not None and time.monotonic() - t0 > timeout:
+                raise TransportError(f"job {job_id} not finished within {timeout:g} s")
+            event.wait(poll)
+    finally:
+        sub.undeclare()
