@@ -307,6 +307,29 @@ def test_a_worker_draining_without_its_coordinator_stops_at_once(cluster, procs,
     assert time.monotonic() - t1 < 15
 
 
+def test_waiting_for_a_job_wakes_on_its_final_event(cluster, procs, job_spec):
+    """`bpicert run` and `submit --wait` see the job done when its final event arrives,
+    not at their next status poll: with a poll of an hour the wait still ends with it."""
+    import threading
+
+    from bpicert.services import client
+
+    _start(cluster, workers=1)
+    job_id = cluster.submit(job_spec)
+    got: list = []
+    waiter = threading.Thread(
+        target=lambda: got.append(
+            client.wait_job(cluster.session, cluster.keys, job_id, poll=3600.0)
+        ),
+        daemon=True,
+    )
+    waiter.start()
+    job = cluster.wait(job_id)  # polls on its own, as before
+    assert job.state == "done", job.reason
+    waiter.join(30)
+    assert got and got[0].state == "done", "the wait did not end with the job's final event"
+
+
 def test_worker_concurrency_spawns_processes(cluster, procs, job_spec, reference_certificate):
     cluster.router()
     cluster.coordinator()
