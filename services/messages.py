@@ -64,6 +64,7 @@ __all__ = [
     "decode_reply",
     "error_bytes",
     "encode_table",
+    "encode_tables",
     "decode_table",
     "make_job_id",
     "JOB_ID_RE",
@@ -680,6 +681,15 @@ def encode_table(table: pa.Table) -> bytes:
     with pa.ipc.new_stream(sink, table.schema) as writer:
         writer.write_table(table)
     return sink.getvalue().to_pybytes()
+
+
+def encode_tables(tables: list[pa.Table]) -> bytes:
+    """Tables of one schema as one Arrow IPC stream of one record batch: a batch per
+    table would carry its own metadata (1-2 kB) and cost the aggregator a decode each."""
+    import pyarrow as pa
+
+    one = tables[0] if len(tables) == 1 else pa.concat_tables(tables)
+    return encode_table(one.combine_chunks())  # a single chunk is not copied
 
 
 def decode_table(data: bytes | memoryview, *, max_bytes: int = MAX_RESULT_BYTES) -> pa.Table:

@@ -48,7 +48,7 @@ from bpicert.services.messages import (
     MAX_ERROR_CHARS,
     MAX_RESULT_BYTES,
     MAX_SPEC_BYTES,
-    encode_table,
+    encode_tables,
 )
 from bpicert.shared.errors import SpecError
 
@@ -295,21 +295,12 @@ def _serve(sock: socket.socket, fn: Any, parse: Any) -> int:
             s = round(time.monotonic() - t0, 6)
             ok = {"v": VERSION, "ok": True, "s": s, "rows": rows, "part": len(parts) - 1}
             sock.sendall(_frame(json.dumps(ok).encode()))
-        try:  # one record batch a part: a batch per unit would carry its own metadata
-            # (1-2 kB) and cost the aggregator a decode each
-            frames = [_frame(encode_table(_concat(tables))) for tables in parts]
+        try:
+            frames = [_frame(encode_tables(tables)) for tables in parts]
         except Exception:  # answered ok, not encodable: the worker sees the pool lost, hands
             return 1  # the units back, computes them itself and reports what it meets
         for frame in frames:
             sock.sendall(frame)
-
-
-def _concat(tables: list[Any]) -> Any:
-    if len(tables) == 1:
-        return tables[0]
-    import pyarrow as pa
-
-    return pa.concat_tables(tables).combine_chunks()
 
 
 def _answer(ok: bool, error: str) -> bytes:

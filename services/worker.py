@@ -412,12 +412,7 @@ class Worker:
             data = results[0].data
             if data is None:
                 try:
-                    import pyarrow as pa
-
-                    # one record batch: a batch per unit would carry its own metadata
-                    # (1-2 kB) and cost the aggregator a decode each
-                    table = pa.concat_tables([r.table for r in results]).combine_chunks()
-                    data = m.encode_table(table)
+                    data = m.encode_tables([r.table for r in results])
                 except Exception as exc:  # the units' own failure: reported, never fatal
                     for g in _grants(results):
                         self._release(g, f"result not encodable: {type(exc).__name__}: {exc}")
@@ -770,12 +765,9 @@ class _Importer(threading.Thread):
             if self.pool_fd is not None:
                 self.fn = PoolClient(self.pool_fd)
                 return
-            self.fn = load_compute(self.target)
+            self.fn = _load_here(self.target, self.log)
         except BaseException as exc:
             self.error = exc
-            return
-        if self.target == DEFAULT_COMPUTE:
-            warm_up(self.fn, self.log)
 
     def result(self) -> Callable[[Any, str], Any] | PoolClient:
         """The compute function, once imported (raises the import's error)."""
